@@ -1,0 +1,389 @@
+//! The safety filters: `none`, the paper's cascade of one-variable ECBF-QPs, and the joint QP.
+
+use crate::barrier::{
+    obstacle_constraint, slip_constraint, slip_next_tick_constraint, Constraint, Frozen, Obstacle,
+};
+use crate::model::{body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState};
+use crate::qp::{JointOutcome, JointProblem, JointQp, JointWeights, N_SLIP_ROWS};
+
+/// Which safety filter runs after the tracking controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FilterMode {
+    /// The nominal controller alone.
+    None,
+    /// The paper's cascade: obstacle ECBF on tau_beta~, then slip ECBF on tau_gamma~ (closed form).
+    Paper,
+    /// One QP over (tau_beta~, tau_gamma~, a) with every barrier and the actuator box (Clarabel).
+    Joint,
+}
+
+impl FilterMode {
+    /// The config / CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            FilterMode::None => "none",
+            FilterMode::Paper => "paper",
+            FilterMode::Joint => "joint",
+        }
+    }
+
+    /// Parses a config / CLI name.
+    pub fn from_name(s: &str) -> Option<FilterMode> {
+        match s {
+            "none" => Some(FilterMode::None),
+            "paper" => Some(FilterMode::Paper),
+            "joint" => Some(FilterMode::Joint),
+            _ => None,
+        }
+    }
+}
+
+/// What the filter did this tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u8)]
+pub enum FilterStatus {
+    /// The nominal input passed unchanged.
+    #[default]
+    Nominal = 0,
+    /// The filter changed the input and every barrier condition holds.
+    Active = 1,
+    /// Joint: the barrier conditions could not all hold; the penalised slack was used.
+    SlackUsed = 2,
+    /// Paper: a violated condition had g_x = 0 (no input can fix it); the degenerate answer was used.
+    Degenerate = 3,
+    /// Paper: the one-variable constraints contradict each other.
+    Infeasible = 4,
+    /// Joint: Clarabel's answer was not accepted; the paper cascade was used instead.
+    SolverFallback = 5,
+}
+
+/// Safety-filter parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterParams {
+    /// The mode.
+    pub mode: FilterMode,
+    /// [alpha1, alpha2, alpha3]: h''' + alpha3 h'' + alpha2 h' + alpha1 h >= 0.
+    pub obstacle_alphas: [f64; 3],
+    /// [alpha4, alpha5]: h'' + alpha4 h' + alpha5 h >= 0.
+    pub slip_alphas: [f64; 2],
+    /// The static friction coefficient the controller assumes.
+    pub mu: f64,
+    /// Whether the slip barrier runs (off only to show what it prevents).
+    pub slip_barrier: bool,
+    /// Paper: on a violated obstacle condition with g_x = 0, brake along the heading
+    /// (the hold's acceleration) instead of passing the nominal input on.
+    pub brake_when_degenerate: bool,
+    /// Joint: the obstacles' radius is enlarged by this margin in the controller [m].
+    pub joint_margin_m: f64,
+    /// Joint: cost weights.
+    pub joint_weights: JointWeights,
+    /// Joint: Clarabel's iteration bound.
+    pub joint_max_iter: u32,
+}
+
+/// Actuator limits, used as the joint QP's box and as a clamp in every mode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActuatorLimits {
+    /// [N].
+    pub thrust_min_n: f64,
+    /// [N].
+    pub thrust_max_n: f64,
+    /// |tau^b_k| <= this [N m].
+    pub torque_max_nm: [f64; 3],
+}
+
+/// The filter's input: nominal command and state.
+#[derive(Debug, Clone, Copy)]
+pub struct FilterInput<'a> {
+    /// The measured state.
+    pub state: &'a WallState,
+    /// Nominal (tau_beta~, tau_gamma~, a).
+    pub nominal: (f64, f64, f64),
+    /// The braking acceleration of the hold, for the degenerate case.
+    pub brake_accel: f64,
+    /// Tick length [s].
+    pub dt: f64,
+}
+
+/// The filter's answer.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FilterOutput {
+    /// Filtered tau_beta~.
+    pub tau_beta: f64,
+    /// Filtered tau_gamma~.
+    pub tau_gamma: f64,
+    /// Filtered a [m/s^2].
+    pub accel: f64,
+    /// What happened.
+    pub status: FilterStatus,
+    /// The slack used (joint), 0 otherwise.
+    pub slack: f64,
+}
+
+/// Small coefficient below which a one-variable constraint has no grip on its input.
+const DEGENERATE_EPS: f64 = 1e-9;
+
+/// Result of [`project_1d`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projection {
+    /// argmin (u - u0)^2 over the constraints.
+    pub u: f64,
+    /// A violated constraint had a zero coefficient.
+    pub degenerate: bool,
+    /// The constraints' interval is empty.
+    pub infeasible: bool,
+}
+
+/// argmin_u (u - u0)^2 s.t. c0_i + c1_i u >= 0, in closed form (the paper's one-variable QPs).
+///
+/// Each constraint is a half-line; their intersection is [lo, hi] and the answer is u0 clamped
+/// to it. A constraint with c1 = 0 cannot be changed by u: if it is violated the problem is
+/// degenerate and it is skipped. If lo > hi no u satisfies all: the midpoint is returned.
+pub fn project_1d(u0: f64, constraints: impl IntoIterator<Item = (f64, f64)>) -> Projection {
+    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+    let mut degenerate = false;
+    for (c0, c1) in constraints {
+        if c1.abs() <= DEGENERATE_EPS {
+            degenerate |= c0 < 0.0;
+        } else if c1 > 0.0 {
+            lo = lo.max(-c0 / c1);
+        } else {
+            hi = hi.min(-c0 / c1);
+        }
+    }
+    if lo > hi {
+        return Projection {
+            u: 0.5 * (lo + hi),
+            degenerate,
+            infeasible: true,
+        };
+    }
+    Projection {
+        u: u0.max(lo).min(hi),
+        degenerate,
+        infeasible: false,
+    }
+}
+
+/// The safety filter with its solver, built once.
+#[derive(Debug)]
+pub struct SafetyFilter {
+    params: FilterParams,
+    model: ModelParams,
+    limits: ActuatorLimits,
+    obstacles: Vec<Obstacle>,
+    inflated: Vec<Obstacle>,
+    rows: Vec<Constraint>,
+    qp: Option<JointQp>,
+}
+
+/// Why the filter could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum FilterError {
+    /// The joint QP could not be set up.
+    #[error(transparent)]
+    Qp(#[from] crate::qp::JointQpError),
+}
+
+impl SafetyFilter {
+    /// Builds the filter; for `joint` this sets up Clarabel once.
+    pub fn new(
+        params: FilterParams,
+        model: ModelParams,
+        limits: ActuatorLimits,
+        obstacles: &[Obstacle],
+    ) -> Result<Self, FilterError> {
+        let qp = match params.mode {
+            FilterMode::Joint => Some(JointQp::new(
+                obstacles.len(),
+                params.joint_weights,
+                params.joint_max_iter,
+            )?),
+            _ => None,
+        };
+        let inflated = obstacles
+            .iter()
+            .map(|o| Obstacle {
+                centre: o.centre,
+                radius_m: o.radius_m + params.joint_margin_m,
+            })
+            .collect();
+        Ok(SafetyFilter {
+            params,
+            model,
+            limits,
+            obstacles: obstacles.to_vec(),
+            inflated,
+            rows: vec![Constraint::default(); obstacles.len()],
+            qp,
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &FilterParams {
+        &self.params
+    }
+
+    /// The obstacles (true radii).
+    pub fn obstacles(&self) -> &[Obstacle] {
+        &self.obstacles
+    }
+
+    /// Filters one tick's nominal input. Allocates nothing (Clarabel's own solve() aside).
+    pub fn filter(&mut self, input: &FilterInput<'_>) -> FilterOutput {
+        let (tb0, tg0, a0) = input.nominal;
+        let out = match self.params.mode {
+            FilterMode::None => FilterOutput {
+                tau_beta: tb0,
+                tau_gamma: tg0,
+                accel: a0,
+                status: FilterStatus::Nominal,
+                slack: 0.0,
+            },
+            FilterMode::Paper => self.paper(input),
+            FilterMode::Joint => self.joint(input),
+        };
+        if out.status == FilterStatus::Nominal {
+            let changed = (out.tau_beta - tb0).abs() > 1e-9
+                || (out.tau_gamma - tg0).abs() > 1e-9
+                || (out.accel - a0).abs() > 1e-9;
+            if changed {
+                return FilterOutput {
+                    status: FilterStatus::Active,
+                    ..out
+                };
+            }
+        }
+        out
+    }
+
+    /// The paper's cascade (section 4, Fig. 4): the obstacle QP on tau_beta~ with the thrust of
+    /// the nominal input, then the slip QP on tau_gamma~ with tau_beta~ frozen at the obstacle
+    /// QP's answer and h_slip1 or h_slip2 chosen by the sign of lambda1.
+    pub fn paper(&self, input: &FilterInput<'_>) -> FilterOutput {
+        let x = input.state;
+        let (tb0, tg0, a0) = input.nominal;
+        let alphas = self.params.obstacle_alphas;
+        let model = self.model;
+        let obst = project_1d(
+            tb0,
+            self.obstacles.iter().map(|o| {
+                let c = obstacle_constraint(&model, x, o, alphas);
+                (c.k0 + c.k_a * a0, c.k_tb)
+            }),
+        );
+        let mut accel = a0;
+        let mut status = FilterStatus::Nominal;
+        if obst.degenerate {
+            status = FilterStatus::Degenerate;
+            if self.params.brake_when_degenerate {
+                accel = input.brake_accel;
+            }
+        }
+        if obst.infeasible {
+            status = FilterStatus::Infeasible;
+        }
+        let tau_beta = obst.u;
+        let mut tau_gamma = tg0;
+        if self.params.slip_barrier {
+            let thrust = thrust_for_accel(&model, x.beta, x.gamma, accel);
+            let side = if grip_force(&model, x.speed(), x.beta, x.beta_dot) >= 0.0 {
+                1.0
+            } else {
+                -1.0
+            };
+            let frozen = Frozen { accel, thrust };
+            let c = slip_constraint(
+                &model,
+                x,
+                self.params.mu,
+                side,
+                self.params.slip_alphas,
+                &frozen,
+            );
+            let slip = project_1d(tg0, [(c.k0 + c.k_tb * tau_beta + c.k_a * accel, c.k_tg)]);
+            if slip.degenerate && status == FilterStatus::Nominal {
+                status = FilterStatus::Degenerate;
+            }
+            tau_gamma = slip.u;
+        }
+        FilterOutput {
+            tau_beta,
+            tau_gamma,
+            accel,
+            status,
+            slack: 0.0,
+        }
+    }
+
+    fn joint(&mut self, input: &FilterInput<'_>) -> FilterOutput {
+        let x = input.state;
+        let (tb0, tg0, a0) = input.nominal;
+        let model = self.model;
+        let p = self.params;
+        for (row, o) in self.rows.iter_mut().zip(self.inflated.iter()) {
+            *row = obstacle_constraint(&model, x, o, p.obstacle_alphas);
+        }
+        let f0 = thrust_for_accel(&model, x.beta, x.gamma, a0);
+        let frozen = Frozen {
+            accel: a0,
+            thrust: f0,
+        };
+        let always = Constraint {
+            k0: 1.0,
+            ..Default::default()
+        };
+        let slip: [Constraint; N_SLIP_ROWS] = if p.slip_barrier {
+            [
+                slip_constraint(&model, x, p.mu, 1.0, p.slip_alphas, &frozen),
+                slip_constraint(&model, x, p.mu, -1.0, p.slip_alphas, &frozen),
+                slip_next_tick_constraint(&model, x, p.mu, 1.0, input.dt, &frozen),
+                slip_next_tick_constraint(&model, x, p.mu, -1.0, input.dt, &frozen),
+            ]
+        } else {
+            [always; N_SLIP_ROWS]
+        };
+        let f_at_0 = thrust_for_accel(&model, x.beta, x.gamma, 0.0);
+        let fa = thrust_for_accel(&model, x.beta, x.gamma, 1.0) - f_at_0;
+        let [t0, tb, tg] = body_torque_affine(&model, x.gamma, x.beta_dot, x.gamma_dot);
+        let problem = JointProblem {
+            nominal: (tb0, tg0, a0),
+            obstacles: &self.rows,
+            slip: &slip,
+            thrust_affine: (f_at_0, fa),
+            thrust_bounds: (self.limits.thrust_min_n, self.limits.thrust_max_n),
+            torque_affine: [t0.into(), tb.into(), tg.into()],
+            torque_max: self.limits.torque_max_nm,
+        };
+        let Some(qp) = self.qp.as_mut() else {
+            return FilterOutput {
+                status: FilterStatus::SolverFallback,
+                ..self.paper(input)
+            };
+        };
+        match qp.solve(&problem) {
+            JointOutcome::Solved {
+                inputs: (tau_beta, tau_gamma, accel),
+                slack,
+            } => {
+                let s = slack.0.max(slack.1);
+                let status = if s > 1e-6 {
+                    FilterStatus::SlackUsed
+                } else {
+                    FilterStatus::Nominal
+                };
+                FilterOutput {
+                    tau_beta,
+                    tau_gamma,
+                    accel,
+                    status,
+                    slack: s,
+                }
+            }
+            JointOutcome::Rejected(_) => FilterOutput {
+                status: FilterStatus::SolverFallback,
+                ..self.paper(input)
+            },
+        }
+    }
+}

@@ -1,0 +1,268 @@
+//! gecko's control core: the wall drone's tracking controller and its ECBF safety filters.
+//!
+//! Pure math: no I/O, no clocks (time is passed in), no heap allocation per tick (the joint
+//! filter's Clarabel `solve()` makes one allocation of its own, in its timers; see
+//! [`qp::JointQp::solve`]). Everything is sized when the [`Controller`] is built.
+//!
+//! One tick, [`Controller::step`]: measured [`WallState`] -> tracking controller
+//! ([`nominal`]: the paper's (9), (10), (11), (13)-(14), 3.5) -> safety filter ([`filter`]:
+//! `none`, `paper` or `joint`) -> feedback linearisation to the body torque and thrust
+//! ([`model::body_torque`], [`model::thrust_for_accel`]) -> [`Command`].
+//!
+//! ```
+//! use gecko_control::{Controller, ControllerParams, WallState};
+//! let mut c = Controller::new(ControllerParams::paper_corrected()).unwrap();
+//! let cmd = c.step(0.0, &WallState::default());
+//! assert!(cmd.thrust_n > 0.0);
+//! ```
+
+pub mod barrier;
+pub mod filter;
+pub mod model;
+pub mod nominal;
+pub mod qp;
+pub mod trajectory;
+
+pub use barrier::Obstacle;
+pub use filter::{ActuatorLimits, FilterMode, FilterParams, FilterStatus};
+pub use model::{ModelParams, WallState};
+pub use nominal::TrackingGains;
+pub use qp::JointWeights;
+pub use trajectory::Trajectory;
+
+use filter::{FilterError, FilterInput, SafetyFilter};
+
+/// Everything the controller needs, validated by the config loader.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControllerParams {
+    /// Physical model the controller assumes.
+    pub model: ModelParams,
+    /// Tracking gains.
+    pub gains: TrackingGains,
+    /// Safety filter.
+    pub filter: FilterParams,
+    /// Actuator limits.
+    pub limits: ActuatorLimits,
+    /// Circular obstacles on the wall.
+    pub obstacles: Vec<Obstacle>,
+    /// The target.
+    pub trajectory: Trajectory,
+    /// Start-up press [s]: hold position and heading while pitching to gamma_d; the target's
+    /// clock starts after it. 0 = no press (the paper as printed).
+    pub startup_press_s: f64,
+    /// Tick length [s] (1 ms at 1 kHz).
+    pub dt_s: f64,
+}
+
+impl ControllerParams {
+    /// The paper's section 5 with gecko's documented corrections (configs/paper.toml is the
+    /// source of truth; this is for examples and unit tests).
+    pub fn paper_corrected() -> Self {
+        ControllerParams {
+            model: ModelParams::PAPER,
+            gains: TrackingGains::PAPER,
+            filter: FilterParams {
+                mode: FilterMode::Joint,
+                obstacle_alphas: [1.0, 3.0, 3.0],
+                slip_alphas: [20.0, 10.0],
+                mu: 0.5,
+                slip_barrier: true,
+                brake_when_degenerate: true,
+                joint_margin_m: 0.01,
+                joint_weights: JointWeights {
+                    tau_beta: 1.0,
+                    tau_gamma: 1.0,
+                    accel: 10.0,
+                    slack_quadratic: 1e4,
+                    slack_linear: 1e4,
+                },
+                joint_max_iter: 50,
+            },
+            limits: ActuatorLimits {
+                thrust_min_n: 0.0,
+                thrust_max_n: 25.0,
+                torque_max_nm: [0.5, 0.5, 0.5],
+            },
+            obstacles: vec![Obstacle {
+                centre: [-0.2, 1.0],
+                radius_m: 0.5,
+            }],
+            trajectory: Trajectory::Paper {
+                amplitude_m: 0.2,
+                omega_rad_s: 15f64.to_radians(),
+                switch_s: 6.0,
+                climb_m_s: 0.2,
+            },
+            startup_press_s: 1.0,
+            dt_s: 0.001,
+        }
+    }
+}
+
+/// One tick's output: what gets published, and what was decided on the way.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Command {
+    /// f [N], along body z.
+    pub thrust_n: f64,
+    /// tau^b [N m], body axes.
+    pub torque_nm: [f64; 3],
+    /// The filtered virtual inputs tau_beta~, tau_gamma~ [rad/s^2].
+    pub tau_beta: f64,
+    /// See `tau_beta`.
+    pub tau_gamma: f64,
+    /// The filtered acceleration along the heading [m/s^2].
+    pub accel: f64,
+    /// The nominal (unfiltered) virtual inputs and acceleration.
+    pub nominal: (f64, f64, f64),
+    /// The controller's belief of the nearest obstacle's h_obst [m^2] (+inf without obstacles).
+    pub h_obst: f64,
+    /// The controller's belief of h_slip = mu lambda2 - |lambda1| at the commanded thrust [N].
+    pub h_slip: f64,
+    /// What the filter did.
+    pub status: FilterStatus,
+    /// Slack used by the joint QP.
+    pub slack: f64,
+    /// The thrust or a torque hit an actuator limit and was clamped.
+    pub saturated: bool,
+    /// The start-up press is running.
+    pub pressing: bool,
+}
+
+/// Why a controller could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    /// The safety filter could not be set up.
+    #[error(transparent)]
+    Filter(#[from] FilterError),
+}
+
+/// Counters the controller keeps (no allocation, plain integers).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ControllerCounters {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks where the filter changed the nominal input.
+    pub filter_active: u64,
+    /// Joint ticks that needed slack.
+    pub slack_used: u64,
+    /// Paper ticks with a violated condition that no input could fix.
+    pub degenerate: u64,
+    /// Paper ticks with contradicting constraints.
+    pub infeasible: u64,
+    /// Joint ticks where Clarabel's answer was rejected.
+    pub solver_fallback: u64,
+    /// Ticks where a command was clamped to the actuator limits.
+    pub saturated: u64,
+}
+
+/// The controller: tracking law, safety filter, feedback linearisation.
+#[derive(Debug)]
+pub struct Controller {
+    params: ControllerParams,
+    filter: SafetyFilter,
+    beta_hold: Option<f64>,
+    counters: ControllerCounters,
+}
+
+impl Controller {
+    /// Builds the controller and its solver (allocates here, never in [`Controller::step`]).
+    pub fn new(params: ControllerParams) -> Result<Self, ControlError> {
+        let filter = SafetyFilter::new(
+            params.filter,
+            params.model,
+            params.limits,
+            &params.obstacles,
+        )?;
+        Ok(Controller {
+            params,
+            filter,
+            beta_hold: None,
+            counters: ControllerCounters::default(),
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &ControllerParams {
+        &self.params
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> ControllerCounters {
+        self.counters
+    }
+
+    /// One tick at time `t` [s] since the start of the run, from the measured state.
+    pub fn step(&mut self, t: f64, x: &WallState) -> Command {
+        let p = &self.params;
+        let beta_hold = *self.beta_hold.get_or_insert(x.beta);
+        let pressing = t < p.startup_press_s;
+        let hold = nominal::hold(&p.gains, x, if pressing { beta_hold } else { x.beta });
+        let nom = if pressing {
+            hold
+        } else {
+            let target = p.trajectory.sample(t - p.startup_press_s);
+            nominal::track(&p.gains, x, &target)
+        };
+        let out = self.filter.filter(&FilterInput {
+            state: x,
+            nominal: (nom.tau_beta, nom.tau_gamma, nom.accel),
+            brake_accel: hold.accel,
+            dt: p.dt_s,
+        });
+        let mut cmd = self.finish(x, out.tau_beta, out.tau_gamma, out.accel);
+        cmd.nominal = (nom.tau_beta, nom.tau_gamma, nom.accel);
+        cmd.status = out.status;
+        cmd.slack = out.slack;
+        cmd.pressing = pressing;
+        let c = &mut self.counters;
+        c.ticks += 1;
+        c.filter_active += u64::from(out.status != FilterStatus::Nominal);
+        c.slack_used += u64::from(out.status == FilterStatus::SlackUsed);
+        c.degenerate += u64::from(out.status == FilterStatus::Degenerate);
+        c.infeasible += u64::from(out.status == FilterStatus::Infeasible);
+        c.solver_fallback += u64::from(out.status == FilterStatus::SolverFallback);
+        c.saturated += u64::from(cmd.saturated);
+        cmd
+    }
+
+    /// Thrust and body torque from the chosen inputs, clamped to the actuator limits.
+    fn finish(&self, x: &WallState, tau_beta: f64, tau_gamma: f64, accel: f64) -> Command {
+        let p = &self.params;
+        let lim = &p.limits;
+        let f = model::thrust_for_accel(&p.model, x.beta, x.gamma, accel);
+        let tau = model::body_torque(
+            &p.model,
+            x.gamma,
+            x.beta_dot,
+            x.gamma_dot,
+            tau_beta,
+            tau_gamma,
+        );
+        // The joint QP already respects the box; allow its solver tolerance before calling it a clamp.
+        let tol = 1e-6;
+        let thrust_n = f.clamp(lim.thrust_min_n, lim.thrust_max_n);
+        let mut saturated = (thrust_n - f).abs() > tol;
+        let mut torque_nm = [0.0; 3];
+        for k in 0..3 {
+            torque_nm[k] = tau[k].clamp(-lim.torque_max_nm[k], lim.torque_max_nm[k]);
+            saturated |= (torque_nm[k] - tau[k]).abs() > tol;
+        }
+        let h_obst = self
+            .filter
+            .obstacles()
+            .iter()
+            .map(|o| o.h(x.y, x.z))
+            .fold(f64::INFINITY, f64::min);
+        Command {
+            thrust_n,
+            torque_nm,
+            tau_beta,
+            tau_gamma,
+            accel,
+            h_obst,
+            h_slip: barrier::h_slip(&p.model, x, p.filter.mu, thrust_n),
+            saturated,
+            ..Command::default()
+        }
+    }
+}

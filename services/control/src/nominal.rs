@@ -1,0 +1,200 @@
+//! The paper's trajectory-tracking controller (section 3), before any safety filter.
+//!
+//! Data flow: target X_d -> translational controller w (10) -> velocity projection v3d (11)
+//! -> velocity feedback a3 (3.5) -> acceleration along the heading V'; w also gives the heading
+//! beta_d for the SO(2) roll controller (13)-(14) -> tau_beta~; the pitch PD (9) -> tau_gamma~.
+
+use nalgebra::Vector2;
+
+use crate::model::{heading, lateral, WallState};
+use crate::trajectory::TargetSample;
+
+/// Gains of the tracking controller (the paper's section 5 values in [`TrackingGains::PAPER`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingGains {
+    /// k3 [1/s], velocity feedback (3.5).
+    pub k3: f64,
+    /// diag(K_p) [1/s], translational controller (10). The paper prints a 3x3; it acts on [y, z].
+    pub kp: [f64; 2],
+    /// k_R [1/s], heading error gain (13).
+    pub k_r: f64,
+    /// k_beta [1/s], heading-rate gain (13).
+    pub k_beta: f64,
+    /// k_p_gamma [1/s^2], pitch PD (9).
+    pub kp_gamma: f64,
+    /// k_d_gamma [1/s], pitch PD (9).
+    pub kd_gamma: f64,
+    /// gamma_d [rad], the pitch that presses the drone to the wall.
+    pub gamma_d: f64,
+}
+
+impl TrackingGains {
+    /// The paper's section 5: k3 = 10, K_p = 0.5 I, k_R = 4, k_beta = 2, k_p_gamma = k_d_gamma = 5,
+    /// gamma_d = 15 deg.
+    pub const PAPER: TrackingGains = TrackingGains {
+        k3: 10.0,
+        kp: [0.5, 0.5],
+        k_r: 4.0,
+        k_beta: 2.0,
+        kp_gamma: 5.0,
+        kd_gamma: 5.0,
+        gamma_d: 15.0 * std::f64::consts::PI / 180.0,
+    };
+}
+
+/// What the tracking controller asks for, and the intermediate values worth logging.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Nominal {
+    /// tau_beta~ [rad/s^2] from the roll controller (13).
+    pub tau_beta: f64,
+    /// tau_gamma~ [rad/s^2] from the pitch PD (9).
+    pub tau_gamma: f64,
+    /// V' [m/s^2], the commanded acceleration along the heading (sets the thrust).
+    pub accel: f64,
+    /// beta_d [rad], the heading of w.
+    pub beta_d: f64,
+    /// v3d [m/s], the projected velocity (11).
+    pub v3d: f64,
+}
+
+/// |w| below which the heading of w is undefined and the controller holds its heading [m/s].
+const MIN_W: f64 = 1e-6;
+
+/// The heading of a planar vector and its first two time derivatives.
+///
+/// beta_d = atan2(-w_y, w_z) puts the heading d(beta_d) along w. With phi the angle of w,
+/// beta_d' = phi' = (w x w') / |w|^2 and beta_d'' = (w x w'') / |w|^2 - 2 (w x w')(w . w') / |w|^4.
+pub fn heading_of(w: Vector2<f64>, w_dot: Vector2<f64>, w_ddot: Vector2<f64>) -> (f64, f64, f64) {
+    let n2 = w.norm_squared();
+    let cross1 = w.x * w_dot.y - w.y * w_dot.x;
+    let cross2 = w.x * w_ddot.y - w.y * w_ddot.x;
+    let beta_d = (-w.x).atan2(w.y);
+    let rate = cross1 / n2;
+    let accel = cross2 / n2 - 2.0 * cross1 * w.dot(&w_dot) / (n2 * n2);
+    (beta_d, rate, accel)
+}
+
+/// Hold: stay where you are with the heading `beta_hold`, pitch to gamma_d.
+/// Used for the start-up press (DESIGN.md: press to the wall before moving or turning).
+pub fn hold(gains: &TrackingGains, x: &WallState, beta_hold: f64) -> Nominal {
+    let v = x.speed();
+    let v3 = v * x.gamma.cos();
+    let a3 = -gains.k3 * v3;
+    Nominal {
+        tau_beta: roll(gains, x, beta_hold, 0.0, 0.0),
+        tau_gamma: pitch(gains, x),
+        accel: accel_from_a3(x, v, a3),
+        beta_d: beta_hold,
+        v3d: 0.0,
+    }
+}
+
+/// The tracking controller: (9), (10), (11), (13)-(14) and the velocity feedback of 3.5.
+pub fn track(gains: &TrackingGains, x: &WallState, target: &TargetSample) -> Nominal {
+    let cg = x.gamma.cos();
+    let cgd = gains.gamma_d.cos();
+    let kp = Vector2::from(gains.kp);
+    let p = x.position();
+    let p_dot = x.velocity();
+    let v = x.speed();
+    let d = heading(x.beta);
+    let l = lateral(x.beta);
+
+    // (10) w = cos(gamma_d) (-K_p X~ + X_d'), and its derivatives along the measured motion.
+    let w = cgd * (-kp.component_mul(&(p - target.p)) + target.v);
+    let w_dot = cgd * (-kp.component_mul(&(p_dot - target.v)) + target.a);
+
+    // (11) v3d = w . d(beta); d' = -beta' l.
+    let v3d = w.dot(&d);
+    let v3d_dot = w_dot.dot(&d) - x.beta_dot * w.dot(&l);
+
+    // 3.5: a3 = dv3/dt = -k3 (v3 - v3d) + v3d'; V' = (a3 + V sin g gamma') / cos g.
+    let v3 = v * cg;
+    let a3 = -gains.k3 * (v3 - v3d) + v3d_dot;
+    let accel = accel_from_a3(x, v, a3);
+
+    // The roll controller needs beta_d'' and so w'', with X'' = V' d - V beta' l (gripping).
+    let p_ddot = accel * d - v * x.beta_dot * l;
+    let w_ddot = cgd * (-kp.component_mul(&(p_ddot - target.a)) + target.j);
+
+    let (beta_d, beta_d_dot, beta_d_ddot) = if w.norm() > MIN_W {
+        heading_of(w, w_dot, w_ddot)
+    } else {
+        (x.beta, 0.0, 0.0)
+    };
+    Nominal {
+        tau_beta: roll(gains, x, beta_d, beta_d_dot, beta_d_ddot),
+        tau_gamma: pitch(gains, x),
+        accel,
+        beta_d,
+        v3d,
+    }
+}
+
+/// V' from a3 = dv3/dt: v3 = V cos g, so V' = (a3 + V sin g gamma') / cos g.
+fn accel_from_a3(x: &WallState, v: f64, a3: f64) -> f64 {
+    let (sg, cg) = x.gamma.sin_cos();
+    (a3 + v * sg * x.gamma_dot) / cg
+}
+
+/// (13)-(14): tau_beta~ = -k_beta (beta' - r) + r', r = beta_d' - k_R sk(R~)^vee,
+/// with sk(R~)^vee = sin(beta - beta_d) for R~ = R_d^T R(beta) in SO(2).
+fn roll(g: &TrackingGains, x: &WallState, beta_d: f64, beta_d_dot: f64, beta_d_ddot: f64) -> f64 {
+    let e = x.beta - beta_d;
+    let r = beta_d_dot - g.k_r * e.sin();
+    let r_dot = beta_d_ddot - g.k_r * e.cos() * (x.beta_dot - beta_d_dot);
+    -g.k_beta * (x.beta_dot - r) + r_dot
+}
+
+/// (9): tau_gamma~ = -k_p_gamma (gamma - gamma_d) - k_d_gamma (gamma' - gamma_d'), gamma_d' = 0.
+fn pitch(g: &TrackingGains, x: &WallState) -> f64 {
+    -g.kp_gamma * (x.gamma - g.gamma_d) - g.kd_gamma * x.gamma_dot
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn heading_of_derivatives_match_finite_differences() {
+        // w(t) = [0.3 + 0.2 sin 1.3t, 0.5 + 0.1 t^2], any smooth curve away from 0.
+        let w = |t: f64| Vector2::new(0.3 + 0.2 * (1.3 * t).sin(), 0.5 + 0.1 * t * t);
+        let wd = |t: f64| Vector2::new(0.26 * (1.3 * t).cos(), 0.2 * t);
+        let wdd = |t: f64| Vector2::new(-0.338 * (1.3 * t).sin(), 0.2);
+        let h = 1e-5;
+        for &t in &[0.0, 0.7, 2.1] {
+            let (b, bd, bdd) = heading_of(w(t), wd(t), wdd(t));
+            let (bm, bdm, _) = heading_of(w(t - h), wd(t - h), wdd(t - h));
+            let (bp, bdp, _) = heading_of(w(t + h), wd(t + h), wdd(t + h));
+            assert!(((bp - bm) / (2.0 * h) - bd).abs() < 1e-7);
+            assert!(((bdp - bdm) / (2.0 * h) - bdd).abs() < 1e-6);
+            // d(beta_d) points along w.
+            let dir = heading(b);
+            assert!((dir - w(t).normalize()).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn roll_feedforward_is_the_derivative_of_the_reference_rate() {
+        // r' in (13) must be the time derivative of r along beta(t), beta_d(t).
+        let g = TrackingGains::PAPER;
+        let (b0, bd0, bdd) = (0.2, 0.3, -0.5);
+        let (d0, dd0, ddd) = (0.1, -0.2, 0.4);
+        let r_at = |t: f64| {
+            let beta = b0 + bd0 * t + 0.5 * bdd * t * t;
+            let bdes = d0 + dd0 * t + 0.5 * ddd * t * t;
+            (dd0 + ddd * t) - g.k_r * (beta - bdes).sin()
+        };
+        let h = 1e-6;
+        let r_dot_fd = (r_at(h) - r_at(-h)) / (2.0 * h);
+        let x = WallState {
+            beta: b0,
+            beta_dot: bd0,
+            ..Default::default()
+        };
+        // tau = -k_beta (beta' - r) + r'  =>  r' = tau + k_beta (beta' - r).
+        let tau = roll(&g, &x, d0, dd0, ddd);
+        let r0 = r_at(0.0);
+        assert!((tau + g.k_beta * (bd0 - r0) - r_dot_fd).abs() < 1e-6);
+    }
+}
