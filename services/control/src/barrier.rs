@@ -119,17 +119,46 @@ pub fn accel_rate_at_held_thrust(model: &ModelParams, x: &WallState, accel: f64)
         + model.gravity_m_s2 * x.beta.sin() * x.beta_dot
 }
 
+/// How the obstacle ECBF treats the acceleration along the heading V' = a.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AccelModel {
+    /// V' = `accel` is given, V'' = the held-thrust drift + `rate`. The row is then in
+    /// tau_beta~ alone (steering only). The paper's cascade: its nominal a, rate 0 (the paper
+    /// treats the thrust as constant when it differentiates).
+    Fixed {
+        /// V' [m/s^2].
+        accel: f64,
+        /// Added to V'' [m/s^3].
+        rate: f64,
+    },
+    /// a is a decision variable (the row is affine in (tau_beta~, a)). With
+    /// `step_from` = Some((a_prev, dt)) the step from the last tick's a counts as the rate
+    /// (a - a_prev) / dt in V'': a jump of a jumps h'' by 2 (e . d) da, and the condition must
+    /// see it. The joint filter.
+    Decision {
+        /// The last tick's a [m/s^2] and the tick [s].
+        step_from: Option<(f64, f64)>,
+    },
+}
+
 /// The obstacle ECBF (section 4.1, the misprint read as
-/// h''' + alpha3 h'' + alpha2 h' + alpha1 h >= 0), `alphas` = [alpha1, alpha2, alpha3].
-/// Exact in (tau_beta~, a) for a thrust held over the tick; tau_gamma~ does not enter.
+/// h''' + alpha3 h'' + alpha2 h' + alpha1 h >= 0), `alphas` = [alpha1, alpha2, alpha3], for a
+/// thrust held over the tick. tau_gamma~ does not enter.
 pub fn obstacle_constraint(
     model: &ModelParams,
     x: &WallState,
     obstacle: &Obstacle,
     alphas: [f64; 3],
+    accel: AccelModel,
 ) -> Constraint {
     Constraint::from_affine(|tb, _tg, a| {
-        let adot = accel_rate_at_held_thrust(model, x, a);
+        let (a, extra_rate) = match accel {
+            AccelModel::Fixed { accel, rate } => (accel, rate),
+            AccelModel::Decision { step_from } => {
+                (a, step_from.map_or(0.0, |(prev, dt)| (a - prev) / dt))
+            }
+        };
+        let adot = accel_rate_at_held_thrust(model, x, a) + extra_rate;
         let d = obstacle_derivatives(x, obstacle, a, adot, tb);
         d.h3 + alphas[2] * d.h2 + alphas[1] * d.h1 + alphas[0] * d.h
     })
@@ -210,6 +239,42 @@ pub fn slip_next_tick_constraint(
         let (h, h1, _) = slip_derivatives(model, x, mu, side, (tb, tg, a), frozen);
         h + dt * h1
     })
+}
+
+/// Keeps the pitch inside (0, gamma_max): the second-order ECBFs of h = gamma_max - gamma and
+/// h = gamma with a double pole at -`rate`: h'' + 2 rate h' + rate^2 h >= 0. Pressing harder
+/// is how the drone grips at steep headings, but f = m (a + g cos b) / cos g grows without
+/// bound towards 90 deg, and below 0 the drone leaves the wall. Returns (upper, lower).
+pub fn pitch_range_constraints(
+    x: &WallState,
+    gamma_max: f64,
+    rate: f64,
+) -> (Constraint, Constraint) {
+    let (k1, k0) = (2.0 * rate, rate * rate);
+    (
+        Constraint {
+            k0: -k1 * x.gamma_dot + k0 * (gamma_max - x.gamma),
+            k_tg: -1.0,
+            ..Constraint::default()
+        },
+        Constraint {
+            k0: k1 * x.gamma_dot + k0 * x.gamma,
+            k_tg: 1.0,
+            ..Constraint::default()
+        },
+    )
+}
+
+/// Keeps the speed along the heading below `v_max`: the first-order CBF of h = v_max - V,
+/// h' + rate h >= 0, i.e. -a + rate (v_max - V) >= 0. Without it the joint filter can meet the
+/// slip barrier by speeding up into a turn (m V beta' cancels the downhill pull), which feeds
+/// on itself.
+pub fn speed_limit_constraint(x: &WallState, v_max: f64, rate: f64) -> Constraint {
+    Constraint {
+        k0: rate * (v_max - x.speed()),
+        k_a: -1.0,
+        ..Constraint::default()
+    }
 }
 
 /// h_slip = mu lambda2 - |lambda1| [N] at thrust `thrust` (the paper's h_slip1/h_slip2 switch).
@@ -333,7 +398,13 @@ mod tests {
         let mut r = Lcg(11);
         for _ in 0..100 {
             let x = state(&random_state(&mut r));
-            let c = obstacle_constraint(&m, &x, &obs, [1.0, 3.0, 3.0]);
+            let c = obstacle_constraint(
+                &m,
+                &x,
+                &obs,
+                [1.0, 3.0, 3.0],
+                AccelModel::Decision { step_from: None },
+            );
             let (yc, zc) = (obs.centre[0], obs.centre[1]);
             let (sb, cb) = x.beta.sin_cos();
             let g_x = 2.0 * ((zc - x.z) * sb + (yc - x.y) * cb) * (-cb * x.z_dot + sb * x.y_dot);
@@ -416,7 +487,13 @@ mod tests {
                 thrust: r.next(5.0, 15.0),
             };
             let (tb, tg, a) = (r.next(-5.0, 5.0), r.next(-5.0, 5.0), r.next(-3.0, 3.0));
-            let c = obstacle_constraint(&m, &x, &obs, [1.0, 3.0, 3.0]);
+            let c = obstacle_constraint(
+                &m,
+                &x,
+                &obs,
+                [1.0, 3.0, 3.0],
+                AccelModel::Decision { step_from: None },
+            );
             let adot = accel_rate_at_held_thrust(&m, &x, a);
             let d = obstacle_derivatives(&x, &obs, a, adot, tb);
             let direct = d.h3 + 3.0 * d.h2 + 3.0 * d.h1 + d.h;

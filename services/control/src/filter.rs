@@ -1,10 +1,13 @@
 //! The safety filters: `none`, the paper's cascade of one-variable ECBF-QPs, and the joint QP.
 
 use crate::barrier::{
-    obstacle_constraint, slip_constraint, slip_next_tick_constraint, Constraint, Frozen, Obstacle,
+    obstacle_constraint, pitch_range_constraints, slip_constraint, slip_next_tick_constraint,
+    speed_limit_constraint, AccelModel, Constraint, Frozen, Obstacle,
 };
-use crate::model::{body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState};
-use crate::qp::{JointOutcome, JointProblem, JointQp, JointWeights, N_SLIP_ROWS};
+use crate::model::{
+    accel_for_thrust, body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState,
+};
+use crate::qp::{JointOutcome, JointProblem, JointQp, JointWeights};
 
 /// Which safety filter runs after the tracking controller.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -75,6 +78,16 @@ pub struct FilterParams {
     pub brake_when_degenerate: bool,
     /// Joint: the obstacles' radius is enlarged by this margin in the controller [m].
     pub joint_margin_m: f64,
+    /// Joint: grip margin, a fraction of mu: the joint filter keeps |lambda1| <= (1 - margin) mu lambda2,
+    /// because at the edge of static friction any disturbance starts a slide.
+    pub joint_grip_margin: f64,
+    /// Joint: the speed along the heading is kept below this [m/s].
+    pub max_speed_m_s: f64,
+    /// Joint: |da/dt| of the commanded acceleration along the heading is kept below this
+    /// [m/s^3], so the thrust moves continuously and the obstacle ECBF sees each step of it.
+    pub max_jerk_m_s3: f64,
+    /// Joint: the pitch is kept below this [rad].
+    pub max_pitch: f64,
     /// Joint: cost weights.
     pub joint_weights: JointWeights,
     /// Joint: Clarabel's iteration bound.
@@ -118,7 +131,18 @@ pub struct FilterOutput {
     pub status: FilterStatus,
     /// The slack used (joint), 0 otherwise.
     pub slack: f64,
+    /// Clarabel's iterations this tick (joint), 0 otherwise.
+    pub iterations: u32,
 }
+
+/// Double pole [1/s] of the joint filter's pitch-range barrier.
+const PITCH_RANGE_RATE: f64 = 5.0;
+
+/// The joint filter's grip rows: slip ECBF and next-tick condition for each side.
+const N_GRIP_ROWS: usize = 4;
+
+/// Rate [1/s] of the joint filter's speed-limit barrier.
+const SPEED_LIMIT_RATE: f64 = 2.0;
 
 /// Small coefficient below which a one-variable constraint has no grip on its input.
 const DEGENERATE_EPS: f64 = 1e-9;
@@ -174,6 +198,9 @@ pub struct SafetyFilter {
     obstacles: Vec<Obstacle>,
     inflated: Vec<Obstacle>,
     rows: Vec<Constraint>,
+    /// The thrust chosen last tick [N]; the held thrust's V' at the current state is where a
+    /// starts from this tick.
+    last_thrust: Option<f64>,
     qp: Option<JointQp>,
 }
 
@@ -193,9 +220,11 @@ impl SafetyFilter {
         limits: ActuatorLimits,
         obstacles: &[Obstacle],
     ) -> Result<Self, FilterError> {
+        // Joint: one soft row per obstacle (its third-order ECBF), then the grip rows.
+        let n_rows = obstacles.len() + N_GRIP_ROWS;
         let qp = match params.mode {
             FilterMode::Joint => Some(JointQp::new(
-                obstacles.len(),
+                n_rows,
                 params.joint_weights,
                 params.joint_max_iter,
             )?),
@@ -214,7 +243,8 @@ impl SafetyFilter {
             limits,
             obstacles: obstacles.to_vec(),
             inflated,
-            rows: vec![Constraint::default(); obstacles.len()],
+            rows: vec![Constraint::default(); n_rows],
+            last_thrust: None,
             qp,
         })
     }
@@ -239,10 +269,17 @@ impl SafetyFilter {
                 accel: a0,
                 status: FilterStatus::Nominal,
                 slack: 0.0,
+                iterations: 0,
             },
             FilterMode::Paper => self.paper(input),
             FilterMode::Joint => self.joint(input),
         };
+        self.last_thrust = Some(thrust_for_accel(
+            &self.model,
+            input.state.beta,
+            input.state.gamma,
+            out.accel,
+        ));
         if out.status == FilterStatus::Nominal {
             let changed = (out.tau_beta - tb0).abs() > 1e-9
                 || (out.tau_gamma - tg0).abs() > 1e-9
@@ -268,8 +305,17 @@ impl SafetyFilter {
         let obst = project_1d(
             tb0,
             self.obstacles.iter().map(|o| {
-                let c = obstacle_constraint(&model, x, o, alphas);
-                (c.k0 + c.k_a * a0, c.k_tb)
+                let c = obstacle_constraint(
+                    &model,
+                    x,
+                    o,
+                    alphas,
+                    AccelModel::Fixed {
+                        accel: a0,
+                        rate: 0.0,
+                    },
+                );
+                (c.k0, c.k_tb)
             }),
         );
         let mut accel = a0;
@@ -313,6 +359,7 @@ impl SafetyFilter {
             accel,
             status,
             slack: 0.0,
+            iterations: 0,
         }
     }
 
@@ -321,10 +368,27 @@ impl SafetyFilter {
         let (tb0, tg0, a0) = input.nominal;
         let model = self.model;
         let p = self.params;
-        for (row, o) in self.rows.iter_mut().zip(self.inflated.iter()) {
-            *row = obstacle_constraint(&model, x, o, p.obstacle_alphas);
+        // V' that last tick's thrust gives at this state: the jump of a this tick is from here.
+        let a_held = self
+            .last_thrust
+            .map(|f| accel_for_thrust(&model, x.beta, x.gamma, f));
+        // Soft rows: each obstacle's third-order ECBF (steering, with the nominal thrust and
+        // its rate), each obstacle's psi2 link (braking), then the grip rows.
+        let mut row = 0;
+        for o in self.inflated.iter() {
+            self.rows[row] = obstacle_constraint(
+                &model,
+                x,
+                o,
+                p.obstacle_alphas,
+                AccelModel::Decision {
+                    step_from: a_held.map(|a| (a, input.dt)),
+                },
+            );
+            row += 1;
         }
         let f0 = thrust_for_accel(&model, x.beta, x.gamma, a0);
+        let mu = p.mu * (1.0 - p.joint_grip_margin);
         let frozen = Frozen {
             accel: a0,
             thrust: f0,
@@ -333,25 +397,50 @@ impl SafetyFilter {
             k0: 1.0,
             ..Default::default()
         };
-        let slip: [Constraint; N_SLIP_ROWS] = if p.slip_barrier {
+        let grip: [Constraint; N_GRIP_ROWS] = if p.slip_barrier {
             [
-                slip_constraint(&model, x, p.mu, 1.0, p.slip_alphas, &frozen),
-                slip_constraint(&model, x, p.mu, -1.0, p.slip_alphas, &frozen),
-                slip_next_tick_constraint(&model, x, p.mu, 1.0, input.dt, &frozen),
-                slip_next_tick_constraint(&model, x, p.mu, -1.0, input.dt, &frozen),
+                slip_constraint(&model, x, mu, 1.0, p.slip_alphas, &frozen),
+                slip_constraint(&model, x, mu, -1.0, p.slip_alphas, &frozen),
+                slip_next_tick_constraint(&model, x, mu, 1.0, input.dt, &frozen),
+                slip_next_tick_constraint(&model, x, mu, -1.0, input.dt, &frozen),
             ]
         } else {
-            [always; N_SLIP_ROWS]
+            [always; N_GRIP_ROWS]
         };
-        let f_at_0 = thrust_for_accel(&model, x.beta, x.gamma, 0.0);
-        let fa = thrust_for_accel(&model, x.beta, x.gamma, 1.0) - f_at_0;
+        self.rows[row..].copy_from_slice(&grip);
+        // The thrust box in terms of a (f is increasing in a), intersected with the jerk limit
+        // around the last tick's a; if the two do not meet, the thrust box wins.
+        let a_lo = accel_for_thrust(&model, x.beta, x.gamma, self.limits.thrust_min_n);
+        let a_hi = accel_for_thrust(&model, x.beta, x.gamma, self.limits.thrust_max_n);
+        let (lo, hi) = match a_held {
+            Some(prev) => {
+                let step = p.max_jerk_m_s3 * input.dt;
+                let (lo, hi) = (a_lo.max(prev - step), a_hi.min(prev + step));
+                if lo <= hi {
+                    (lo, hi)
+                } else {
+                    (a_lo, a_hi)
+                }
+            }
+            None => (a_lo, a_hi),
+        };
+        // The speed limit is an upper bound on a; it gives way to the lower bound.
+        let speed = speed_limit_constraint(x, p.max_speed_m_s, SPEED_LIMIT_RATE);
+        let accel_bounds = (lo, hi.min(speed.k0).max(lo));
+        // The pitch range bounds tau_gamma~ (upper: k0 - tau >= 0, lower: k0 + tau >= 0).
+        let (pitch_hi, pitch_lo) = pitch_range_constraints(x, p.max_pitch, PITCH_RANGE_RATE);
+        let (g_lo, g_hi) = (-pitch_lo.k0, pitch_hi.k0);
+        let tau_gamma_bounds = if g_lo <= g_hi {
+            (g_lo, g_hi)
+        } else {
+            (0.5 * (g_lo + g_hi), 0.5 * (g_lo + g_hi))
+        };
         let [t0, tb, tg] = body_torque_affine(&model, x.gamma, x.beta_dot, x.gamma_dot);
         let problem = JointProblem {
             nominal: (tb0, tg0, a0),
-            obstacles: &self.rows,
-            slip: &slip,
-            thrust_affine: (f_at_0, fa),
-            thrust_bounds: (self.limits.thrust_min_n, self.limits.thrust_max_n),
+            soft: &self.rows,
+            accel_bounds,
+            tau_gamma_bounds,
             torque_affine: [t0.into(), tb.into(), tg.into()],
             torque_max: self.limits.torque_max_nm,
         };
@@ -361,12 +450,14 @@ impl SafetyFilter {
                 ..self.paper(input)
             };
         };
-        match qp.solve(&problem) {
+        let outcome = qp.solve(&problem);
+        let iterations = qp.last_iterations();
+        match outcome {
             JointOutcome::Solved {
                 inputs: (tau_beta, tau_gamma, accel),
                 slack,
             } => {
-                let s = slack.0.max(slack.1);
+                let s = slack.0;
                 let status = if s > 1e-6 {
                     FilterStatus::SlackUsed
                 } else {
@@ -378,10 +469,12 @@ impl SafetyFilter {
                     accel,
                     status,
                     slack: s,
+                    iterations,
                 }
             }
             JointOutcome::Rejected(_) => FilterOutput {
                 status: FilterStatus::SolverFallback,
+                iterations,
                 ..self.paper(input)
             },
         }

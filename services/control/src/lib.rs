@@ -63,18 +63,22 @@ impl ControllerParams {
             gains: TrackingGains::PAPER,
             filter: FilterParams {
                 mode: FilterMode::Joint,
-                obstacle_alphas: [1.0, 3.0, 3.0],
+                obstacle_alphas: [8.0, 12.0, 6.0],
                 slip_alphas: [20.0, 10.0],
                 mu: 0.5,
                 slip_barrier: true,
                 brake_when_degenerate: true,
-                joint_margin_m: 0.01,
+                joint_margin_m: 0.02,
+                joint_grip_margin: 0.1,
+                max_speed_m_s: 0.5,
+                max_jerk_m_s3: 20.0,
+                max_pitch: 60f64.to_radians(),
                 joint_weights: JointWeights {
                     tau_beta: 1.0,
-                    tau_gamma: 1.0,
-                    accel: 10.0,
-                    slack_quadratic: 1e4,
-                    slack_linear: 1e4,
+                    tau_gamma: 0.1,
+                    accel: 3e4,
+                    slack_quadratic: 1e6,
+                    slack_linear: 1e6,
                 },
                 joint_max_iter: 50,
             },
@@ -122,6 +126,8 @@ pub struct Command {
     pub status: FilterStatus,
     /// Slack used by the joint QP.
     pub slack: f64,
+    /// Clarabel's iterations this tick (joint).
+    pub qp_iterations: u32,
     /// The thrust or a torque hit an actuator limit and was clamped.
     pub saturated: bool,
     /// The start-up press is running.
@@ -213,6 +219,7 @@ impl Controller {
         cmd.nominal = (nom.tau_beta, nom.tau_gamma, nom.accel);
         cmd.status = out.status;
         cmd.slack = out.slack;
+        cmd.qp_iterations = out.iterations;
         cmd.pressing = pressing;
         let c = &mut self.counters;
         c.ticks += 1;

@@ -1,1 +1,180 @@
-//! placeholder
+//! gecko's closed-loop simulation: the controller and the plant in one process, stepped in
+//! lockstep, deterministic and faster than real time; and the run's outputs (`trace.csv`,
+//! `summary.json`, PNG plots) that `gecko sim` and `gecko run` share.
+//!
+//! The safety figures of a run come from the plant's [`gecko_plant::Truth`], never from the
+//! controller's belief.
+
+pub mod plot;
+pub mod trace;
+
+use gecko_config::Scenario;
+use gecko_control::{ControlError, Controller, FilterMode, FilterStatus};
+use gecko_plant::Plant;
+
+pub use trace::{Summary, TraceRow};
+
+/// Why a simulation could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The controller could not be built.
+    #[error("cannot build the controller: {0}")]
+    Control(#[from] ControlError),
+}
+
+/// A finished run.
+#[derive(Debug, Clone)]
+pub struct SimRun {
+    /// One row per tick.
+    pub trace: Vec<TraceRow>,
+    /// The figures of the run.
+    pub summary: Summary,
+}
+
+/// Runs the scenario to its end, or until the drone leaves the wall or the run diverges.
+pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
+    let mut controller = Controller::new(scenario.controller.clone())?;
+    let mut plant = Plant::new(scenario.plant, scenario.initial);
+    let dt = scenario.controller.dt_s;
+    let ticks = (scenario.duration_s / dt).round() as usize;
+    let mut trace = Vec::with_capacity(ticks);
+    let mut stop = Stop::None;
+    for k in 0..ticks {
+        let t = k as f64 * dt;
+        let state = *plant.state();
+        let x = state.measure();
+        let cmd = controller.step(t, &x);
+        let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
+        let target = trace::target_at(&scenario.controller, t);
+        trace.push(TraceRow::new(
+            t,
+            &state,
+            &cmd,
+            &truth,
+            target,
+            &scenario.controller,
+        ));
+        if truth.detached {
+            stop = Stop::Detached(t);
+            break;
+        }
+        if let Some(reason) = divergence(scenario, plant.state(), truth.non_finite) {
+            stop = Stop::Diverged(t + dt, reason);
+            break;
+        }
+    }
+    let counters = controller.counters();
+    let summary = Summary::from_trace(
+        &trace,
+        scenario,
+        scenario.controller.filter.mode,
+        stop.diverged_at(),
+        stop.detached(),
+        counters.slack_used,
+    );
+    if let Stop::Diverged(t, reason) = stop {
+        tracing::error!(t_s = t, reason, "run diverged");
+    }
+    if let Stop::Detached(t) = stop {
+        tracing::error!(t_s = t, "the drone left the wall (lambda2 < 0)");
+    }
+    Ok(SimRun { trace, summary })
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Stop {
+    None,
+    Detached(f64),
+    Diverged(f64, &'static str),
+}
+
+impl Stop {
+    fn diverged_at(self) -> Option<f64> {
+        match self {
+            Stop::Diverged(t, _) => Some(t),
+            _ => None,
+        }
+    }
+    fn detached(self) -> bool {
+        matches!(self, Stop::Detached(_))
+    }
+}
+
+/// Why the state counts as diverged, if it does.
+fn divergence(s: &Scenario, x: &gecko_plant::PlantState, non_finite: bool) -> Option<&'static str> {
+    let lim = &s.divergence;
+    if non_finite {
+        Some("the state is not finite")
+    } else if x.speed.abs().max(x.slide_speed.abs()) > lim.max_speed_m_s {
+        Some("speed above sim.max_speed_m_s")
+    } else if x.beta_dot.abs().max(x.gamma_dot.abs()) > lim.max_rate_rad_s {
+        Some("angular rate above sim.max_rate_rad_s")
+    } else if x.y.hypot(x.z) > lim.max_distance_m {
+        Some("position beyond sim.max_distance_m")
+    } else if x.gamma.abs() >= std::f64::consts::FRAC_PI_2 {
+        Some("pitch reached 90 deg")
+    } else {
+        None
+    }
+}
+
+/// A one-paragraph human summary of a run, loud when a barrier broke.
+pub fn describe(s: &Summary) -> String {
+    let mut out = format!(
+        "{:.3} s ({} ticks), filter {}: min h_obst {:.4} m^2, min h_slip {:.4} N, slide {:.3e} m, \
+         final tracking error {:.4} m (rms {:.4}), peak thrust {:.2} N, peak torque {:.4} N m, \
+         filter active {} ticks, slack {} ticks",
+        s.duration_s,
+        s.ticks,
+        s.filter,
+        s.min_h_obst,
+        s.min_h_slip,
+        s.slip_distance_m,
+        s.final_tracking_error_m,
+        s.rms_tracking_error_m,
+        s.peak_thrust_n,
+        s.peak_torque_nm,
+        s.filter_active_ticks,
+        s.qp_slack_ticks,
+    );
+    let mut broken = Vec::new();
+    if s.min_h_obst < -1e-6 {
+        broken.push(format!(
+            "OBSTACLE BARRIER BROKEN (min h_obst = {:.4} m^2)",
+            s.min_h_obst
+        ));
+    }
+    if s.slip_distance_m > 0.0 {
+        broken.push(format!(
+            "THE DRONE SLID {:.3e} m SIDEWAYS",
+            s.slip_distance_m
+        ));
+    }
+    if s.detached {
+        broken.push("THE DRONE LEFT THE WALL".to_string());
+    }
+    if let Some(t) = s.diverged_at_s {
+        broken.push(format!("DIVERGED at t = {t:.3} s"));
+    }
+    if !broken.is_empty() {
+        out.push_str("\n!!! ");
+        out.push_str(&broken.join("; "));
+    }
+    out
+}
+
+/// Whether a run kept every barrier in the plant's truth.
+pub fn is_safe(s: &Summary) -> bool {
+    s.min_h_obst >= -1e-6 && s.slip_distance_m == 0.0 && !s.detached && s.diverged_at_s.is_none()
+}
+
+/// Counts a status as "filter active" for the trace.
+pub fn filter_active(status: FilterStatus) -> bool {
+    status != FilterStatus::Nominal
+}
+
+/// Overrides the scenario's filter mode (the CLI's `--filter`).
+pub fn with_filter(mut s: Scenario, mode: FilterMode) -> Scenario {
+    s.controller.filter.mode = mode;
+    s
+}

@@ -1,0 +1,225 @@
+//! The per-tick trace of a run and the summary computed from it.
+
+use std::io::Write;
+use std::path::Path;
+
+use serde::Serialize;
+
+use gecko_config::Scenario;
+use gecko_control::{Command, ControllerParams, FilterMode, FilterStatus};
+use gecko_plant::{PlantState, Truth};
+
+/// One tick: the plant's true state at its start, the command, the plant's truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceRow {
+    /// t [s].
+    pub t: f64,
+    /// The true state at t.
+    pub state: PlantState,
+    /// y_d, z_d [m].
+    pub target: [f64; 2],
+    /// The command computed at t.
+    pub cmd: Command,
+    /// The plant's truth over [t, t + dt).
+    pub truth: Truth,
+    /// True h_obst of the nearest obstacle [m^2] (+inf without obstacles).
+    pub h_obst: f64,
+}
+
+/// The target position at run time `t` (its clock starts after the start-up press).
+pub fn target_at(p: &ControllerParams, t: f64) -> [f64; 2] {
+    let s = p.trajectory.sample(t - p.startup_press_s);
+    [s.p.x, s.p.y]
+}
+
+impl TraceRow {
+    /// Builds the row; h_obst is computed from the true position.
+    pub fn new(
+        t: f64,
+        state: &PlantState,
+        cmd: &Command,
+        truth: &Truth,
+        target: [f64; 2],
+        p: &ControllerParams,
+    ) -> Self {
+        let h_obst = p
+            .obstacles
+            .iter()
+            .map(|o| o.h(state.y, state.z))
+            .fold(f64::INFINITY, f64::min);
+        TraceRow {
+            t,
+            state: *state,
+            target,
+            cmd: *cmd,
+            truth: *truth,
+            h_obst,
+        }
+    }
+
+    /// |p - p_d| [m].
+    pub fn tracking_error(&self) -> f64 {
+        (self.state.y - self.target[0]).hypot(self.state.z - self.target[1])
+    }
+}
+
+/// The CSV header of [`write_csv`].
+pub const CSV_HEADER: &str = "t_s,y_m,z_m,yd_m,zd_m,y_dot_m_s,z_dot_m_s,beta_rad,gamma_rad,beta_dot_rad_s,\
+gamma_dot_rad_s,V_m_s,slide_speed_m_s,f_n,tau_beta_rad_s2,tau_gamma_rad_s2,tau_b1_nm,tau_b2_nm,tau_b3_nm,\
+tau_beta_nominal_rad_s2,tau_gamma_nominal_rad_s2,h_obst_m2,h_slip_n,lambda1_n,lambda2_n,slipping,\
+slide_distance_m,filter_active,filter_status";
+
+/// Writes `trace.csv`: one row per tick, columns named in the header.
+pub fn write_csv(path: &Path, rows: &[TraceRow]) -> std::io::Result<()> {
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(w, "{CSV_HEADER}")?;
+    for r in rows {
+        let x = r.state.measure();
+        let c = &r.cmd;
+        writeln!(
+            w,
+            "{:.4},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            r.t,
+            x.y,
+            x.z,
+            r.target[0],
+            r.target[1],
+            x.y_dot,
+            x.z_dot,
+            x.beta,
+            x.gamma,
+            x.beta_dot,
+            x.gamma_dot,
+            r.state.speed,
+            r.state.slide_speed,
+            c.thrust_n,
+            c.tau_beta,
+            c.tau_gamma,
+            c.torque_nm[0],
+            c.torque_nm[1],
+            c.torque_nm[2],
+            c.nominal.0,
+            c.nominal.1,
+            r.h_obst,
+            r.truth.h_slip,
+            r.truth.lambda1,
+            r.truth.lambda2,
+            u8::from(r.truth.slipping),
+            r.truth.slide_distance_m,
+            u8::from(c.status != FilterStatus::Nominal),
+            status_name(c.status),
+        )?;
+    }
+    w.flush()
+}
+
+/// The config-style name of a filter status.
+pub fn status_name(s: FilterStatus) -> &'static str {
+    match s {
+        FilterStatus::Nominal => "nominal",
+        FilterStatus::Active => "active",
+        FilterStatus::SlackUsed => "slack",
+        FilterStatus::Degenerate => "degenerate",
+        FilterStatus::Infeasible => "infeasible",
+        FilterStatus::SolverFallback => "solver_fallback",
+    }
+}
+
+/// `summary.json`: exactly these keys. Barrier figures are the plant's truth.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// Simulated time covered [s].
+    pub duration_s: f64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// The filter mode.
+    pub filter: String,
+    /// min over the run of the nearest obstacle's h_obst [m^2] (null without obstacles).
+    pub min_h_obst: f64,
+    /// min of mu lambda2 - |lambda1| [N].
+    pub min_h_slip: f64,
+    /// max of |lambda1| / (mu lambda2).
+    pub max_slip_ratio: f64,
+    /// Total sideways slide [m].
+    pub slip_distance_m: f64,
+    /// The drone left the wall.
+    pub detached: bool,
+    /// The run diverged.
+    pub diverged: bool,
+    /// When, or null.
+    pub diverged_at_s: Option<f64>,
+    /// |p - p_d| at the end [m].
+    pub final_tracking_error_m: f64,
+    /// RMS of |p - p_d| over the run [m].
+    pub rms_tracking_error_m: f64,
+    /// max f [N].
+    pub peak_thrust_n: f64,
+    /// max |tau^b_k| [N m].
+    pub peak_torque_nm: f64,
+    /// Ticks where the filter changed the nominal input.
+    pub filter_active_ticks: u64,
+    /// Ticks where the joint QP used its slack.
+    pub qp_slack_ticks: u64,
+}
+
+impl Summary {
+    /// Computes the figures from the trace.
+    pub fn from_trace(
+        rows: &[TraceRow],
+        scenario: &Scenario,
+        mode: FilterMode,
+        diverged_at_s: Option<f64>,
+        detached: bool,
+        qp_slack_ticks: u64,
+    ) -> Summary {
+        let mu = scenario.plant.mu_static;
+        let mut s = Summary {
+            duration_s: rows
+                .last()
+                .map(|r| r.t + scenario.controller.dt_s)
+                .unwrap_or(0.0),
+            ticks: rows.len() as u64,
+            filter: mode.name().to_string(),
+            min_h_obst: f64::INFINITY,
+            min_h_slip: f64::INFINITY,
+            max_slip_ratio: 0.0,
+            slip_distance_m: rows.last().map(|r| r.truth.slide_distance_m).unwrap_or(0.0),
+            detached,
+            diverged: diverged_at_s.is_some(),
+            diverged_at_s,
+            final_tracking_error_m: rows.last().map(TraceRow::tracking_error).unwrap_or(0.0),
+            rms_tracking_error_m: 0.0,
+            peak_thrust_n: 0.0,
+            peak_torque_nm: 0.0,
+            filter_active_ticks: 0,
+            qp_slack_ticks,
+        };
+        let mut sq = 0.0;
+        for r in rows {
+            s.min_h_obst = s.min_h_obst.min(r.h_obst);
+            s.min_h_slip = s.min_h_slip.min(r.truth.h_slip);
+            let grip = r.truth.lambda1.abs();
+            if grip > 0.0 {
+                s.max_slip_ratio = s
+                    .max_slip_ratio
+                    .max(grip / (mu * r.truth.lambda2).max(1e-9));
+            }
+            sq += r.tracking_error().powi(2);
+            s.peak_thrust_n = s.peak_thrust_n.max(r.cmd.thrust_n);
+            for t in r.cmd.torque_nm {
+                s.peak_torque_nm = s.peak_torque_nm.max(t.abs());
+            }
+            s.filter_active_ticks += u64::from(r.cmd.status != FilterStatus::Nominal);
+        }
+        if !rows.is_empty() {
+            s.rms_tracking_error_m = (sq / rows.len() as f64).sqrt();
+        }
+        s
+    }
+
+    /// Writes `summary.json`. Without obstacles `min_h_obst` is +inf and is written as null.
+    pub fn write_json(&self, path: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        std::fs::write(path, text + "\n")
+    }
+}
