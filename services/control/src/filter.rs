@@ -480,3 +480,176 @@ impl SafetyFilter {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::barrier::{obstacle_constraint, slip_constraint, AccelModel, Frozen};
+    use crate::model::{grip_force, thrust_for_accel, ModelParams};
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{
+        DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+    };
+
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self, lo: f64, hi: f64) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            lo + (hi - lo) * ((self.0 >> 11) as f64 / (1u64 << 53) as f64)
+        }
+    }
+
+    /// argmin (u - u0)^2 s.t. c0 + c1 u >= 0 by Clarabel, from scratch (an independent solver).
+    fn clarabel_1d(u0: f64, cons: &[(f64, f64)]) -> Option<f64> {
+        let p = CscMatrix::new(1, 1, vec![0, 1], vec![0], vec![2.0]);
+        let q = [-2.0 * u0];
+        let m = cons.len();
+        let a = CscMatrix::new(
+            m,
+            1,
+            vec![0, m],
+            (0..m).collect(),
+            cons.iter().map(|c| -c.1).collect(),
+        );
+        let b: Vec<f64> = cons.iter().map(|c| c.0).collect();
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .presolve_enable(false)
+            .equilibrate_enable(false)
+            .build()
+            .ok()?;
+        let mut s = DefaultSolver::new(
+            &p,
+            &q,
+            &a,
+            &b,
+            &[SupportedConeT::NonnegativeConeT(m)],
+            settings,
+        )
+        .ok()?;
+        s.solve();
+        if !matches!(
+            s.solution.status,
+            SolverStatus::Solved | SolverStatus::AlmostSolved
+        ) {
+            eprintln!(
+                "clarabel: {:?} for u0 {u0} cons {cons:?}",
+                s.solution.status
+            );
+        }
+        matches!(
+            s.solution.status,
+            SolverStatus::Solved | SolverStatus::AlmostSolved
+        )
+        .then(|| s.solution.x[0])
+    }
+
+    fn random_state(r: &mut Lcg) -> WallState {
+        let (beta, v) = (r.next(-0.8, 0.8), r.next(0.0, 0.6));
+        WallState {
+            y: r.next(-1.0, 1.0),
+            z: r.next(-0.5, 2.0),
+            y_dot: -beta.sin() * v,
+            z_dot: beta.cos() * v,
+            beta,
+            gamma: r.next(0.05, 1.0),
+            beta_dot: r.next(-1.0, 1.0),
+            gamma_dot: r.next(-1.0, 1.0),
+        }
+    }
+
+    #[test]
+    fn paper_closed_form_qps_match_clarabel_on_10000_random_states() {
+        let m = ModelParams::PAPER;
+        let obstacles = [
+            Obstacle {
+                centre: [-0.2, 1.0],
+                radius_m: 0.5,
+            },
+            Obstacle {
+                centre: [0.4, 0.3],
+                radius_m: 0.2,
+            },
+        ];
+        let mut r = Lcg(42);
+        let (mut compared, mut degenerate) = (0, 0);
+        for _ in 0..10_000 {
+            let x = random_state(&mut r);
+            let (tb0, tg0, a0) = (r.next(-5.0, 5.0), r.next(-5.0, 5.0), r.next(-2.0, 2.0));
+            // The obstacle QP on tau_beta~ (both obstacles), then the slip QP on tau_gamma~.
+            let obst: Vec<(f64, f64)> = obstacles
+                .iter()
+                .map(|o| {
+                    let c = obstacle_constraint(
+                        &m,
+                        &x,
+                        o,
+                        [8.0, 12.0, 6.0],
+                        AccelModel::Fixed {
+                            accel: a0,
+                            rate: 0.0,
+                        },
+                    );
+                    (c.k0, c.k_tb)
+                })
+                .collect();
+            let p = project_1d(tb0, obst.iter().copied());
+            if p.degenerate || p.infeasible {
+                degenerate += 1;
+                assert!(p.infeasible || obst.iter().any(|c| c.1.abs() <= DEGENERATE_EPS));
+                continue;
+            }
+            let u = clarabel_1d(tb0, &obst).expect("a feasible QP is solved");
+            assert!(
+                (u - p.u).abs() <= 1e-6 * (1.0 + u.abs()),
+                "obstacle QP: closed form {} vs Clarabel {u}",
+                p.u
+            );
+            let f = thrust_for_accel(&m, x.beta, x.gamma, a0);
+            let side = if grip_force(&m, x.speed(), x.beta, x.beta_dot) >= 0.0 {
+                1.0
+            } else {
+                -1.0
+            };
+            let c = slip_constraint(
+                &m,
+                &x,
+                0.5,
+                side,
+                [20.0, 10.0],
+                &Frozen {
+                    accel: a0,
+                    thrust: f,
+                },
+            );
+            let slip = [(c.k0 + c.k_tb * p.u + c.k_a * a0, c.k_tg)];
+            let ps = project_1d(tg0, slip);
+            let us = clarabel_1d(tg0, &slip).expect("one constraint with k_tg > 0 is feasible");
+            assert!(
+                (us - ps.u).abs() <= 1e-6 * (1.0 + us.abs()),
+                "slip QP: closed form {} vs Clarabel {us}",
+                ps.u
+            );
+            compared += 1;
+        }
+        assert!(
+            compared >= 9_000,
+            "only {compared} compared ({degenerate} degenerate)"
+        );
+    }
+
+    #[test]
+    fn project_1d_reports_degenerate_and_infeasible() {
+        // 0 u >= 1 cannot be met by any u.
+        let p = project_1d(3.0, [(-1.0, 0.0)]);
+        assert!(p.degenerate && !p.infeasible && p.u == 3.0);
+        // u >= 2 and u <= 1.
+        let p = project_1d(0.0, [(-2.0, 1.0), (1.0, -1.0)]);
+        assert!(p.infeasible && (p.u - 1.5).abs() < 1e-12);
+        // u >= 2 only: clamp up.
+        assert_eq!(project_1d(0.0, [(-2.0, 1.0)]).u, 2.0);
+    }
+}

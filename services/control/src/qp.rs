@@ -260,7 +260,8 @@ impl JointQp {
 
     /// Solves one tick. When the nominal input already satisfies every row it is the QP's
     /// answer (the QP is a projection) and Clarabel is not called. Allocation: none of ours;
-    /// Clarabel's `solve()` makes one (its timers) when it runs.
+    /// Clarabel's `solve()` makes one (its timer stack) when it runs, and once per process one
+    /// more when its timer table grows (tests/allocations.rs counts both).
     pub fn solve(&mut self, p: &JointProblem<'_>) -> JointOutcome {
         self.load(p);
         self.iterations = 0;

@@ -130,8 +130,19 @@ fn line_plot(
         y1 = y1.max(o.centre[1] + o.radius_m);
     }
     let size = if frame.equal_aspect {
-        let h = 800u32;
-        let w = ((x1 - x0) / (y1 - y0) * f64::from(h - 80)).clamp(300.0, 1200.0) as u32 + 80;
+        // Same metres per pixel on both axes: widen the narrower range about its centre.
+        let (w, h) = (640u32, 900u32);
+        let (pw, ph) = (f64::from(w - 100), f64::from(h - 80));
+        let (dx, dy) = (x1 - x0, y1 - y0);
+        if dx / dy < pw / ph {
+            let grow = (dy * pw / ph - dx) / 2.0;
+            x0 -= grow;
+            x1 += grow;
+        } else {
+            let grow = (dx * ph / pw - dy) / 2.0;
+            y0 -= grow;
+            y1 += grow;
+        }
         (w, h)
     } else {
         (1000, 500)
@@ -194,6 +205,7 @@ fn line_plot(
     }
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 14))

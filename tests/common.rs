@@ -1,0 +1,26 @@
+//! Helpers shared by the end-to-end tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use gecko_config::Scenario;
+use gecko_control::FilterMode;
+
+/// A file in the repo's configs/.
+pub fn config_path(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("configs")
+        .join(name)
+}
+
+/// Loads a shipped config, panicking with the loader's message.
+pub fn load(name: &str) -> Scenario {
+    Scenario::from_file(config_path(name)).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Runs a shipped config with the given filter.
+pub fn run(name: &str, mode: FilterMode) -> gecko_sim::SimRun {
+    let s = gecko_sim::with_filter(load(name), mode);
+    gecko_sim::simulate(&s).unwrap_or_else(|e| panic!("{e}"))
+}

@@ -1,0 +1,136 @@
+//! Every shipped config loads; bad configs are refused with an error naming the key and file.
+
+mod common;
+
+use std::path::Path;
+
+use gecko_config::{ConfigError, Scenario};
+
+#[test]
+fn every_shipped_config_loads() {
+    let dir = common::config_path("");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+        let path = entry.unwrap_or_else(|e| panic!("{e}")).path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            Scenario::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 4, "found only {n} configs in {}", dir.display());
+}
+
+#[test]
+fn paper_as_printed_loads_with_a_hurwitz_warning_and_paper_does_not_warn() {
+    let printed = common::load("paper-as-printed.toml");
+    assert!(
+        printed.warnings.iter().any(|w| w.contains("not Hurwitz")),
+        "{:?}",
+        printed.warnings
+    );
+    assert!(common::load("paper.toml").warnings.is_empty());
+}
+
+#[test]
+fn paper_toml_has_the_papers_numbers() {
+    let s = common::load("paper.toml");
+    let c = &s.controller;
+    assert_eq!(c.model.mass_kg, 0.938);
+    assert_eq!(c.model.inertia_kg_m2, [0.00933, 0.00285, 0.01130]);
+    assert_eq!(c.gains.kp, [0.5, 0.5]);
+    assert_eq!((c.gains.k3, c.gains.k_r, c.gains.k_beta), (10.0, 4.0, 2.0));
+    assert_eq!((c.gains.kp_gamma, c.gains.kd_gamma), (5.0, 5.0));
+    assert!((c.gains.gamma_d - 15f64.to_radians()).abs() < 1e-15);
+    assert_eq!(c.obstacles[0].centre, [-0.2, 1.0]);
+    assert_eq!(c.obstacles[0].radius_m, 0.5);
+    assert_eq!(c.filter.slip_alphas, [20.0, 10.0]);
+    assert_eq!(s.plant.mu_static, 0.5);
+    let printed = common::load("paper-as-printed.toml");
+    assert_eq!(printed.controller.filter.obstacle_alphas, [0.4, 0.3, 0.3]);
+    assert_eq!(printed.controller.startup_press_s, 0.0);
+}
+
+/// paper.toml with one line replaced (or appended under its table).
+fn variant(find: &str, replace: &str) -> String {
+    let text = std::fs::read_to_string(common::config_path("paper.toml"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(text.contains(find), "paper.toml has no {find:?}");
+    text.replacen(find, replace, 1)
+}
+
+#[test]
+fn bad_configs_give_errors_that_name_the_key_and_the_file() {
+    let cases: &[(&str, &str, &str)] = &[
+        ("mass_kg = 0.938", "mass_kg = 0.0", "model.mass_kg"),
+        ("mass_kg = 0.938", "mass_kg = -1.0", "model.mass_kg"),
+        ("mass_kg = 0.938", "mass_kg = nan", "model.mass_kg"),
+        ("mu_static = 0.5", "mu_static = 0.0", "wall.mu_static"),
+        ("mu_kinetic = 0.4", "mu_kinetic = 0.6", "wall.mu_kinetic"),
+        ("radius_m = 0.5", "radius_m = 0.0", "obstacles[0].radius_m"),
+        ("radius_m = 0.5", "radius_m = -0.5", "obstacles[0].radius_m"),
+        ("k3 = 10.0", "k3 = 0.0", "controller.k3"),
+        ("kp = [0.5, 0.5]", "kp = [0.5, -0.5]", "controller.kp[1]"),
+        ("k_beta = 2.0", "k_beta = inf", "controller.k_beta"),
+        (
+            "gamma_d_deg = 15.0",
+            "gamma_d_deg = 95.0",
+            "controller.gamma_d_deg",
+        ),
+        (
+            "obstacle_alphas = [8.0, 12.0, 6.0]",
+            "obstacle_alphas = [8.0, 0.0, 6.0]",
+            "filter.obstacle_alphas[1]",
+        ),
+        (
+            "slip_alphas = [20.0, 10.0]",
+            "slip_alphas = [20.0, nan]",
+            "filter.slip_alphas[1]",
+        ),
+        ("mode = \"joint\"", "mode = \"fast\"", "filter.mode"),
+        (
+            "thrust_max_n = 25.0",
+            "thrust_max_n = 0.0",
+            "limits.thrust_max_n",
+        ),
+        ("max_iter = 50", "max_iter = 0", "filter.joint.max_iter"),
+        ("duration_s = 20.0", "duration_s = -1.0", "sim.duration_s"),
+        // Unknown keys, at the top and in a table: the parser names them.
+        (
+            "name = \"paper\"",
+            "name = \"paper\"\ncolour = \"green\"",
+            "colour",
+        ),
+        ("mass_kg = 0.938", "mass_kg = 0.938\nmass_g = 938", "mass_g"),
+        // A missing required key.
+        ("mass_kg = 0.938", "", "mass_kg"),
+        // A wrong type.
+        ("mass_kg = 0.938", "mass_kg = \"heavy\"", "mass_kg"),
+    ];
+    let file = Path::new("configs/case.toml");
+    for (find, replace, key) in cases {
+        let err = Scenario::from_toml(&variant(find, replace), file)
+            .err()
+            .unwrap_or_else(|| panic!("{replace:?} was accepted"));
+        let msg = err.to_string();
+        assert!(
+            msg.contains(key),
+            "{replace:?}: {msg:?} does not name {key}"
+        );
+        assert!(
+            msg.contains("configs/case.toml"),
+            "{replace:?}: {msg:?} does not name the file"
+        );
+        if let ConfigError::Invalid { key: k, .. } = &err {
+            assert_eq!(k, key);
+        }
+    }
+}
+
+#[test]
+fn a_missing_file_is_a_clear_error() {
+    let err = Scenario::from_file("configs/does-not-exist.toml")
+        .err()
+        .unwrap_or_else(|| panic!("loaded"));
+    assert!(matches!(err, ConfigError::Read { .. }));
+    assert!(err.to_string().contains("does-not-exist.toml"));
+}
