@@ -6,6 +6,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 
+mod run;
+mod status;
+
 use gecko_config::Scenario;
 use gecko_control::FilterMode;
 
@@ -38,6 +41,66 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// Run the scenario through the real processes: the controller and the plant as child
+    /// processes over iceoryx2 (real time, or --lockstep), recorded; writes what `sim` writes
+    /// plus a `latency` object in summary.json.
+    Run {
+        /// Scenario config (TOML), e.g. configs/paper.toml.
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory (created if missing).
+        #[arg(long, default_value = "out/run")]
+        out: PathBuf,
+        /// Step the plant only when the command for its last state has arrived
+        /// (deterministic, faster than real time).
+        #[arg(long)]
+        lockstep: bool,
+        /// Service-name prefix (default: gecko-run-<pid>, so runs never meet).
+        #[arg(long)]
+        prefix: Option<String>,
+        /// Override the config's safety filter.
+        #[arg(long, value_enum)]
+        filter: Option<Filter>,
+        /// Skip the PNG plots.
+        #[arg(long)]
+        no_plots: bool,
+    },
+    /// The 1 kHz controller process (what `run` and the systemd unit start).
+    Controller {
+        /// Scenario or deployment config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// Service-name prefix.
+        #[arg(long, default_value = "gecko")]
+        prefix: String,
+        /// Answer each state as it arrives instead of ticking on the clock.
+        #[arg(long)]
+        lockstep: bool,
+        /// Override the config's safety filter.
+        #[arg(long, value_enum)]
+        filter: Option<Filter>,
+    },
+    /// The loopback plant process: simulates the drone on the wall for the config's duration.
+    Plant {
+        /// Scenario config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// Service-name prefix.
+        #[arg(long, default_value = "gecko")]
+        prefix: String,
+        /// Step only when the command for the last state has arrived.
+        #[arg(long)]
+        lockstep: bool,
+    },
+    /// Print the live health of a running stack.
+    Status {
+        /// Service-name prefix of the stack.
+        #[arg(long, default_value = "gecko")]
+        prefix: String,
+        /// How long to listen [s].
+        #[arg(long, default_value_t = 1.0)]
+        wait_s: f64,
+    },
     /// Validate a config without running anything; prints the error the services would give.
     CheckConfig {
         /// The config file.
@@ -53,6 +116,12 @@ enum Filter {
     Paper,
     /// gecko's joint ECBF-QP over both torques and the thrust (Clarabel).
     Joint,
+}
+
+impl Filter {
+    fn name(self) -> &'static str {
+        FilterMode::from(self).name()
+    }
 }
 
 impl From<Filter> for FilterMode {
@@ -131,6 +200,86 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 std::process::ExitCode::from(1)
             })
         }
+        Command::Run {
+            config,
+            out,
+            lockstep,
+            prefix,
+            filter,
+            no_plots,
+        } => {
+            let mut scenario = load(&config)?;
+            if let Some(f) = filter {
+                scenario = gecko_sim::with_filter(scenario, f.into());
+            }
+            let args = run::RunArgs {
+                config: config.clone(),
+                out: out.clone(),
+                lockstep,
+                prefix: prefix.unwrap_or_else(|| format!("gecko-run-{}", std::process::id())),
+                filter: filter.map(Filter::name),
+                no_plots,
+            };
+            let started = Instant::now();
+            let rec = run::record(&args, &scenario)?;
+            let summary = run::write(&args, &scenario, &rec)?;
+            println!(
+                "{} ({}, {}): {:.3} s wall, {} states, {} commands",
+                scenario.name,
+                config.display(),
+                if lockstep { "lockstep" } else { "real time" },
+                started.elapsed().as_secs_f64(),
+                rec.states.len(),
+                rec.commands.len()
+            );
+            println!("{}", gecko_sim::describe(&summary));
+            println!("wrote {}", out.display());
+            Ok(if gecko_sim::is_safe(&summary) {
+                std::process::ExitCode::SUCCESS
+            } else {
+                std::process::ExitCode::from(1)
+            })
+        }
+        Command::Controller {
+            config,
+            prefix,
+            lockstep,
+            filter,
+        } => {
+            let mut scenario = load(&config)?;
+            if let Some(f) = filter {
+                scenario = gecko_sim::with_filter(scenario, f.into());
+            }
+            let clocking = if lockstep {
+                gecko_controller::Clocking::Lockstep
+            } else {
+                gecko_controller::Clocking::RealTime
+            };
+            gecko_controller::run(&scenario, &prefix, clocking)?;
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+        Command::Plant {
+            config,
+            prefix,
+            lockstep,
+        } => {
+            let s = load(&config)?;
+            let params = gecko_plant::loopback::LoopbackParams {
+                controller: s.controller.clone(),
+                plant: s.plant,
+                initial: s.initial,
+                duration_s: s.duration_s,
+                realtime: s.realtime,
+            };
+            let clocking = if lockstep {
+                gecko_plant::loopback::PlantClocking::Lockstep
+            } else {
+                gecko_plant::loopback::PlantClocking::RealTime
+            };
+            gecko_plant::loopback::run(&params, &prefix, clocking)?;
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+        Command::Status { prefix, wait_s } => status::print(&prefix, wait_s),
         Command::CheckConfig { file } => {
             let s = load(&file)?;
             println!(

@@ -17,6 +17,7 @@ use gecko_control::{
     ActuatorLimits, ControllerParams, FilterMode, FilterParams, JointWeights, ModelParams,
     Obstacle, TrackingGains, Trajectory,
 };
+use gecko_msgs::rt::RealtimeParams;
 use gecko_plant::{PlantParams, PlantState};
 
 /// Why a config was refused.
@@ -73,6 +74,38 @@ struct RawFile {
     trajectory: RawTrajectory,
     #[serde(default)]
     sim: RawSim,
+    #[serde(default)]
+    realtime: RawRealtime,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawRealtime {
+    stale_state_ms: f64,
+    stale_command_ms: f64,
+    deadline_miss_us: f64,
+    compute_budget_us: f64,
+    failsafe_after_misses: u32,
+    health_hz: f64,
+    sched_fifo_priority: u8,
+    cpu: Option<usize>,
+    mlockall: bool,
+}
+
+impl Default for RawRealtime {
+    fn default() -> Self {
+        RawRealtime {
+            stale_state_ms: 5.0,
+            stale_command_ms: 5.0,
+            deadline_miss_us: 500.0,
+            compute_budget_us: 500.0,
+            failsafe_after_misses: 10,
+            health_hz: 10.0,
+            sched_fifo_priority: 0,
+            cpu: None,
+            mlockall: false,
+        }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -293,6 +326,8 @@ pub struct Scenario {
     pub divergence: DivergenceLimits,
     /// Things that are allowed but wrong (e.g. barrier gains that are not Hurwitz).
     pub warnings: Vec<String>,
+    /// Real-time settings of the processes.
+    pub realtime: RealtimeParams,
 }
 
 struct Checker<'a> {
@@ -561,6 +596,34 @@ impl Scenario {
                 max_distance_m: c.positive("sim.max_distance_m", rs.max_distance_m)?,
             },
             warnings,
+            realtime: realtime(&c, &raw.realtime)?,
         })
     }
+}
+
+fn realtime(c: &Checker<'_>, r: &RawRealtime) -> Result<RealtimeParams, ConfigError> {
+    let ns = |key: &str, v: f64, unit: f64| -> Result<u64, ConfigError> {
+        Ok((c.positive(key, v)? * unit) as u64)
+    };
+    if r.sched_fifo_priority > 99 {
+        return Err(c.fail(
+            "realtime.sched_fifo_priority",
+            r.sched_fifo_priority,
+            "must be 0 (default scheduler) or 1..=99",
+        ));
+    }
+    if r.failsafe_after_misses == 0 {
+        return Err(c.fail("realtime.failsafe_after_misses", 0, "must be >= 1"));
+    }
+    Ok(RealtimeParams {
+        stale_state_ns: ns("realtime.stale_state_ms", r.stale_state_ms, 1e6)?,
+        stale_command_ns: ns("realtime.stale_command_ms", r.stale_command_ms, 1e6)?,
+        deadline_miss_ns: ns("realtime.deadline_miss_us", r.deadline_miss_us, 1e3)?,
+        compute_budget_ns: ns("realtime.compute_budget_us", r.compute_budget_us, 1e3)?,
+        failsafe_after_misses: r.failsafe_after_misses,
+        health_period_ns: (1e9 / c.within("realtime.health_hz", r.health_hz, 0.0, 1000.0)?) as u64,
+        sched_fifo_priority: r.sched_fifo_priority,
+        cpu: r.cpu,
+        mlockall: r.mlockall,
+    })
 }

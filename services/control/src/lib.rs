@@ -232,6 +232,20 @@ impl Controller {
         cmd
     }
 
+    /// The failsafe hold ([`nominal::failsafe_hold`]): the thrust balances gravity along the
+    /// heading, the heading and pitch rates are damped, the pitch goes to gamma_d or to what the
+    /// heading needs to grip (with the joint filter's grip margin); no safety filter, no target.
+    /// Used by the controller when its state is stale or its deadlines slip, and by the plant
+    /// when commands stop.
+    pub fn hold_command(&self, x: &WallState) -> Command {
+        let f = &self.params.filter;
+        let mu = f.mu * (1.0 - f.joint_grip_margin);
+        let h = nominal::failsafe_hold(&self.params.gains, x, mu, f.max_pitch);
+        let mut cmd = self.finish(x, h.tau_beta, h.tau_gamma, h.accel);
+        cmd.nominal = (h.tau_beta, h.tau_gamma, h.accel);
+        cmd
+    }
+
     /// Thrust and body torque from the chosen inputs, clamped to the actuator limits.
     fn finish(&self, x: &WallState, tau_beta: f64, tau_gamma: f64, accel: f64) -> Command {
         let p = &self.params;

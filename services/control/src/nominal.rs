@@ -89,6 +89,22 @@ pub fn hold(gains: &TrackingGains, x: &WallState, beta_hold: f64) -> Nominal {
     }
 }
 
+/// The failsafe hold (gecko's, not the paper's): V' = 0 (the thrust balances gravity along the
+/// heading, f = m g cos b / cos g), damping on the heading rate (the heading is held where it
+/// is), pitch to gamma_d or, if the current heading needs more to grip, to the pitch at which
+/// |lambda1| <= mu lambda2 holds at this heading: tan g = |tan b| / mu, at most `max_pitch`.
+pub fn failsafe_hold(gains: &TrackingGains, x: &WallState, mu: f64, max_pitch: f64) -> Nominal {
+    let grip_pitch = (x.beta.tan().abs() / mu).atan().min(max_pitch);
+    let target = gains.gamma_d.max(grip_pitch);
+    Nominal {
+        tau_beta: roll(gains, x, x.beta, 0.0, 0.0),
+        tau_gamma: -gains.kp_gamma * (x.gamma - target) - gains.kd_gamma * x.gamma_dot,
+        accel: 0.0,
+        beta_d: x.beta,
+        v3d: x.speed() * x.gamma.cos(),
+    }
+}
+
 /// The tracking controller: (9), (10), (11), (13)-(14) and the velocity feedback of 3.5.
 pub fn track(gains: &TrackingGains, x: &WallState, target: &TargetSample) -> Nominal {
     let cg = x.gamma.cos();
@@ -172,6 +188,30 @@ mod tests {
             let dir = heading(b);
             assert!((dir - w(t).normalize()).norm() < 1e-12);
         }
+    }
+
+    #[test]
+    fn failsafe_hold_balances_gravity_damps_heading_and_pitches_to_grip() {
+        let g = TrackingGains::PAPER;
+        // At 30 deg heading, mu = 0.5 needs tan g = tan 30 / 0.5: 49.1 deg, more than gamma_d.
+        let x = WallState {
+            beta: 30f64.to_radians(),
+            gamma: 20f64.to_radians(),
+            beta_dot: 0.2,
+            ..Default::default()
+        };
+        let h = failsafe_hold(&g, &x, 0.5, 60f64.to_radians());
+        assert_eq!(h.accel, 0.0);
+        assert!(h.tau_beta < 0.0, "damps a positive heading rate");
+        let grip = (30f64.to_radians().tan() / 0.5).atan();
+        assert!((h.tau_gamma - (-g.kp_gamma * (x.gamma - grip))).abs() < 1e-12);
+        // Straight up: gamma_d.
+        let up = WallState {
+            gamma: 0.1,
+            ..Default::default()
+        };
+        let h = failsafe_hold(&g, &up, 0.5, 1.0);
+        assert!((h.tau_gamma - (-g.kp_gamma * (0.1 - g.gamma_d))).abs() < 1e-12);
     }
 
     #[test]

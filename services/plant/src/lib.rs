@@ -21,6 +21,8 @@
 //! assert!(!truth.slipping && !truth.detached);
 //! ```
 
+pub mod loopback;
+
 use gecko_control::{ModelParams, WallState};
 
 /// Physical parameters of the plant.

@@ -1,0 +1,374 @@
+//! `gecko run`: the paper's scenario through the real processes.
+//!
+//! Starts the controller and the plant as child processes (`gecko controller`, `gecko plant`),
+//! records every state, command, truth and health sample through its own iceoryx2
+//! subscribers, stops the children cleanly at the end (and on Ctrl-C), and writes the same
+//! trace.csv, summary.json and plots as `gecko sim`, with a `latency` object added.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command as Process};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use hdrhistogram::Histogram;
+use serde_json::json;
+
+use gecko_config::Scenario;
+use gecko_control::{Command, FilterStatus};
+use gecko_msgs::{
+    command_flags, make_node, node_kind, open_topic, CommandSample, HealthSample, StateSample,
+    Topic, TruthSample,
+};
+use gecko_plant::{PlantState, Truth};
+use gecko_sim::{Summary, TraceRow};
+
+/// What `gecko run` was asked to do.
+pub struct RunArgs {
+    /// The scenario file (passed on to the children).
+    pub config: PathBuf,
+    /// Output directory.
+    pub out: PathBuf,
+    /// Lockstep instead of real time.
+    pub lockstep: bool,
+    /// Service-name prefix.
+    pub prefix: String,
+    /// Filter override, passed to the controller.
+    pub filter: Option<&'static str>,
+    /// Skip the plots.
+    pub no_plots: bool,
+}
+
+/// Everything the recorder saw.
+#[derive(Default)]
+pub struct Recording {
+    /// State samples in arrival order.
+    pub states: Vec<StateSample>,
+    /// Command samples.
+    pub commands: Vec<CommandSample>,
+    /// Truth samples.
+    pub truths: Vec<TruthSample>,
+    /// Health samples.
+    pub health: Vec<HealthSample>,
+}
+
+fn spawn(exe: &Path, role: &str, args: &RunArgs, extra: &[&str]) -> Result<Child> {
+    let mut p = Process::new(exe);
+    p.arg(role)
+        .arg("--config")
+        .arg(&args.config)
+        .arg("--prefix")
+        .arg(&args.prefix);
+    if args.lockstep {
+        p.arg("--lockstep");
+    }
+    p.args(extra);
+    p.spawn()
+        .with_context(|| format!("cannot start {} {role}", exe.display()))
+}
+
+fn terminate(child: &mut Child, name: &str) {
+    if let Ok(Some(_)) = child.try_wait() {
+        return;
+    }
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+    let until = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < until {
+        if let Ok(Some(_)) = child.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    tracing::warn!("{name} did not stop on SIGTERM within 3 s: SIGKILL");
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// Runs the stack and records it.
+pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
+    gecko_msgs::quiet_iceoryx2();
+    let node = make_node("gecko-run")?;
+    let big = gecko_msgs::ports::MAX_BUFFER;
+    let states = open_topic::<StateSample>(&node, &args.prefix, Topic::State)?
+        .subscriber_builder()
+        .buffer_size(big)
+        .create()
+        .map_err(|e| anyhow::anyhow!("state subscriber: {e:?}"))?;
+    let commands = open_topic::<CommandSample>(&node, &args.prefix, Topic::Command)?
+        .subscriber_builder()
+        .buffer_size(big)
+        .create()
+        .map_err(|e| anyhow::anyhow!("command subscriber: {e:?}"))?;
+    let truths = open_topic::<TruthSample>(&node, &args.prefix, Topic::Truth)?
+        .subscriber_builder()
+        .buffer_size(big)
+        .create()
+        .map_err(|e| anyhow::anyhow!("truth subscriber: {e:?}"))?;
+    let health = open_topic::<HealthSample>(&node, &args.prefix, Topic::Health)?
+        .subscriber_builder()
+        .buffer_size(big)
+        .create()
+        .map_err(|e| anyhow::anyhow!("health subscriber: {e:?}"))?;
+    let exe = std::env::current_exe().context("cannot find the gecko executable")?;
+    let mut extra = Vec::new();
+    if let Some(f) = args.filter {
+        extra.extend(["--filter", f]);
+    }
+    let mut controller = spawn(&exe, "controller", args, &extra)?;
+    let mut plant = spawn(&exe, "plant", args, &[])?;
+    let expected = (scenario.duration_s / scenario.controller.dt_s).round() as usize;
+    let mut rec = Recording {
+        states: Vec::with_capacity(expected + 1),
+        commands: Vec::with_capacity(expected + 16),
+        truths: Vec::with_capacity(expected),
+        health: Vec::new(),
+    };
+    let started = Instant::now();
+    let mut last_progress = Instant::now();
+    let mut interrupted = false;
+    let drain = |rec: &mut Recording| -> Result<()> {
+        while let Some(s) = states.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            rec.states.push(*s.payload());
+        }
+        while let Some(s) = commands.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            rec.commands.push(*s.payload());
+        }
+        while let Some(s) = truths.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            rec.truths.push(*s.payload());
+        }
+        while let Some(s) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            rec.health.push(*s.payload());
+        }
+        Ok(())
+    };
+    loop {
+        drain(&mut rec)?;
+        if node.wait(Duration::ZERO).is_err() {
+            interrupted = true;
+            eprintln!();
+            tracing::warn!("interrupted: stopping the stack");
+            break;
+        }
+        if let Some(status) = plant.try_wait()? {
+            if !status.success() {
+                terminate(&mut controller, "controller");
+                bail!("the plant process failed: {status}");
+            }
+            break;
+        }
+        if let Some(status) = controller.try_wait()? {
+            terminate(&mut plant, "plant");
+            bail!("the controller process exited early: {status}");
+        }
+        if last_progress.elapsed() > Duration::from_millis(500) {
+            last_progress = Instant::now();
+            let t = rec.states.last().map_or(0.0, |s| s.sim_time_s);
+            eprint!(
+                "\r  t = {t:6.2} / {:.1} s simulated, {:5.1} s wall, {} states, {} commands",
+                scenario.duration_s,
+                started.elapsed().as_secs_f64(),
+                rec.states.len(),
+                rec.commands.len()
+            );
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    eprintln!();
+    std::thread::sleep(Duration::from_millis(20));
+    drain(&mut rec)?;
+    terminate(&mut plant, "plant");
+    terminate(&mut controller, "controller");
+    std::thread::sleep(Duration::from_millis(20));
+    drain(&mut rec)?;
+    if interrupted {
+        tracing::warn!("the run was interrupted; writing what was recorded");
+    }
+    Ok(rec)
+}
+
+fn command_of(c: &CommandSample) -> Command {
+    Command {
+        thrust_n: c.thrust_n,
+        torque_nm: c.torque_nm,
+        tau_beta: c.tau_beta,
+        tau_gamma: c.tau_gamma,
+        accel: c.accel,
+        nominal: (c.nominal[0], c.nominal[1], c.nominal[2]),
+        h_obst: c.h_obst,
+        h_slip: c.h_slip,
+        status: match c.filter_status {
+            1 => FilterStatus::Active,
+            2 => FilterStatus::SlackUsed,
+            3 => FilterStatus::Degenerate,
+            4 => FilterStatus::Infeasible,
+            5 => FilterStatus::SolverFallback,
+            _ => FilterStatus::Nominal,
+        },
+        slack: c.slack,
+        qp_iterations: 0,
+        saturated: c.flags & command_flags::SATURATED != 0,
+        pressing: c.flags & command_flags::PRESSING != 0,
+    }
+}
+
+/// The trace of a recorded run: one row per plant step, joined by seq.
+pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
+    let p = &scenario.controller;
+    let dt = p.dt_s;
+    let mut state_by_seq = vec![None; rec.truths.len() + 1];
+    for s in &rec.states {
+        if let Some(slot) = state_by_seq.get_mut(s.seq as usize) {
+            *slot = Some(*s);
+        }
+    }
+    let mut rows = Vec::with_capacity(rec.truths.len());
+    let mut cmd_idx = 0usize;
+    let mut sorted: Vec<&CommandSample> = rec.commands.iter().collect();
+    sorted.sort_by_key(|c| c.seq);
+    for t in &rec.truths {
+        let Some(Some(s)) = state_by_seq.get(t.seq as usize) else {
+            continue;
+        };
+        let (sb, cb) = s.beta.sin_cos();
+        let state = PlantState {
+            y: s.y,
+            z: s.z,
+            beta: s.beta,
+            gamma: s.gamma,
+            speed: -sb * s.y_dot + cb * s.z_dot,
+            slide_speed: t.slide_speed_m_s,
+            beta_dot: s.beta_dot,
+            gamma_dot: s.gamma_dot,
+        };
+        let mut cmd = if t.command_seq == u64::MAX {
+            Command {
+                thrust_n: t.thrust_n,
+                torque_nm: t.torque_nm,
+                ..Command::default()
+            }
+        } else {
+            while cmd_idx < sorted.len() && sorted[cmd_idx].seq < t.command_seq {
+                cmd_idx += 1;
+            }
+            match sorted.get(cmd_idx) {
+                Some(c) if c.seq == t.command_seq => command_of(c),
+                _ => Command {
+                    thrust_n: t.thrust_n,
+                    torque_nm: t.torque_nm,
+                    ..Command::default()
+                },
+            }
+        };
+        // The applied values are the plant's (the command may have been the hold's).
+        cmd.thrust_n = t.thrust_n;
+        cmd.torque_nm = t.torque_nm;
+        let truth = Truth {
+            lambda1: t.lambda1,
+            lambda2: t.lambda2,
+            h_slip: t.h_slip,
+            slipping: t.slipping != 0,
+            slide_distance_m: t.slide_distance_m,
+            detached: t.detached != 0,
+            non_finite: false,
+        };
+        let time = t.seq as f64 * dt;
+        rows.push(TraceRow::new(
+            time,
+            &state,
+            &cmd,
+            &truth,
+            gecko_sim::trace::target_at(p, time),
+            p,
+        ));
+    }
+    rows
+}
+
+fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
+    let us = |v: u64| v as f64 / 1000.0;
+    if h.is_empty() {
+        return json!({"n": 0, "p50": null, "p99": null, "p999": null, "max": null});
+    }
+    json!({
+        "n": h.len(),
+        "p50": us(h.value_at_quantile(0.5)),
+        "p99": us(h.value_at_quantile(0.99)),
+        "p999": us(h.value_at_quantile(0.999)),
+        "max": us(h.max()),
+    })
+}
+
+/// The `latency` object of summary.json.
+pub fn latency(rec: &Recording) -> Result<serde_json::Value> {
+    let new_hist = || Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3);
+    let (mut s2c, mut ipc, mut late) = (new_hist()?, new_hist()?, new_hist()?);
+    let by_seq: std::collections::HashMap<u64, &CommandSample> =
+        rec.commands.iter().map(|c| (c.seq, c)).collect();
+    for t in rec.truths.iter().filter(|t| t.command_received_ns > 0) {
+        if let Some(c) = by_seq.get(&t.command_seq) {
+            s2c.saturating_record(
+                t.command_received_ns
+                    .saturating_sub(c.state_stamp_ns)
+                    .max(1),
+            );
+            ipc.saturating_record(t.command_received_ns.saturating_sub(c.publish_ns).max(1));
+        }
+    }
+    for c in &rec.commands {
+        late.saturating_record(c.tick_lateness_ns.max(1));
+    }
+    let last = |kind: u8| {
+        rec.health
+            .iter()
+            .rev()
+            .find(|h| h.node == kind)
+            .copied()
+            .unwrap_or_default()
+    };
+    let (ctl, plant) = (last(node_kind::CONTROLLER), last(node_kind::PLANT));
+    Ok(json!({
+        "state_to_command_us": percentiles(&s2c),
+        "command_ipc_us": percentiles(&ipc),
+        "tick_lateness_us": percentiles(&late),
+        "deadline_misses": ctl.deadline_misses,
+        "stale_state_events": ctl.stale_events,
+        "stale_command_events": plant.stale_events,
+        "failsafe_ticks": ctl.failsafe_ticks,
+        "plant_hold_steps": plant.failsafe_ticks,
+        "rejected_states": ctl.rejected,
+        "rejected_commands": plant.rejected,
+    }))
+}
+
+/// Writes trace.csv, summary.json (with latency) and plots; returns the summary.
+pub fn write(args: &RunArgs, scenario: &Scenario, rec: &Recording) -> Result<Summary> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let rows = trace(rec, scenario);
+    let detached = rows.last().is_some_and(|r| r.truth.detached);
+    let slack_ticks = rows
+        .iter()
+        .filter(|r| r.cmd.status == FilterStatus::SlackUsed)
+        .count() as u64;
+    let summary = Summary::from_trace(
+        &rows,
+        scenario,
+        scenario.controller.filter.mode,
+        None,
+        detached,
+        slack_ticks,
+    );
+    gecko_sim::trace::write_csv(&args.out.join("trace.csv"), &rows)?;
+    let mut value = serde_json::to_value(&summary)?;
+    if let Some(obj) = value.as_object_mut() {
+        obj.insert("latency".into(), latency(rec)?);
+    }
+    std::fs::write(
+        args.out.join("summary.json"),
+        serde_json::to_string_pretty(&value)? + "\n",
+    )?;
+    if !args.no_plots {
+        gecko_sim::plot::write_plots(&args.out, &rows, &scenario.controller.obstacles)?;
+    }
+    Ok(summary)
+}

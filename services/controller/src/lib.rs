@@ -1,0 +1,380 @@
+//! gecko's controller process: a 1 kHz loop around [`gecko_control::Controller`].
+//!
+//! Inputs: `<prefix>/state` (newest sample, never blocks). Outputs: `<prefix>/command` (one per
+//! tick), `<prefix>/health` (10 Hz). Real time: ticks on absolute CLOCK_MONOTONIC deadlines
+//! (clock_nanosleep, not iceoryx2's WaitSet, whose timeouts round up to the millisecond).
+//! Lockstep: answers each new state once, as soon as it arrives.
+//!
+//! Watchdogs (thresholds in the config's `[realtime]`): tick lateness, deadline misses,
+//! compute over budget, state age. On a stale or missing state, or after N consecutive
+//! misses, the loop publishes the failsafe hold ([`gecko_control::Controller::hold_command`])
+//! from the newest valid state, says so on its health topic and in the log, and goes back to
+//! the control law as soon as fresh state returns. Input states that are not finite, not
+//! physical (|beta| > pi, |pitch| >= 90 deg) or whose seq goes backwards are rejected and
+//! counted.
+
+use std::time::Duration;
+
+use gecko_config::Scenario;
+use gecko_control::{Command, Controller, WallState};
+use gecko_msgs::{
+    command_flags, make_node, node_kind, now_ns, open_topic, run_state, CommandSample,
+    HealthSample, StateSample, Topic, TopicError,
+};
+
+/// Why the controller process stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    /// The control core could not be built.
+    #[error(transparent)]
+    Control(#[from] gecko_control::ControlError),
+    /// A node, service or port could not be opened.
+    #[error(transparent)]
+    Topic(#[from] TopicError),
+    /// A port could not be created or used.
+    #[error("iceoryx2: {0}")]
+    Port(String),
+}
+
+fn port_err(e: impl std::fmt::Debug) -> ControllerError {
+    ControllerError::Port(format!("{e:?}"))
+}
+
+/// How the loop is clocked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clocking {
+    /// Every tick on its own absolute deadline.
+    RealTime,
+    /// One command per new state, as soon as it arrives.
+    Lockstep,
+}
+
+/// What the loop counted, also published as health.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks started later than `deadline_miss_ns`.
+    pub deadline_misses: u64,
+    /// Ticks computing longer than the budget.
+    pub over_budget: u64,
+    /// Transitions into "state stale".
+    pub stale_events: u64,
+    /// Ticks that published the failsafe hold.
+    pub failsafe_ticks: u64,
+    /// Input states rejected.
+    pub rejected: u64,
+    /// Worst lateness [ns].
+    pub worst_lateness_ns: u64,
+    /// Worst compute [ns].
+    pub worst_compute_ns: u64,
+    /// Worst state age at use [ns].
+    pub worst_input_age_ns: u64,
+}
+
+/// Checks a state sample from outside: finite, physical, and newer than the last one.
+pub fn validate_state(s: &StateSample, last_seq: Option<u64>) -> Result<WallState, &'static str> {
+    let x = WallState {
+        y: s.y,
+        z: s.z,
+        y_dot: s.y_dot,
+        z_dot: s.z_dot,
+        beta: s.beta,
+        gamma: s.gamma,
+        beta_dot: s.beta_dot,
+        gamma_dot: s.gamma_dot,
+    };
+    if !x.is_finite() || !s.sim_time_s.is_finite() {
+        return Err("not finite");
+    }
+    if s.beta.abs() > std::f64::consts::PI || s.gamma.abs() >= std::f64::consts::FRAC_PI_2 {
+        return Err("not physical");
+    }
+    if last_seq.is_some_and(|l| s.seq <= l) {
+        return Err("seq not increasing");
+    }
+    Ok(x)
+}
+
+/// Runs the controller loop until SIGTERM/SIGINT. Returns its counters.
+pub fn run(
+    scenario: &Scenario,
+    prefix: &str,
+    clocking: Clocking,
+) -> Result<Counters, ControllerError> {
+    gecko_msgs::quiet_iceoryx2();
+    let rt = scenario.realtime;
+    let mut controller = Controller::new(scenario.controller.clone())?;
+    let node = make_node("gecko-controller")?;
+    let state_sub = open_topic::<StateSample>(&node, prefix, Topic::State)?
+        .subscriber_builder()
+        .buffer_size(1)
+        .create()
+        .map_err(port_err)?;
+    let command_pub = open_topic::<CommandSample>(&node, prefix, Topic::Command)?
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(port_err)?;
+    let health_pub = open_topic::<HealthSample>(&node, prefix, Topic::Health)?
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(port_err)?;
+    if clocking == Clocking::RealTime {
+        let got = gecko_msgs::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
+        tracing::info!(
+            policy = got.policy,
+            priority = got.priority,
+            "controller scheduling"
+        );
+    }
+    tracing::info!(
+        prefix,
+        ?clocking,
+        filter = scenario.controller.filter.mode.name(),
+        "controller running"
+    );
+
+    let period_ns = (scenario.controller.dt_s * 1e9).round() as u64;
+    let mut c = Counters::default();
+    let mut latest: Option<(StateSample, WallState)> = None;
+    let mut last_answered: Option<u64> = None;
+    let mut seq = 0u64;
+    let mut stale = false;
+    let mut consecutive_misses = 0u32;
+    let mut next_health = now_ns();
+    let mut deadline = now_ns() + period_ns;
+    loop {
+        let lateness = match clocking {
+            Clocking::RealTime => {
+                gecko_msgs::rt::sleep_until_ns(deadline);
+                now_ns().saturating_sub(deadline)
+            }
+            Clocking::Lockstep => 0,
+        };
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        let woke = now_ns();
+        // Newest valid state; never blocks.
+        loop {
+            match state_sub.receive() {
+                Ok(Some(sample)) => {
+                    let s = *sample.payload();
+                    match validate_state(&s, latest.map(|l| l.0.seq)) {
+                        Ok(x) => latest = Some((s, x)),
+                        Err(why) => {
+                            c.rejected += 1;
+                            tracing::warn!(seq = s.seq, why, "state rejected");
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => return Err(port_err(e)),
+            }
+        }
+        if clocking == Clocking::Lockstep {
+            // Answer each state once; wait briefly for the next one.
+            let fresh = latest.is_some_and(|(s, _)| last_answered.is_none_or(|a| s.seq > a));
+            if !fresh {
+                std::thread::sleep(Duration::from_micros(10));
+                continue;
+            }
+        }
+        c.ticks += 1;
+        if lateness > rt.deadline_miss_ns {
+            c.deadline_misses += 1;
+            consecutive_misses += 1;
+        } else {
+            consecutive_misses = 0;
+        }
+        c.worst_lateness_ns = c.worst_lateness_ns.max(lateness);
+        let Some((s, x)) = latest else {
+            // Nothing to hold from yet: the plant holds on its own while no command comes.
+            deadline += period_ns;
+            continue;
+        };
+        let age = woke.saturating_sub(s.stamp_ns);
+        c.worst_input_age_ns = c.worst_input_age_ns.max(age);
+        let state_stale = clocking == Clocking::RealTime && age > rt.stale_state_ns;
+        let failsafe = state_stale || consecutive_misses >= rt.failsafe_after_misses;
+        if state_stale != stale {
+            stale = state_stale;
+            if stale {
+                c.stale_events += 1;
+                tracing::warn!(age_us = age / 1000, "state stale: failsafe hold");
+            } else {
+                tracing::info!("fresh state again: control law resumes");
+            }
+        }
+        let cmd = if failsafe {
+            c.failsafe_ticks += 1;
+            controller.hold_command(&x)
+        } else {
+            controller.step(s.sim_time_s, &x)
+        };
+        let compute = now_ns().saturating_sub(woke);
+        c.worst_compute_ns = c.worst_compute_ns.max(compute);
+        c.over_budget += u64::from(compute > rt.compute_budget_ns);
+        seq += 1;
+        let sample = command_sample(seq, &s, &cmd, lateness, failsafe);
+        let loaned = command_pub.loan_uninit().map_err(port_err)?;
+        loaned.write_payload(sample).send().map_err(port_err)?;
+        last_answered = Some(s.seq);
+
+        if woke >= next_health {
+            next_health = woke + rt.health_period_ns;
+            let h = health(
+                &c,
+                seq,
+                if failsafe {
+                    run_state::FAILSAFE
+                } else {
+                    run_state::RUNNING
+                },
+            );
+            let loaned = health_pub.loan_uninit().map_err(port_err)?;
+            loaned.write_payload(h).send().map_err(port_err)?;
+        }
+        if clocking == Clocking::RealTime {
+            deadline += period_ns;
+            let now = now_ns();
+            if now > deadline + period_ns {
+                // Overran by more than a period: skip the missed deadlines rather than burst.
+                let behind = (now - deadline) / period_ns;
+                deadline += behind * period_ns;
+            }
+        }
+    }
+    let h = health(&c, seq, run_state::STOPPING);
+    if let Ok(loaned) = health_pub.loan_uninit() {
+        let _ = loaned.write_payload(h).send();
+    }
+    tracing::info!(?c, "controller stopped");
+    Ok(c)
+}
+
+fn command_sample(
+    seq: u64,
+    s: &StateSample,
+    cmd: &Command,
+    lateness_ns: u64,
+    failsafe: bool,
+) -> CommandSample {
+    let mut flags = 0;
+    if failsafe {
+        flags |= command_flags::FAILSAFE;
+    }
+    if cmd.pressing {
+        flags |= command_flags::PRESSING;
+    }
+    if cmd.saturated {
+        flags |= command_flags::SATURATED;
+    }
+    CommandSample {
+        seq,
+        state_seq: s.seq,
+        state_stamp_ns: s.stamp_ns,
+        publish_ns: now_ns(),
+        tick_lateness_ns: lateness_ns,
+        thrust_n: cmd.thrust_n,
+        torque_nm: cmd.torque_nm,
+        tau_beta: cmd.tau_beta,
+        tau_gamma: cmd.tau_gamma,
+        accel: cmd.accel,
+        nominal: [cmd.nominal.0, cmd.nominal.1, cmd.nominal.2],
+        h_obst: cmd.h_obst,
+        h_slip: cmd.h_slip,
+        slack: cmd.slack,
+        filter_status: cmd.status as u8,
+        flags,
+        _pad: [0; 6],
+    }
+}
+
+fn health(c: &Counters, last_seq: u64, state: u8) -> HealthSample {
+    HealthSample {
+        node: node_kind::CONTROLLER,
+        state,
+        _pad: [0; 2],
+        pid: std::process::id(),
+        stamp_ns: now_ns(),
+        ticks: c.ticks,
+        deadline_misses: c.deadline_misses,
+        over_budget: c.over_budget,
+        stale_events: c.stale_events,
+        failsafe_ticks: c.failsafe_ticks,
+        rejected: c.rejected,
+        worst_lateness_ns: c.worst_lateness_ns,
+        worst_compute_ns: c.worst_compute_ns,
+        worst_input_age_ns: c.worst_input_age_ns,
+        last_seq,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ok_state() -> StateSample {
+        StateSample {
+            seq: 5,
+            gamma: 0.3,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn bad_states_are_rejected() {
+        assert!(validate_state(&ok_state(), Some(4)).is_ok());
+        assert_eq!(
+            validate_state(
+                &StateSample {
+                    y: f64::NAN,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("not finite")
+        );
+        assert_eq!(
+            validate_state(
+                &StateSample {
+                    z_dot: f64::INFINITY,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("not finite")
+        );
+        assert_eq!(
+            validate_state(
+                &StateSample {
+                    beta: 3.5,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("not physical")
+        );
+        assert_eq!(
+            validate_state(
+                &StateSample {
+                    gamma: 1.6,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("not physical")
+        );
+        assert_eq!(
+            validate_state(&ok_state(), Some(5)),
+            Err("seq not increasing")
+        );
+        assert_eq!(
+            validate_state(&ok_state(), Some(9)),
+            Err("seq not increasing")
+        );
+    }
+}

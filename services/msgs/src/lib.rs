@@ -1,0 +1,225 @@
+//! gecko's wire types: the shared-memory contract between the processes.
+//!
+//! Every payload is `#[repr(C)]`, fixed size, without pointers, and carries its sequence
+//! number and its sample time on CLOCK_MONOTONIC (nanoseconds, the same clock in every
+//! process of the machine). Each has a `#[type_name]` so that every binary agrees on it.
+//!
+//! Topics are latest-value: a subscriber that fell behind takes the newest sample (iceoryx2's
+//! safe overflow; the real-time ports use a buffer of one) and reads the sample's own
+//! timestamps, not its arrival order. Service names are `<prefix>/<topic>`, so two stacks (or
+//! two tests) with different prefixes run side by side without meeting.
+
+use iceoryx2::prelude::*;
+
+pub mod ports;
+pub mod rt;
+
+pub use ports::{make_node, open_topic, quiet_iceoryx2, Topic, TopicError};
+
+/// Now on CLOCK_MONOTONIC [ns].
+pub fn now_ns() -> u64 {
+    match nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC) {
+        Ok(ts) => (ts.tv_sec() as u64)
+            .saturating_mul(1_000_000_000)
+            .saturating_add(ts.tv_nsec() as u64),
+        // CLOCK_MONOTONIC cannot fail on Linux; 0 reads as "infinitely old" to every watchdog.
+        Err(_) => 0,
+    }
+}
+
+/// The plant's (or the autopilot's) state: what the controller measures.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gecko::StateSample")]
+pub struct StateSample {
+    /// Sequence number, +1 per plant step.
+    pub seq: u64,
+    /// Sample time on CLOCK_MONOTONIC [ns].
+    pub stamp_ns: u64,
+    /// The plant's simulated time of this state [s] (k dt; the trajectory's clock).
+    pub sim_time_s: f64,
+    /// y [m].
+    pub y: f64,
+    /// z [m].
+    pub z: f64,
+    /// dy/dt [m/s].
+    pub y_dot: f64,
+    /// dz/dt [m/s].
+    pub z_dot: f64,
+    /// beta [rad].
+    pub beta: f64,
+    /// gamma [rad].
+    pub gamma: f64,
+    /// d beta/dt [rad/s].
+    pub beta_dot: f64,
+    /// d gamma/dt [rad/s].
+    pub gamma_dot: f64,
+}
+
+/// Command flags.
+pub mod command_flags {
+    /// The controller's failsafe hold, not the controller's law.
+    pub const FAILSAFE: u8 = 1;
+    /// The start-up press is running.
+    pub const PRESSING: u8 = 2;
+    /// Thrust or torque clamped to the actuator limits.
+    pub const SATURATED: u8 = 4;
+}
+
+/// One controller tick's answer.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gecko::CommandSample")]
+pub struct CommandSample {
+    /// Sequence number, +1 per command.
+    pub seq: u64,
+    /// The seq of the state it answers.
+    pub state_seq: u64,
+    /// That state's sample time [ns].
+    pub state_stamp_ns: u64,
+    /// When this command was published [ns].
+    pub publish_ns: u64,
+    /// How late the tick that made it started, from its deadline [ns] (0 in lockstep).
+    pub tick_lateness_ns: u64,
+    /// f [N].
+    pub thrust_n: f64,
+    /// tau^b [N m].
+    pub torque_nm: [f64; 3],
+    /// The filtered virtual inputs [rad/s^2].
+    pub tau_beta: f64,
+    /// See `tau_beta`.
+    pub tau_gamma: f64,
+    /// The filtered acceleration along the heading [m/s^2].
+    pub accel: f64,
+    /// The nominal virtual inputs and acceleration.
+    pub nominal: [f64; 3],
+    /// The controller's belief of h_obst (nearest) [m^2] and h_slip [N].
+    pub h_obst: f64,
+    /// See `h_obst`.
+    pub h_slip: f64,
+    /// Joint QP slack.
+    pub slack: f64,
+    /// `gecko_control::FilterStatus` as u8.
+    pub filter_status: u8,
+    /// [`command_flags`].
+    pub flags: u8,
+    /// Padding.
+    pub _pad: [u8; 6],
+}
+
+/// The plant's truth for one step: the safety figures come from here.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gecko::TruthSample")]
+pub struct TruthSample {
+    /// The seq of the state at the start of the step.
+    pub seq: u64,
+    /// The seq of the command applied over the step (u64::MAX: the plant's own hold).
+    pub command_seq: u64,
+    /// When the plant first saw that command [ns] (0 if it was seen on an earlier step).
+    pub command_received_ns: u64,
+    /// The applied thrust [N] and body torque [N m].
+    pub thrust_n: f64,
+    /// See `thrust_n`.
+    pub torque_nm: [f64; 3],
+    /// lambda1 [N], lambda2 [N], mu lambda2 - |lambda1| [N].
+    pub lambda1: f64,
+    /// See `lambda1`.
+    pub lambda2: f64,
+    /// See `lambda1`.
+    pub h_slip: f64,
+    /// The true h_obst of the nearest obstacle [m^2].
+    pub h_obst: f64,
+    /// Total sideways slide [m].
+    pub slide_distance_m: f64,
+    /// The true sideways slide speed [m/s].
+    pub slide_speed_m_s: f64,
+    /// The wheels slid during the step (1) or not (0).
+    pub slipping: u8,
+    /// The drone left the wall.
+    pub detached: u8,
+    /// The plant applied its own hold (stale or missing command).
+    pub holding: u8,
+    /// Padding.
+    pub _pad: [u8; 5],
+}
+
+/// Which process a health sample is from.
+pub mod node_kind {
+    /// The controller.
+    pub const CONTROLLER: u8 = 1;
+    /// The loopback plant.
+    pub const PLANT: u8 = 2;
+    /// The MAVLink bridge.
+    pub const BRIDGE: u8 = 3;
+}
+
+/// A process's run state.
+pub mod run_state {
+    /// Opening its services.
+    pub const STARTING: u8 = 0;
+    /// Running normally.
+    pub const RUNNING: u8 = 1;
+    /// In its failsafe (controller: hold command; plant: holding on a stale command).
+    pub const FAILSAFE: u8 = 2;
+    /// Stopping.
+    pub const STOPPING: u8 = 3;
+}
+
+/// Health of one process, published at 10 Hz.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gecko::HealthSample")]
+pub struct HealthSample {
+    /// [`node_kind`].
+    pub node: u8,
+    /// [`run_state`].
+    pub state: u8,
+    /// Padding.
+    pub _pad: [u8; 2],
+    /// The process id.
+    pub pid: u32,
+    /// Sample time [ns].
+    pub stamp_ns: u64,
+    /// Loop iterations so far.
+    pub ticks: u64,
+    /// Ticks that started more than a period late (controller), steps late (plant).
+    pub deadline_misses: u64,
+    /// Ticks whose compute exceeded the budget.
+    pub over_budget: u64,
+    /// Times the input went stale (controller: state; plant: command).
+    pub stale_events: u64,
+    /// Ticks spent in failsafe / hold.
+    pub failsafe_ticks: u64,
+    /// Input samples rejected (non-finite, seq backwards, ...).
+    pub rejected: u64,
+    /// Worst tick lateness since start [ns].
+    pub worst_lateness_ns: u64,
+    /// Worst compute time since start [ns].
+    pub worst_compute_ns: u64,
+    /// Worst input age seen since start [ns].
+    pub worst_input_age_ns: u64,
+    /// The last seq published.
+    pub last_seq: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payloads_have_fixed_sizes_without_implicit_padding() {
+        // The sizes are the wire contract: a change here is a protocol change.
+        assert_eq!(std::mem::size_of::<StateSample>(), 11 * 8);
+        assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 14 * 8 + 8);
+        assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 11 * 8 + 8);
+        assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
+    }
+
+    #[test]
+    fn the_clock_is_monotonic() {
+        let a = now_ns();
+        let b = now_ns();
+        assert!(a > 0 && b >= a);
+    }
+}

@@ -1,0 +1,115 @@
+//! Real-time helpers for the loops: their settings, absolute-deadline sleep, SCHED_FIFO, CPU
+//! pinning, mlockall.
+
+/// Real-time settings of the processes: watchdog thresholds and scheduling.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RealtimeParams {
+    /// The controller goes to its failsafe when the newest state is older than this [ns].
+    pub stale_state_ns: u64,
+    /// The plant holds when the newest command is older than this [ns].
+    pub stale_command_ns: u64,
+    /// A tick that starts later than this after its deadline is a deadline miss [ns].
+    pub deadline_miss_ns: u64,
+    /// A tick whose compute takes longer than this is over budget [ns].
+    pub compute_budget_ns: u64,
+    /// After this many consecutive deadline misses the controller goes to its failsafe.
+    pub failsafe_after_misses: u32,
+    /// Health publication period [ns].
+    pub health_period_ns: u64,
+    /// SCHED_FIFO priority (1-99), or 0 for the default scheduler.
+    pub sched_fifo_priority: u8,
+    /// Pin the loop's thread to this CPU.
+    pub cpu: Option<usize>,
+    /// Lock all memory (mlockall) before the loop.
+    pub mlockall: bool,
+}
+
+/// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so lateness does not accumulate).
+/// Returns at once if the deadline has passed.
+pub fn sleep_until_ns(deadline_ns: u64) {
+    let ts = nix::sys::time::TimeSpec::new(
+        (deadline_ns / 1_000_000_000) as _,
+        (deadline_ns % 1_000_000_000) as _,
+    );
+    loop {
+        match nix::time::clock_nanosleep(
+            nix::time::ClockId::CLOCK_MONOTONIC,
+            nix::time::ClockNanosleepFlags::TIMER_ABSTIME,
+            &ts,
+        ) {
+            Err(nix::errno::Errno::EINTR) => continue,
+            _ => return,
+        }
+    }
+}
+
+/// What the scheduling request got.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RtOutcome {
+    /// The policy the thread really runs with, as the kernel reports it ("SCHED_FIFO", ...).
+    pub policy: &'static str,
+    /// The priority the kernel reports.
+    pub priority: i32,
+    /// What was refused, each with the kernel's reason.
+    pub refused: Vec<String>,
+}
+
+fn policy_name(p: i32) -> &'static str {
+    match p {
+        libc::SCHED_OTHER => "SCHED_OTHER",
+        libc::SCHED_FIFO => "SCHED_FIFO",
+        libc::SCHED_RR => "SCHED_RR",
+        libc::SCHED_BATCH => "SCHED_BATCH",
+        libc::SCHED_IDLE => "SCHED_IDLE",
+        _ => "unknown",
+    }
+}
+
+/// Applies the requested real-time settings to the calling thread; what the kernel refuses
+/// is reported (and logged as a warning), never fatal: a bench rig without CAP_SYS_NICE
+/// still runs, and says so.
+#[allow(unsafe_code)]
+pub fn apply(fifo_priority: u8, cpu: Option<usize>, lock_memory: bool) -> RtOutcome {
+    let mut refused = Vec::new();
+    if let Some(cpu) = cpu {
+        let mut set = nix::sched::CpuSet::new();
+        let r = set
+            .set(cpu)
+            .and_then(|_| nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set));
+        if let Err(e) = r {
+            refused.push(format!("CPU pinning to {cpu}: {e}"));
+        }
+    }
+    if lock_memory {
+        use nix::sys::mman::{mlockall, MlockAllFlags};
+        if let Err(e) = mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE) {
+            refused.push(format!("mlockall: {e}"));
+        }
+    }
+    if fifo_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: i32::from(fifo_priority),
+        };
+        // SAFETY: sched_setscheduler on pid 0 (this thread) with a valid, initialised param.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if rc != 0 {
+            refused.push(format!(
+                "SCHED_FIFO priority {fifo_priority}: {}",
+                std::io::Error::last_os_error()
+            ));
+        }
+    }
+    // SAFETY: sched_getscheduler(0) only reads this thread's policy.
+    let policy = unsafe { libc::sched_getscheduler(0) };
+    let mut param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_getparam(0, &mut param) writes one initialised sched_param.
+    let _ = unsafe { libc::sched_getparam(0, &mut param) };
+    for r in &refused {
+        tracing::warn!("real-time setting refused: {r}");
+    }
+    RtOutcome {
+        policy: policy_name(policy),
+        priority: param.sched_priority,
+        refused,
+    }
+}

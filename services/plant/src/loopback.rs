@@ -1,0 +1,349 @@
+//! The loopback plant process: [`crate::Plant`] behind iceoryx2.
+//!
+//! Inputs: `<prefix>/command` (newest sample). Outputs: `<prefix>/state` after every step,
+//! `<prefix>/truth` for every step, `<prefix>/health` at 10 Hz. Real time: one step per 1 ms
+//! on its own absolute CLOCK_MONOTONIC deadlines with the newest command; between steps it
+//! polls for commands every 50 us so that their arrival time is measured. Lockstep: it steps
+//! only once the command that answers its last state has arrived (deterministic).
+//!
+//! Watchdog: a command older than `[realtime] stale_command_ms` (or none yet) makes the plant
+//! apply the controller's documented hold law itself ([`gecko_control::Controller::hold_command`]);
+//! the event is counted, logged and flagged in the truth and health samples.
+
+use std::time::Duration;
+
+use gecko_control::{Controller, ControllerParams, FilterMode};
+use gecko_msgs::rt::RealtimeParams;
+use gecko_msgs::{
+    make_node, node_kind, now_ns, open_topic, run_state, CommandSample, HealthSample, StateSample,
+    Topic, TopicError, TruthSample,
+};
+use iceoryx2::port::update_connections::UpdateConnections;
+
+use crate::{Plant, PlantParams, PlantState};
+
+/// Why the plant process stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum LoopbackError {
+    /// A node, service or port could not be opened.
+    #[error(transparent)]
+    Topic(#[from] TopicError),
+    /// A port could not be created or used.
+    #[error("iceoryx2: {0}")]
+    Port(String),
+    /// The hold law could not be built.
+    #[error(transparent)]
+    Control(#[from] gecko_control::ControlError),
+}
+
+fn port_err(e: impl std::fmt::Debug) -> LoopbackError {
+    LoopbackError::Port(format!("{e:?}"))
+}
+
+/// How the plant is clocked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlantClocking {
+    /// One step per period on its own clock.
+    RealTime,
+    /// One step per answering command.
+    Lockstep,
+}
+
+/// How a plant run ended, and what it counted.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlantReport {
+    /// Steps taken.
+    pub steps: u64,
+    /// Transitions into "command stale".
+    pub stale_events: u64,
+    /// Steps under the plant's own hold.
+    pub hold_steps: u64,
+    /// Commands rejected (not finite, or not newer than the newest one).
+    pub rejected: u64,
+    /// The drone left the wall.
+    pub detached: bool,
+    /// Stopped by SIGTERM/SIGINT before the end.
+    pub interrupted: bool,
+}
+
+fn valid(c: &CommandSample) -> bool {
+    c.thrust_n.is_finite() && c.torque_nm.iter().all(|t| t.is_finite())
+}
+
+/// What the plant process runs.
+#[derive(Debug, Clone)]
+pub struct LoopbackParams {
+    /// The controller's parameters: the hold law, the obstacles (for the truth), the tick.
+    pub controller: ControllerParams,
+    /// The physics.
+    pub plant: PlantParams,
+    /// The initial state.
+    pub initial: PlantState,
+    /// Simulated duration [s].
+    pub duration_s: f64,
+    /// Watchdog thresholds and scheduling.
+    pub realtime: RealtimeParams,
+}
+
+/// Runs the plant from the initial state for its duration.
+pub fn run(
+    scenario: &LoopbackParams,
+    prefix: &str,
+    clocking: PlantClocking,
+) -> Result<PlantReport, LoopbackError> {
+    gecko_msgs::quiet_iceoryx2();
+    let rt = scenario.realtime;
+    let mut hold_params = scenario.controller.clone();
+    hold_params.filter.mode = FilterMode::None;
+    let hold_law = Controller::new(hold_params)?;
+    let obstacles = scenario.controller.obstacles.clone();
+    let node = make_node("gecko-plant")?;
+    let command_sub = open_topic::<CommandSample>(&node, prefix, Topic::Command)?
+        .subscriber_builder()
+        .buffer_size(1)
+        .create()
+        .map_err(port_err)?;
+    let state_pub = open_topic::<StateSample>(&node, prefix, Topic::State)?
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(port_err)?;
+    let truth_pub = open_topic::<TruthSample>(&node, prefix, Topic::Truth)?
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(port_err)?;
+    let health_pub = open_topic::<HealthSample>(&node, prefix, Topic::Health)?
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(port_err)?;
+    if clocking == PlantClocking::RealTime {
+        let got = gecko_msgs::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
+        tracing::info!(
+            policy = got.policy,
+            priority = got.priority,
+            "plant scheduling"
+        );
+    }
+    let dt = scenario.controller.dt_s;
+    let period_ns = (dt * 1e9).round() as u64;
+    let steps = (scenario.duration_s / dt).round() as u64;
+    let mut plant = Plant::new(scenario.plant, scenario.initial);
+    let mut report = PlantReport::default();
+    let mut newest: Option<CommandSample> = None;
+    let mut newest_received_ns = 0u64;
+    let mut applied_seq: Option<u64> = None;
+    let mut holding = false;
+    let mut worst_age = 0u64;
+    let mut next_health = now_ns();
+    tracing::info!(prefix, ?clocking, steps, "plant running");
+
+    let publish_state = |k: u64, s: &PlantState| -> Result<u64, LoopbackError> {
+        let x = s.measure();
+        let stamp = now_ns();
+        let sample = StateSample {
+            seq: k,
+            stamp_ns: stamp,
+            sim_time_s: k as f64 * dt,
+            y: x.y,
+            z: x.z,
+            y_dot: x.y_dot,
+            z_dot: x.z_dot,
+            beta: x.beta,
+            gamma: x.gamma,
+            beta_dot: x.beta_dot,
+            gamma_dot: x.gamma_dot,
+        };
+        state_pub
+            .loan_uninit()
+            .map_err(port_err)?
+            .write_payload(sample)
+            .send()
+            .map_err(port_err)?;
+        Ok(stamp)
+    };
+    let mut state_stamp = publish_state(0, plant.state())?;
+    let mut deadline = state_stamp + period_ns;
+    let mut k = 0u64;
+    while k < steps {
+        // Collect commands until it is time to step (real time) or the answer is here (lockstep).
+        loop {
+            if node.wait(Duration::ZERO).is_err() {
+                report.interrupted = true;
+                break;
+            }
+            loop {
+                match command_sub.receive() {
+                    Ok(Some(sample)) => {
+                        let c = *sample.payload();
+                        // Order by the sample's own publish time, not by seq: a restarted
+                        // controller starts its seq again at 1 and must still be followed.
+                        if !valid(&c) || newest.is_some_and(|n| c.publish_ns <= n.publish_ns) {
+                            report.rejected += 1;
+                            continue;
+                        }
+                        newest = Some(c);
+                        newest_received_ns = now_ns();
+                    }
+                    Ok(None) => break,
+                    Err(e) => return Err(port_err(e)),
+                }
+            }
+            let now = now_ns();
+            match clocking {
+                PlantClocking::RealTime if now >= deadline => break,
+                PlantClocking::RealTime => {
+                    gecko_msgs::rt::sleep_until_ns(deadline.min(now + 50_000));
+                }
+                PlantClocking::Lockstep if newest.is_some_and(|c| c.state_seq == k) => break,
+                PlantClocking::Lockstep => {
+                    // A controller that subscribed after the last send gets it from the
+                    // history only on the publisher's next action: offer it again.
+                    if now.saturating_sub(state_stamp) > 1_000_000 {
+                        state_pub.update_connections().map_err(port_err)?;
+                        state_stamp = now;
+                    }
+                    std::thread::sleep(Duration::from_micros(10))
+                }
+            }
+        }
+        if report.interrupted {
+            break;
+        }
+        let now = now_ns();
+        let x = plant.state().measure();
+        let fresh = match (clocking, newest) {
+            (PlantClocking::Lockstep, Some(c)) => Some(c),
+            (PlantClocking::RealTime, Some(c))
+                if now.saturating_sub(c.publish_ns) <= rt.stale_command_ns =>
+            {
+                Some(c)
+            }
+            _ => None,
+        };
+        if let Some(c) = newest {
+            worst_age = worst_age.max(now.saturating_sub(c.publish_ns));
+        }
+        let is_holding = fresh.is_none();
+        if is_holding != holding {
+            holding = is_holding;
+            if holding {
+                report.stale_events += 1;
+                tracing::warn!(step = k, "command stale or missing: the plant holds");
+            } else {
+                tracing::info!(
+                    step = k,
+                    "fresh command: the plant follows the controller again"
+                );
+            }
+        }
+        let (thrust, torque, command_seq, received) = match fresh {
+            Some(c) => {
+                let first = applied_seq != Some(c.seq);
+                applied_seq = Some(c.seq);
+                (
+                    c.thrust_n,
+                    c.torque_nm,
+                    c.seq,
+                    if first { newest_received_ns } else { 0 },
+                )
+            }
+            None => {
+                report.hold_steps += 1;
+                let h = hold_law.hold_command(&x);
+                (h.thrust_n, h.torque_nm, u64::MAX, 0)
+            }
+        };
+        let state_before = *plant.state();
+        let truth = plant.step(thrust, torque);
+        let h_obst = obstacles
+            .iter()
+            .map(|o| o.h(state_before.y, state_before.z))
+            .fold(f64::INFINITY, f64::min);
+        let t = TruthSample {
+            seq: k,
+            command_seq,
+            command_received_ns: received,
+            thrust_n: thrust,
+            torque_nm: torque,
+            lambda1: truth.lambda1,
+            lambda2: truth.lambda2,
+            h_slip: truth.h_slip,
+            h_obst,
+            slide_distance_m: truth.slide_distance_m,
+            slide_speed_m_s: state_before.slide_speed,
+            slipping: u8::from(truth.slipping),
+            detached: u8::from(truth.detached),
+            holding: u8::from(is_holding),
+            _pad: [0; 5],
+        };
+        truth_pub
+            .loan_uninit()
+            .map_err(port_err)?
+            .write_payload(t)
+            .send()
+            .map_err(port_err)?;
+        k += 1;
+        report.steps = k;
+        if truth.detached || truth.non_finite {
+            report.detached = truth.detached;
+            tracing::error!(
+                step = k,
+                detached = truth.detached,
+                "plant stopped: the drone left the wall or the state is not finite"
+            );
+            break;
+        }
+        state_stamp = publish_state(k, plant.state())?;
+        if now >= next_health {
+            next_health = now + rt.health_period_ns;
+            let h = health(
+                &report,
+                k,
+                worst_age,
+                if holding {
+                    run_state::FAILSAFE
+                } else {
+                    run_state::RUNNING
+                },
+            );
+            health_pub
+                .loan_uninit()
+                .map_err(port_err)?
+                .write_payload(h)
+                .send()
+                .map_err(port_err)?;
+        }
+        deadline += period_ns;
+        if clocking == PlantClocking::RealTime && now_ns() > deadline + period_ns {
+            deadline = now_ns() + period_ns;
+        }
+    }
+    let h = health(&report, k, worst_age, run_state::STOPPING);
+    if let Ok(loaned) = health_pub.loan_uninit() {
+        let _ = loaned.write_payload(h).send();
+    }
+    tracing::info!(?report, "plant stopped");
+    Ok(report)
+}
+
+fn health(r: &PlantReport, last_seq: u64, worst_age: u64, state: u8) -> HealthSample {
+    HealthSample {
+        node: node_kind::PLANT,
+        state,
+        _pad: [0; 2],
+        pid: std::process::id(),
+        stamp_ns: now_ns(),
+        ticks: r.steps,
+        deadline_misses: 0,
+        over_budget: 0,
+        stale_events: r.stale_events,
+        failsafe_ticks: r.hold_steps,
+        rejected: r.rejected,
+        worst_lateness_ns: 0,
+        worst_compute_ns: 0,
+        worst_input_age_ns: worst_age,
+        last_seq,
+    }
+}
