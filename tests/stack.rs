@@ -1,0 +1,360 @@
+//! The real-time stack through the real binaries: `gecko run`, `gecko controller`,
+//! `gecko plant`, talking over iceoryx2. Each test uses its own service prefix, so they run
+//! side by side.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gecko_msgs::{make_node, now_ns, open_topic, CommandSample, StateSample, Topic, TruthSample};
+
+/// The `gecko` binary next to this test's (cargo builds it for `cargo test --workspace`).
+fn gecko() -> Command {
+    let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));
+    dir.pop();
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    let exe = dir.join("gecko");
+    assert!(
+        exe.exists(),
+        "{} not built: run `cargo build --release -p gecko-cli` (or cargo test --workspace)",
+        exe.display()
+    );
+    Command::new(exe)
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gecko-stack-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
+    d
+}
+
+fn prefix(name: &str) -> String {
+    format!("gecko-test-{}-{name}", std::process::id())
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let o = cmd.output().unwrap_or_else(|e| panic!("{e}"));
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{cmd:?} failed ({:?}):\n{out}\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
+fn read_trace(path: &Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .take(13)
+                .map(|v| v.parse::<f64>().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect()
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).unwrap_or_else(|e| panic!("{e}"));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"))
+}
+
+#[test]
+fn lockstep_run_gives_the_same_trajectory_as_sim() {
+    let dir = scratch("lockstep");
+    let config = common::config_path("paper.toml");
+    run_ok(
+        gecko()
+            .args(["sim", "--no-plots", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(dir.join("sim")),
+    );
+    let p = prefix("lockstep");
+    run_ok(
+        gecko()
+            .args([
+                "run",
+                "--lockstep",
+                "--no-plots",
+                "--prefix",
+                &p,
+                "--config",
+            ])
+            .arg(&config)
+            .arg("--out")
+            .arg(dir.join("run")),
+    );
+    let (sim, run) = (
+        read_trace(&dir.join("sim/trace.csv")),
+        read_trace(&dir.join("run/trace.csv")),
+    );
+    assert_eq!(sim.len(), 20_000);
+    assert_eq!(run.len(), sim.len(), "every step recorded");
+    // Columns: t, y, z, yd, zd, y', z', beta, gamma, beta', gamma', V, slide speed.
+    let worst = sim
+        .iter()
+        .zip(&run)
+        .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+        .fold(0.0, f64::max);
+    assert!(worst <= 1e-9, "largest state difference {worst}");
+    let s = summary(&dir.join("run"));
+    for key in ["state_to_command_us", "command_ipc_us", "tick_lateness_us"] {
+        for q in ["p50", "p99", "p999", "max"] {
+            assert!(
+                s["latency"][key][q].is_number(),
+                "latency.{key}.{q} missing: {}",
+                s["latency"]
+            );
+        }
+    }
+    for key in [
+        "deadline_misses",
+        "stale_state_events",
+        "stale_command_events",
+        "failsafe_ticks",
+    ] {
+        assert!(s["latency"][key].is_u64(), "latency.{key} missing");
+    }
+    // A clean stop leaves no service of this stack behind.
+    let services = std::fs::read_dir("/tmp/iceoryx2/services")
+        .map(|d| d.flatten().collect::<Vec<_>>())
+        .unwrap_or_default();
+    for e in services {
+        let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+        assert!(
+            !text.contains(&p),
+            "{} of {p} left after a clean stop",
+            e.path().display()
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn real_time_run_passes_the_safety_checks_and_reports_latency() {
+    let dir = scratch("realtime");
+    let p = prefix("realtime");
+    let out = run_ok(
+        gecko()
+            .args(["run", "--no-plots", "--prefix", &p, "--config"])
+            .arg(common::config_path("paper.toml"))
+            .arg("--out")
+            .arg(&dir),
+    );
+    let s = summary(&dir);
+    assert!(s["min_h_obst"].as_f64().is_some_and(|v| v >= 0.0), "{out}");
+    assert!(s["min_h_slip"].as_f64().is_some_and(|v| v >= 0.0), "{out}");
+    assert_eq!(s["slip_distance_m"].as_f64(), Some(0.0));
+    assert!(
+        s["final_tracking_error_m"]
+            .as_f64()
+            .is_some_and(|v| v < 0.05),
+        "{out}"
+    );
+    let l = &s["latency"];
+    assert!(
+        l["state_to_command_us"]["n"]
+            .as_u64()
+            .is_some_and(|n| n > 10_000),
+        "{l}"
+    );
+    assert!(l["tick_lateness_us"]["p50"]
+        .as_f64()
+        .is_some_and(|v| v >= 0.0));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn spawn(role: &str, config: &Path, p: &str) -> Child {
+    gecko()
+        .args([role, "--prefix", p, "--config"])
+        .arg(config)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn stop(mut c: Child) {
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(c.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let until = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < until {
+        if let Ok(Some(_)) = c.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = c.kill();
+    let _ = c.wait();
+}
+
+#[test]
+fn sigkill_of_the_controller_makes_the_plant_hold_and_a_new_controller_takes_over() {
+    let dir = scratch("sigkill");
+    let text = std::fs::read_to_string(common::config_path("paper.toml")).unwrap_or_default();
+    let config = dir.join("long.toml");
+    std::fs::write(
+        &config,
+        text.replace("duration_s = 20.0", "duration_s = 60.0"),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let p = prefix("sigkill");
+    gecko_msgs::quiet_iceoryx2();
+    let node = make_node("gecko-test-observer").unwrap_or_else(|e| panic!("{e}"));
+    let truths =
+        open_topic::<TruthSample>(&node, &p, Topic::Truth).unwrap_or_else(|e| panic!("{e}"));
+    let truths = truths
+        .subscriber_builder()
+        .buffer_size(4096)
+        .create()
+        .unwrap_or_else(|e| panic!("{e:?}"));
+    let states =
+        open_topic::<StateSample>(&node, &p, Topic::State).unwrap_or_else(|e| panic!("{e}"));
+    let states = states
+        .subscriber_builder()
+        .buffer_size(4096)
+        .create()
+        .unwrap_or_else(|e| panic!("{e:?}"));
+    let _commands =
+        open_topic::<CommandSample>(&node, &p, Topic::Command).unwrap_or_else(|e| panic!("{e}"));
+
+    let controller = spawn("controller", &config, &p);
+    let plant = spawn("plant", &config, &p);
+    let stamps = std::cell::RefCell::new(std::collections::HashMap::new());
+    // Wait until the plant follows the controller.
+    let poll =
+        |until: Instant, pred: &mut dyn FnMut(&TruthSample) -> bool| -> Option<TruthSample> {
+            while Instant::now() < until {
+                while let Ok(Some(s)) = states.receive() {
+                    stamps
+                        .borrow_mut()
+                        .insert(s.payload().seq, s.payload().stamp_ns);
+                }
+                while let Ok(Some(t)) = truths.receive() {
+                    if pred(t.payload()) {
+                        return Some(*t.payload());
+                    }
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            None
+        };
+    let following = poll(Instant::now() + Duration::from_secs(10), &mut |t| {
+        t.seq > 1500 && t.holding == 0
+    });
+    assert!(
+        following.is_some(),
+        "the plant never followed the controller"
+    );
+    // `gecko status` sees both processes of this stack, and only this stack's.
+    let status = run_ok(gecko().args(["status", "--wait-s", "0.5", "--prefix", &p]));
+    assert!(
+        status.contains("controller") && status.contains("plant") && status.contains("running"),
+        "{status}"
+    );
+    let other = gecko()
+        .args(["status", "--wait-s", "0.3", "--prefix", &prefix("nobody")])
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        other.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&other.stdout)
+    );
+    let mut controller = controller;
+    controller.kill().unwrap_or_else(|e| panic!("{e}"));
+    let killed_ns = now_ns();
+    let _ = controller.wait();
+    let hold = poll(Instant::now() + Duration::from_secs(2), &mut |t| {
+        t.holding != 0
+    })
+    .unwrap_or_else(|| panic!("the plant never held after the controller died"));
+    let hold_stamp = stamps.borrow().get(&hold.seq).copied().unwrap_or(u64::MAX);
+    let detection_ms = hold_stamp.saturating_sub(killed_ns) as f64 / 1e6;
+    assert!(
+        detection_ms <= 10.0,
+        "stale commands detected {detection_ms:.2} ms after the kill"
+    );
+
+    // A new controller cleans the dead node's resources, reopens the services and takes over.
+    let second = spawn("controller", &config, &p);
+    let resumed = poll(Instant::now() + Duration::from_secs(10), &mut |t| {
+        t.seq > hold.seq && t.holding == 0
+    });
+    assert!(resumed.is_some(), "the new controller did not take over");
+    stop(second);
+    stop(plant);
+    eprintln!("stale commands detected {detection_ms:.2} ms after SIGKILL");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn two_stacks_with_different_prefixes_do_not_cross() {
+    let dir = scratch("two");
+    let config = common::config_path("paper.toml");
+    let mut runs = Vec::new();
+    for filter in ["joint", "paper"] {
+        let p = prefix(&format!("two-{filter}"));
+        let child = gecko()
+            .args([
+                "run",
+                "--lockstep",
+                "--no-plots",
+                "--filter",
+                filter,
+                "--prefix",
+                &p,
+                "--config",
+            ])
+            .arg(&config)
+            .arg("--out")
+            .arg(dir.join(filter))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("{e}"));
+        runs.push(child);
+    }
+    for mut c in runs {
+        assert!(c.wait().unwrap_or_else(|e| panic!("{e}")).success());
+    }
+    for filter in ["joint", "paper"] {
+        run_ok(
+            gecko()
+                .args(["sim", "--no-plots", "--filter", filter, "--config"])
+                .arg(&config)
+                .arg("--out")
+                .arg(dir.join(format!("sim-{filter}"))),
+        );
+        let (a, b) = (
+            summary(&dir.join(filter)),
+            summary(&dir.join(format!("sim-{filter}"))),
+        );
+        assert_eq!(a["filter"], filter);
+        for key in [
+            "min_h_obst",
+            "min_h_slip",
+            "final_tracking_error_m",
+            "peak_thrust_n",
+        ] {
+            let (x, y) = (
+                a[key].as_f64().unwrap_or(f64::NAN),
+                b[key].as_f64().unwrap_or(f64::NAN),
+            );
+            assert!((x - y).abs() <= 1e-9, "{filter} {key}: run {x} vs sim {y}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
