@@ -79,6 +79,9 @@ enum Command {
         /// Override the config's safety filter.
         #[arg(long, value_enum)]
         filter: Option<Filter>,
+        /// (test only) hang the loop after this many ticks.
+        #[arg(long, hide = true)]
+        fault_hang_after_ticks: Option<u64>,
     },
     /// The loopback plant process: simulates the drone on the wall for the config's duration.
     Plant {
@@ -91,6 +94,9 @@ enum Command {
         /// Step only when the command for the last state has arrived.
         #[arg(long)]
         lockstep: bool,
+        /// Override the config's sim.duration_s [s].
+        #[arg(long)]
+        duration_s: Option<f64>,
     },
     /// Print the live health of a running stack.
     Status {
@@ -101,11 +107,62 @@ enum Command {
         #[arg(long, default_value_t = 1.0)]
         wait_s: f64,
     },
+    /// Latency benchmarks: percentiles (p50 .. max) over N samples, a table, DIR/<what>.json
+    /// and DIR/<what>.png; `all` also writes DIR/report.md.
+    Bench {
+        /// What to measure.
+        #[arg(value_enum)]
+        what: BenchWhat,
+        /// Samples per measurement (ipc: messages; tick: controller ticks, at most the scenario's).
+        #[arg(long, default_value_t = 20_000)]
+        n: usize,
+        /// Output directory.
+        #[arg(long, default_value = "out/bench")]
+        out: PathBuf,
+        /// ipc: payload sizes of the size sweep [bytes].
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "64,1024,16384,65536,262144,1048576"
+        )]
+        sizes: Vec<usize>,
+        /// loop: seconds per variant; e2e: seconds of the stack's run.
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Scenario for tick and e2e.
+        #[arg(long, default_value = "configs/paper.toml")]
+        config: PathBuf,
+        /// ipc: do not pin sender and receiver to CPUs 1 and 0.
+        #[arg(long)]
+        no_pin: bool,
+    },
+    /// (internal) the second process of a benchmark.
+    #[command(hide = true)]
+    BenchPeer {
+        /// Arguments from the parent benchmark.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Validate a config without running anything; prints the error the services would give.
     CheckConfig {
         /// The config file.
         file: PathBuf,
     },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum BenchWhat {
+    /// One-way latency between two processes: iceoryx2 (polling, event) against UDP, Unix
+    /// datagram, a crossbeam channel and the atomic floor; then a payload-size sweep.
+    Ipc,
+    /// One controller tick per filter mode, split into controller, safety filter, publish.
+    Tick,
+    /// A 1 kHz loop: lateness under default and real-time scheduling, with and without load.
+    Loop,
+    /// State-to-command latency through the running stack.
+    E2e,
+    /// Everything, and a markdown report.
+    All,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -245,6 +302,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             prefix,
             lockstep,
             filter,
+            fault_hang_after_ticks,
         } => {
             let mut scenario = load(&config)?;
             if let Some(f) = filter {
@@ -255,15 +313,26 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             } else {
                 gecko_controller::Clocking::RealTime
             };
-            gecko_controller::run(&scenario, &prefix, clocking)?;
+            let faults = gecko_controller::Faults {
+                hang_after_ticks: fault_hang_after_ticks,
+            };
+            gecko_controller::run_with_faults(&scenario, &prefix, clocking, faults)?;
             Ok(std::process::ExitCode::SUCCESS)
         }
         Command::Plant {
             config,
             prefix,
             lockstep,
+            duration_s,
         } => {
-            let s = load(&config)?;
+            let mut s = load(&config)?;
+            if let Some(d) = duration_s {
+                anyhow::ensure!(
+                    d.is_finite() && d > 0.0,
+                    "--duration-s must be > 0, got {d}"
+                );
+                s.duration_s = d;
+            }
             let params = gecko_plant::loopback::LoopbackParams {
                 controller: s.controller.clone(),
                 plant: s.plant,
@@ -280,6 +349,78 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             Ok(std::process::ExitCode::SUCCESS)
         }
         Command::Status { prefix, wait_s } => status::print(&prefix, wait_s),
+        Command::Bench {
+            what,
+            n,
+            out,
+            sizes,
+            seconds,
+            config,
+            no_pin,
+        } => {
+            let exe = std::env::current_exe().context("cannot find the gecko executable")?;
+            let mut reports = Vec::new();
+            let all = what == BenchWhat::All;
+            if what == BenchWhat::Ipc || all {
+                let opts = gecko_bench::ipc::IpcOptions {
+                    n,
+                    sizes: sizes.clone(),
+                    pin: if no_pin { None } else { Some((1, 0)) },
+                };
+                let samples = gecko_bench::ipc::run(&opts, &exe)?;
+                let mut r = gecko_bench::Report::new("ipc");
+                r.settings.push(("n".into(), n.to_string()));
+                r.settings.push(("pinned".into(), (!no_pin).to_string()));
+                for s in samples {
+                    let mut row = gecko_bench::row(s.name, s.latencies_ns);
+                    row.extra
+                        .push(("payload [B]".into(), s.payload_bytes as f64));
+                    r.rows.push(row);
+                }
+                r.ratios_to("iceoryx2 (polling)");
+                reports.push(r);
+            }
+            if what == BenchWhat::Tick || all {
+                reports.push(gecko_bench::tick::run(&load(&config)?, n)?);
+            }
+            if what == BenchWhat::Loop || all {
+                reports.push(gecko_bench::rtloop::run(&exe, seconds.unwrap_or(60.0))?);
+            }
+            if what == BenchWhat::E2e || all {
+                load(&config)?;
+                reports.push(gecko_bench::e2e::run(
+                    &exe,
+                    &config,
+                    seconds.unwrap_or(20.0),
+                )?);
+            }
+            let mut md = String::new();
+            for r in &reports {
+                r.write(&out)?;
+                let text = r.markdown();
+                println!("{text}");
+                md.push_str(&text);
+                md.push('\n');
+            }
+            if all {
+                let path = out.join("report.md");
+                std::fs::write(&path, md)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                println!("wrote {}", path.display());
+            }
+            println!("wrote {}", out.display());
+            Ok(std::process::ExitCode::SUCCESS)
+        }
+        Command::BenchPeer { args } => {
+            if args.first().map(String::as_str) == Some("busy") {
+                let seconds = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1.0);
+                let cpu = args.get(2).and_then(|s| s.parse().ok());
+                gecko_bench::rtloop::busy(seconds, cpu);
+            } else {
+                gecko_bench::ipc::peer(&args)?;
+            }
+            Ok(std::process::ExitCode::SUCCESS)
+        }
         Command::CheckConfig { file } => {
             let s = load(&file)?;
             println!(

@@ -96,11 +96,29 @@ pub fn validate_state(s: &StateSample, last_seq: Option<u64>) -> Result<WallStat
     Ok(x)
 }
 
+/// Test-only faults the loop can be asked to inject (hidden CLI flags).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Faults {
+    /// After this many ticks the loop hangs (sleeps forever without ticking or pinging the
+    /// systemd watchdog), to test that a hung loop is noticed.
+    pub hang_after_ticks: Option<u64>,
+}
+
 /// Runs the controller loop until SIGTERM/SIGINT. Returns its counters.
 pub fn run(
     scenario: &Scenario,
     prefix: &str,
     clocking: Clocking,
+) -> Result<Counters, ControllerError> {
+    run_with_faults(scenario, prefix, clocking, Faults::default())
+}
+
+/// [`run`], with test-only faults.
+pub fn run_with_faults(
+    scenario: &Scenario,
+    prefix: &str,
+    clocking: Clocking,
+    faults: Faults,
 ) -> Result<Counters, ControllerError> {
     gecko_msgs::quiet_iceoryx2();
     let rt = scenario.realtime;
@@ -135,6 +153,8 @@ pub fn run(
         filter = scenario.controller.filter.mode.name(),
         "controller running"
     );
+    let mut notifier = gecko_msgs::notify::Notifier::from_env();
+    notifier.ready();
 
     let period_ns = (scenario.controller.dt_s * 1e9).round() as u64;
     let mut c = Counters::default();
@@ -157,6 +177,13 @@ pub fn run(
             break;
         }
         let woke = now_ns();
+        notifier.watchdog(woke);
+        if faults.hang_after_ticks.is_some_and(|n| c.ticks >= n) {
+            tracing::error!(ticks = c.ticks, "test fault: the loop hangs");
+            loop {
+                std::thread::sleep(Duration::from_secs(3600));
+            }
+        }
         // Newest valid state; never blocks.
         loop {
             match state_sub.receive() {
@@ -247,6 +274,7 @@ pub fn run(
             }
         }
     }
+    notifier.stopping();
     let h = health(&c, seq, run_state::STOPPING);
     if let Ok(loaned) = health_pub.loan_uninit() {
         let _ = loaned.write_payload(h).send();

@@ -11,6 +11,7 @@
 
 use iceoryx2::prelude::*;
 
+pub mod notify;
 pub mod ports;
 pub mod rt;
 

@@ -53,10 +53,10 @@ pub enum TopicError {
     },
 }
 
-/// Routes iceoryx2's own log through `tracing` at warnings and above only (its info level
+/// Routes iceoryx2's own log through `tracing` at errors only (its warning level
 /// reports a missing config file on every start).
 pub fn quiet_iceoryx2() {
-    set_log_level_from_env_or(LogLevel::Warn);
+    set_log_level_from_env_or(LogLevel::Error);
 }
 
 /// Creates this process's node. Creating a node also removes the resources of dead nodes

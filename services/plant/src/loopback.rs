@@ -138,6 +138,8 @@ pub fn run(
     let mut worst_age = 0u64;
     let mut next_health = now_ns();
     tracing::info!(prefix, ?clocking, steps, "plant running");
+    let mut notifier = gecko_msgs::notify::Notifier::from_env();
+    notifier.ready();
 
     let publish_state = |k: u64, s: &PlantState| -> Result<u64, LoopbackError> {
         let x = s.measure();
@@ -212,6 +214,7 @@ pub fn run(
             break;
         }
         let now = now_ns();
+        notifier.watchdog(now);
         let x = plant.state().measure();
         let fresh = match (clocking, newest) {
             (PlantClocking::Lockstep, Some(c)) => Some(c),
@@ -320,6 +323,7 @@ pub fn run(
             deadline = now_ns() + period_ns;
         }
     }
+    notifier.stopping();
     let h = health(&report, k, worst_age, run_state::STOPPING);
     if let Ok(loaned) = health_pub.loan_uninit() {
         let _ = loaned.write_payload(h).send();
