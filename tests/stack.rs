@@ -358,3 +358,54 @@ fn two_stacks_with_different_prefixes_do_not_cross() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn ctrl_c_stops_gecko_run_cleanly_and_keeps_what_it_recorded() {
+    let dir = scratch("sigint");
+    let p = prefix("sigint");
+    let mut run = gecko()
+        .args(["run", "--no-plots", "--prefix", &p, "--config"])
+        .arg(common::config_path("paper.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{e}"));
+    std::thread::sleep(Duration::from_millis(2500));
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(run.id() as i32),
+        nix::sys::signal::Signal::SIGINT,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let until = Instant::now() + Duration::from_secs(15);
+    let status = loop {
+        if let Some(s) = run.try_wait().unwrap_or(None) {
+            break s;
+        }
+        assert!(Instant::now() < until, "gecko run did not stop on SIGINT");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(
+        status.code().is_some(),
+        "killed by a signal instead of stopping: {status:?}"
+    );
+    let rows = read_trace(&dir.join("trace.csv")).len();
+    assert!(
+        rows > 500 && rows < 20_000,
+        "{rows} rows recorded before the interrupt"
+    );
+    let services = std::fs::read_dir("/tmp/iceoryx2/services")
+        .map(|d| d.flatten().collect::<Vec<_>>())
+        .unwrap_or_default();
+    for e in services {
+        assert!(
+            !std::fs::read_to_string(e.path())
+                .unwrap_or_default()
+                .contains(&p),
+            "{} left behind",
+            e.path().display()
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
