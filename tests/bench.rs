@@ -4,19 +4,10 @@
 use std::path::PathBuf;
 use std::process::Command;
 
+mod common;
+
 fn gecko() -> Command {
-    let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));
-    dir.pop();
-    if dir.ends_with("deps") {
-        dir.pop();
-    }
-    let exe = dir.join("gecko");
-    assert!(
-        exe.exists(),
-        "{} not built: run `cargo build --release -p gecko-cli`",
-        exe.display()
-    );
-    let mut c = Command::new(exe);
+    let mut c = Command::new(common::gecko_exe());
     c.current_dir(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".."));
     c
 }

@@ -24,3 +24,19 @@ pub fn run(name: &str, mode: FilterMode) -> gecko_sim::SimRun {
     let s = gecko_sim::with_filter(load(name), mode);
     gecko_sim::simulate(&s).unwrap_or_else(|e| panic!("{e}"))
 }
+
+/// The `gecko` binary next to the test binaries (cargo builds it for `cargo test --workspace`).
+pub fn gecko_exe() -> PathBuf {
+    let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));
+    dir.pop();
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    let exe = dir.join("gecko");
+    assert!(
+        exe.exists(),
+        "{} not built: run `cargo build --release -p gecko-cli` (or cargo test --workspace)",
+        exe.display()
+    );
+    exe
+}

@@ -10,18 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn gecko_path() -> PathBuf {
-    let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));
-    dir.pop();
-    if dir.ends_with("deps") {
-        dir.pop();
-    }
-    let exe = dir.join("gecko");
-    assert!(
-        exe.exists(),
-        "{} not built: run `cargo build --release -p gecko-cli`",
-        exe.display()
-    );
-    exe
+    common::gecko_exe()
 }
 
 fn repo(p: &str) -> PathBuf {

@@ -10,20 +10,8 @@ use std::time::{Duration, Instant};
 
 use gecko_msgs::{make_node, now_ns, open_topic, CommandSample, StateSample, Topic, TruthSample};
 
-/// The `gecko` binary next to this test's (cargo builds it for `cargo test --workspace`).
 fn gecko() -> Command {
-    let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));
-    dir.pop();
-    if dir.ends_with("deps") {
-        dir.pop();
-    }
-    let exe = dir.join("gecko");
-    assert!(
-        exe.exists(),
-        "{} not built: run `cargo build --release -p gecko-cli` (or cargo test --workspace)",
-        exe.display()
-    );
-    Command::new(exe)
+    Command::new(common::gecko_exe())
 }
 
 fn scratch(name: &str) -> PathBuf {

@@ -6,18 +6,7 @@ use plotters::prelude::*;
 
 use crate::Report;
 
-static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
-
-const COLORS: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(214, 39, 40),
-    RGBColor(44, 160, 44),
-    RGBColor(255, 127, 14),
-    RGBColor(148, 103, 189),
-    RGBColor(23, 190, 207),
-    RGBColor(140, 86, 75),
-    RGBColor(127, 127, 127),
-];
+use gecko_sim::plot::{register_font, COLORS};
 
 /// x position of percentile p (0..100): -log10(1 - p/100), so 90, 99, 99.9 are equally spaced.
 fn x_of(p: f64) -> f64 {
@@ -26,12 +15,7 @@ fn x_of(p: f64) -> f64 {
 
 /// Draws the report's rows into `file`.
 pub fn percentiles(file: &Path, report: &Report) -> Result<(), String> {
-    static ONCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    if !*ONCE.get_or_init(|| {
-        plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()
-    }) {
-        return Err("cannot load the plot font".into());
-    }
+    register_font().map_err(|e| e.to_string())?;
     let err = |e: &dyn std::fmt::Display| format!("cannot draw {}: {e}", file.display());
     let values: Vec<f64> = report
         .rows

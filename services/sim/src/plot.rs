@@ -27,7 +27,8 @@ pub enum PlotError {
 
 static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 
-fn register_font() -> Result<(), PlotError> {
+/// Registers the repo's font as plotters' \"sans-serif\" (once per process).
+pub fn register_font() -> Result<(), PlotError> {
     static ONCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let ok = *ONCE.get_or_init(|| {
         plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()
@@ -39,7 +40,8 @@ fn register_font() -> Result<(), PlotError> {
     }
 }
 
-const COLORS: [RGBColor; 6] = [
+/// The line colours of gecko's plots.
+pub const COLORS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
