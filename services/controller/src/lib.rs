@@ -10,8 +10,8 @@
 //! misses, the loop publishes the failsafe hold ([`gecko_control::Controller::hold_command`])
 //! from the newest valid state, says so on its health topic and in the log, and goes back to
 //! the control law as soon as fresh state returns. Input states that are not finite, not
-//! physical (|beta| > pi, |pitch| >= 90 deg) or whose seq goes backwards are rejected and
-//! counted.
+//! physical, stamped in the future or whose seq goes backwards are rejected and counted
+//! ([`validate_state`]).
 
 use std::time::Duration;
 
@@ -72,8 +72,23 @@ pub struct Counters {
     pub worst_input_age_ns: u64,
 }
 
-/// Checks a state sample from outside: finite, physical, and newer than the last one.
-pub fn validate_state(s: &StateSample, last_seq: Option<u64>) -> Result<WallState, &'static str> {
+/// Limits a state sample must respect to be used.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StateLimits {
+    /// |p'| above this is not physical [m/s].
+    pub max_speed_m_s: f64,
+    /// A sample time more than this ahead of the receiver's clock is refused [ns].
+    pub max_future_ns: u64,
+}
+
+/// Checks a state sample from outside: finite, physical, newer than the last one, and not
+/// stamped in the future. (A stamp far in the past is caught by the staleness watchdog.)
+pub fn validate_state(
+    s: &StateSample,
+    last_seq: Option<u64>,
+    limits: &StateLimits,
+    now_ns: u64,
+) -> Result<WallState, &'static str> {
     let x = WallState {
         y: s.y,
         z: s.z,
@@ -87,8 +102,14 @@ pub fn validate_state(s: &StateSample, last_seq: Option<u64>) -> Result<WallStat
     if !x.is_finite() || !s.sim_time_s.is_finite() {
         return Err("not finite");
     }
-    if s.beta.abs() > std::f64::consts::PI || s.gamma.abs() >= std::f64::consts::FRAC_PI_2 {
+    if s.beta.abs() > std::f64::consts::PI
+        || s.gamma.abs() >= std::f64::consts::FRAC_PI_2
+        || s.y_dot.hypot(s.z_dot) > limits.max_speed_m_s
+    {
         return Err("not physical");
+    }
+    if s.stamp_ns > now_ns.saturating_add(limits.max_future_ns) {
+        return Err("stamped in the future");
     }
     if last_seq.is_some_and(|l| s.seq <= l) {
         return Err("seq not increasing");
@@ -157,6 +178,10 @@ pub fn run_with_faults(
     notifier.ready();
 
     let period_ns = (scenario.controller.dt_s * 1e9).round() as u64;
+    let limits = StateLimits {
+        max_speed_m_s: scenario.divergence.max_speed_m_s,
+        max_future_ns: 1_000_000,
+    };
     let mut c = Counters::default();
     let mut latest: Option<(StateSample, WallState)> = None;
     let mut last_answered: Option<u64> = None;
@@ -189,7 +214,7 @@ pub fn run_with_faults(
             match state_sub.receive() {
                 Ok(Some(sample)) => {
                     let s = *sample.payload();
-                    match validate_state(&s, latest.map(|l| l.0.seq)) {
+                    match validate_state(&s, latest.map(|l| l.0.seq), &limits, now_ns()) {
                         Ok(x) => latest = Some((s, x)),
                         Err(why) => {
                             c.rejected += 1;
@@ -345,20 +370,31 @@ fn health(c: &Counters, last_seq: u64, state: u8) -> HealthSample {
 mod tests {
     use super::*;
 
+    const LIMITS: StateLimits = StateLimits {
+        max_speed_m_s: 5.0,
+        max_future_ns: 1_000_000,
+    };
+    const NOW: u64 = 10_000_000_000;
+
     fn ok_state() -> StateSample {
         StateSample {
             seq: 5,
             gamma: 0.3,
+            stamp_ns: NOW,
             ..Default::default()
         }
     }
 
+    fn check(s: StateSample, last: Option<u64>) -> Result<WallState, &'static str> {
+        validate_state(&s, last, &LIMITS, NOW)
+    }
+
     #[test]
     fn bad_states_are_rejected() {
-        assert!(validate_state(&ok_state(), Some(4)).is_ok());
+        assert!(check(ok_state(), Some(4)).is_ok());
         assert_eq!(
-            validate_state(
-                &StateSample {
+            check(
+                StateSample {
                     y: f64::NAN,
                     ..ok_state()
                 },
@@ -367,8 +403,8 @@ mod tests {
             Err("not finite")
         );
         assert_eq!(
-            validate_state(
-                &StateSample {
+            check(
+                StateSample {
                     z_dot: f64::INFINITY,
                     ..ok_state()
                 },
@@ -377,8 +413,18 @@ mod tests {
             Err("not finite")
         );
         assert_eq!(
-            validate_state(
-                &StateSample {
+            check(
+                StateSample {
+                    sim_time_s: f64::NAN,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("not finite")
+        );
+        assert_eq!(
+            check(
+                StateSample {
                     beta: 3.5,
                     ..ok_state()
                 },
@@ -387,8 +433,8 @@ mod tests {
             Err("not physical")
         );
         assert_eq!(
-            validate_state(
-                &StateSample {
+            check(
+                StateSample {
                     gamma: 1.6,
                     ..ok_state()
                 },
@@ -397,12 +443,35 @@ mod tests {
             Err("not physical")
         );
         assert_eq!(
-            validate_state(&ok_state(), Some(5)),
-            Err("seq not increasing")
+            check(
+                StateSample {
+                    y_dot: 4.0,
+                    z_dot: 4.0,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("not physical")
         );
+        assert_eq!(check(ok_state(), Some(5)), Err("seq not increasing"));
+        assert_eq!(check(ok_state(), Some(9)), Err("seq not increasing"));
         assert_eq!(
-            validate_state(&ok_state(), Some(9)),
-            Err("seq not increasing")
+            check(
+                StateSample {
+                    stamp_ns: NOW + 2_000_000,
+                    ..ok_state()
+                },
+                None
+            ),
+            Err("stamped in the future")
         );
+        assert!(check(
+            StateSample {
+                stamp_ns: NOW + 500_000,
+                ..ok_state()
+            },
+            None
+        )
+        .is_ok());
     }
 }
