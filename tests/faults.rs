@@ -60,7 +60,7 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
         }
     };
     // Collects commands for `d` while `feed` publishes one state per millisecond.
-    let mut phase = |d: Duration, feed: &mut dyn FnMut() -> StateSample| -> Vec<CommandSample> {
+    let phase = |d: Duration, feed: &mut dyn FnMut() -> StateSample| -> Vec<CommandSample> {
         let mut got = Vec::new();
         let until = Instant::now() + d;
         while Instant::now() < until {
