@@ -1,9 +1,8 @@
 //! The hot path allocates nothing of ours: a counting global allocator around controller
 //! ticks and plant steps, after start-up.
 //!
-//! Clarabel's `solve()` allocates once per call (its timers, as of 0.11.1), and once in the
-//! life of the process once more, when its timer table grows on a code path it had not seen
-//! (measured: the first real solve, even after a warm-up solve at start-up). The joint QP
+//! Clarabel's `solve()` allocates once per call (its timers, as of 0.11.1); its first solve
+//! allocates more, and `JointQp::new` does that one at start-up (a warm-up). The joint QP
 //! calls it only on ticks where the nominal input is not already safe; this test counts those
 //! ticks and allows exactly that, none of ours.
 
@@ -70,14 +69,14 @@ fn count(mode: FilterMode) -> (u64, u64, u64) {
         let after = allocations();
         in_ticks += mid - before;
         let solved = u64::from(cmd.qp_iterations > 0);
-        // At most Clarabel's one per solve, plus once per process its timer table's growth.
-        assert!(
-            mid - before <= 2 * solved,
-            "tick {k}: {} allocations",
-            mid - before
+        // Exactly Clarabel's one per solve (its first, larger solve is done at start-up).
+        assert_eq!(
+            mid - before,
+            solved,
+            "tick {k}: allocations beyond Clarabel's own"
         );
         in_plant += after - mid;
-        solves += u64::from(cmd.qp_iterations > 0);
+        solves += solved;
         assert!(!truth.detached);
     }
     (in_ticks, solves, in_plant)
@@ -98,9 +97,9 @@ fn joint_ticks_allocate_only_clarabels_one_per_solve() {
         solves > 1000,
         "the scenario should exercise the QP ({solves} solves)"
     );
-    assert!(
-        ticks == solves || ticks == solves + 1,
-        "{ticks} allocations in joint ticks for {solves} solves: more than Clarabel's own"
+    assert_eq!(
+        ticks, solves,
+        "allocations in joint ticks beyond Clarabel's one per solve"
     );
     assert_eq!(plant, 0);
 }

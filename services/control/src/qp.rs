@@ -163,7 +163,7 @@ impl JointQp {
         if !solver.is_data_update_allowed() {
             return Err(JointQpError::Setup("data updates not allowed".into()));
         }
-        Ok(JointQp {
+        let mut qp = JointQp {
             solver,
             n_soft,
             a_nz: nzval,
@@ -172,7 +172,34 @@ impl JointQp {
             weights,
             max_iter,
             iterations: 0,
-        })
+        };
+        // The s_i >= 0 rows never change: input coefficients 0, b = 0, set once here.
+        for i in 0..n_soft {
+            qp.set_row(n_soft + N_BOX_ROWS + i, [0.0; N_INPUTS], 0.0);
+        }
+        // Warm-up at start-up, through the same path as a tick (data updates, then solve), on a
+        // problem whose nominal breaks its soft rows: Clarabel's first solve allocates more than
+        // the later ones, and that belongs here rather than in the first real tick.
+        let soft = vec![
+            Constraint {
+                k0: -1.0,
+                k_tb: 1.0,
+                k_tg: 1.0,
+                k_a: 1.0
+            };
+            n_soft
+        ];
+        let warm_up = JointProblem {
+            nominal: (0.0, 0.0, 0.0),
+            soft: &soft,
+            accel_bounds: (-10.0, 10.0),
+            tau_gamma_bounds: (-10.0, 10.0),
+            torque_affine: [[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            torque_max: [10.0; 3],
+        };
+        qp.solve(&warm_up);
+        qp.iterations = 0;
+        Ok(qp)
     }
 
     /// The number of soft rows this solver was built for.
@@ -260,8 +287,8 @@ impl JointQp {
 
     /// Solves one tick. When the nominal input already satisfies every row it is the QP's
     /// answer (the QP is a projection) and Clarabel is not called. Allocation: none of ours;
-    /// Clarabel's `solve()` makes one (its timer stack) when it runs, and once per process one
-    /// more when its timer table grows (tests/allocations.rs counts both).
+    /// Clarabel's `solve()` makes one (its timer stack) when it runs; its first, larger solve
+    /// is the warm-up in [`JointQp::new`] (tests/allocations.rs counts).
     pub fn solve(&mut self, p: &JointProblem<'_>) -> JointOutcome {
         self.load(p);
         self.iterations = 0;
