@@ -8,8 +8,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gecko_msgs::{
-    command_flags, make_node, node_kind, now_ns, open_topic, CommandSample, HealthSample,
-    StateSample, Topic,
+    command_flags, make_node, node_kind, now_ns, publisher, subscriber, CommandSample,
+    HealthSample, StateSample, Topic,
 };
 
 #[test]
@@ -18,25 +18,11 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
     gecko_msgs::quiet_iceoryx2();
     let node = make_node("gecko-test-faults").unwrap_or_else(|e| panic!("{e}"));
     let states =
-        open_topic::<StateSample>(&node, &p, Topic::State).unwrap_or_else(|e| panic!("{e}"));
-    let states = states
-        .publisher_builder()
-        .create()
-        .unwrap_or_else(|e| panic!("{e:?}"));
-    let commands =
-        open_topic::<CommandSample>(&node, &p, Topic::Command).unwrap_or_else(|e| panic!("{e}"));
-    let commands = commands
-        .subscriber_builder()
-        .buffer_size(4096)
-        .create()
-        .unwrap_or_else(|e| panic!("{e:?}"));
+        publisher::<StateSample>(&node, &p, Topic::State).unwrap_or_else(|e| panic!("{e}"));
+    let commands = subscriber::<CommandSample>(&node, &p, Topic::Command, 4096)
+        .unwrap_or_else(|e| panic!("{e}"));
     let health =
-        open_topic::<HealthSample>(&node, &p, Topic::Health).unwrap_or_else(|e| panic!("{e}"));
-    let health = health
-        .subscriber_builder()
-        .buffer_size(256)
-        .create()
-        .unwrap_or_else(|e| panic!("{e:?}"));
+        subscriber::<HealthSample>(&node, &p, Topic::Health, 256).unwrap_or_else(|e| panic!("{e}"));
     let mut controller = Command::new(common::gecko_exe())
         .args(["controller", "--prefix", &p, "--config"])
         .arg(common::config_path("paper.toml"))

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_msgs::{make_node, now_ns, open_topic, CommandSample, StateSample, Topic, TruthSample};
+use gecko_msgs::{
+    make_node, now_ns, open_topic, subscriber, CommandSample, StateSample, Topic, TruthSample,
+};
 
 fn gecko() -> Command {
     Command::new(common::gecko_exe())
@@ -201,19 +203,9 @@ fn sigkill_of_the_controller_makes_the_plant_hold_and_a_new_controller_takes_ove
     gecko_msgs::quiet_iceoryx2();
     let node = make_node("gecko-test-observer").unwrap_or_else(|e| panic!("{e}"));
     let truths =
-        open_topic::<TruthSample>(&node, &p, Topic::Truth).unwrap_or_else(|e| panic!("{e}"));
-    let truths = truths
-        .subscriber_builder()
-        .buffer_size(4096)
-        .create()
-        .unwrap_or_else(|e| panic!("{e:?}"));
+        subscriber::<TruthSample>(&node, &p, Topic::Truth, 4096).unwrap_or_else(|e| panic!("{e}"));
     let states =
-        open_topic::<StateSample>(&node, &p, Topic::State).unwrap_or_else(|e| panic!("{e}"));
-    let states = states
-        .subscriber_builder()
-        .buffer_size(4096)
-        .create()
-        .unwrap_or_else(|e| panic!("{e:?}"));
+        subscriber::<StateSample>(&node, &p, Topic::State, 4096).unwrap_or_else(|e| panic!("{e}"));
     let _commands =
         open_topic::<CommandSample>(&node, &p, Topic::Command).unwrap_or_else(|e| panic!("{e}"));
 

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_msgs::{make_node, open_topic, CommandSample, Topic, TruthSample};
+use gecko_msgs::{make_node, subscriber, CommandSample, Topic, TruthSample};
 
 use crate::{row, BenchError, Report};
 
@@ -52,18 +52,10 @@ pub fn run(exe: &Path, config: &Path, seconds: f64) -> Result<Report, BenchError
     gecko_msgs::quiet_iceoryx2();
     let prefix = format!("gecko-bench-e2e-{}", std::process::id());
     let node = make_node("gecko-bench-e2e").map_err(other)?;
-    let truths = open_topic::<TruthSample>(&node, &prefix, Topic::Truth).map_err(other)?;
-    let truths = truths
-        .subscriber_builder()
-        .buffer_size(gecko_msgs::ports::MAX_BUFFER)
-        .create()
-        .map_err(|e| other(format!("{e:?}")))?;
-    let commands = open_topic::<CommandSample>(&node, &prefix, Topic::Command).map_err(other)?;
-    let commands = commands
-        .subscriber_builder()
-        .buffer_size(gecko_msgs::ports::MAX_BUFFER)
-        .create()
-        .map_err(|e| other(format!("{e:?}")))?;
+    let big = gecko_msgs::ports::MAX_BUFFER;
+    let truths = subscriber::<TruthSample>(&node, &prefix, Topic::Truth, big).map_err(other)?;
+    let commands =
+        subscriber::<CommandSample>(&node, &prefix, Topic::Command, big).map_err(other)?;
     let controller = spawn(exe, "controller", config, &prefix, &[])?;
     let plant = spawn(
         exe,

@@ -9,7 +9,7 @@ use gecko_config::Scenario;
 use gecko_control::filter::{FilterInput, SafetyFilter};
 use gecko_control::model::{body_torque, thrust_for_accel};
 use gecko_control::{nominal, FilterMode, WallState};
-use gecko_msgs::{make_node, now_ns, open_topic, CommandSample, Topic};
+use gecko_msgs::{make_node, now_ns, publisher, subscriber, CommandSample, Topic};
 
 use crate::{row, BenchError, Report};
 
@@ -26,17 +26,9 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
     gecko_msgs::quiet_iceoryx2();
     let prefix = format!("gecko-bench-tick-{}", std::process::id());
     let node = make_node("gecko-bench-tick").map_err(other)?;
-    let topic = open_topic::<CommandSample>(&node, &prefix, Topic::Command).map_err(other)?;
-    let publisher = topic
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(|e| other(format!("{e:?}")))?;
-    let subscriber = topic
-        .subscriber_builder()
-        .buffer_size(1)
-        .create()
-        .map_err(|e| other(format!("{e:?}")))?;
+    let publisher = publisher::<CommandSample>(&node, &prefix, Topic::Command).map_err(other)?;
+    let subscriber =
+        subscriber::<CommandSample>(&node, &prefix, Topic::Command, 1).map_err(other)?;
     let mut report = Report::new("tick");
     report.settings.push(("n".into(), n.to_string()));
     report

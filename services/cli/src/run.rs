@@ -16,7 +16,7 @@ use serde_json::json;
 use gecko_config::Scenario;
 use gecko_control::{Command, FilterStatus};
 use gecko_msgs::{
-    command_flags, make_node, node_kind, open_topic, CommandSample, HealthSample, StateSample,
+    command_flags, make_node, node_kind, subscriber, CommandSample, HealthSample, StateSample,
     Topic, TruthSample,
 };
 use gecko_plant::{PlantState, Truth};
@@ -89,26 +89,10 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     gecko_msgs::quiet_iceoryx2();
     let node = make_node("gecko-run")?;
     let big = gecko_msgs::ports::MAX_BUFFER;
-    let states = open_topic::<StateSample>(&node, &args.prefix, Topic::State)?
-        .subscriber_builder()
-        .buffer_size(big)
-        .create()
-        .map_err(|e| anyhow::anyhow!("state subscriber: {e:?}"))?;
-    let commands = open_topic::<CommandSample>(&node, &args.prefix, Topic::Command)?
-        .subscriber_builder()
-        .buffer_size(big)
-        .create()
-        .map_err(|e| anyhow::anyhow!("command subscriber: {e:?}"))?;
-    let truths = open_topic::<TruthSample>(&node, &args.prefix, Topic::Truth)?
-        .subscriber_builder()
-        .buffer_size(big)
-        .create()
-        .map_err(|e| anyhow::anyhow!("truth subscriber: {e:?}"))?;
-    let health = open_topic::<HealthSample>(&node, &args.prefix, Topic::Health)?
-        .subscriber_builder()
-        .buffer_size(big)
-        .create()
-        .map_err(|e| anyhow::anyhow!("health subscriber: {e:?}"))?;
+    let states = subscriber::<StateSample>(&node, &args.prefix, Topic::State, big)?;
+    let commands = subscriber::<CommandSample>(&node, &args.prefix, Topic::Command, big)?;
+    let truths = subscriber::<TruthSample>(&node, &args.prefix, Topic::Truth, big)?;
+    let health = subscriber::<HealthSample>(&node, &args.prefix, Topic::Health, big)?;
     let exe = std::env::current_exe().context("cannot find the gecko executable")?;
     let mut extra = Vec::new();
     if let Some(f) = args.filter {

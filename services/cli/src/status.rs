@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
-use gecko_msgs::{make_node, node_kind, now_ns, open_topic, run_state, HealthSample, Topic};
+use gecko_msgs::{make_node, node_kind, now_ns, run_state, subscriber, HealthSample, Topic};
 
 fn node_name(k: u8) -> &'static str {
     match k {
@@ -29,11 +29,7 @@ fn state_name(s: u8) -> &'static str {
 pub fn print(prefix: &str, wait_s: f64) -> Result<std::process::ExitCode> {
     gecko_msgs::quiet_iceoryx2();
     let node = make_node("gecko-status")?;
-    let sub = open_topic::<HealthSample>(&node, prefix, Topic::Health)?
-        .subscriber_builder()
-        .buffer_size(64)
-        .create()
-        .map_err(|e| anyhow::anyhow!("health subscriber: {e:?}"))?;
+    let sub = subscriber::<HealthSample>(&node, prefix, Topic::Health, 64)?;
     let mut newest: Vec<HealthSample> = Vec::new();
     let until = Instant::now() + Duration::from_secs_f64(wait_s.max(0.0));
     while Instant::now() < until {

@@ -18,7 +18,7 @@ use std::time::Duration;
 use gecko_config::Scenario;
 use gecko_control::{Command, Controller, WallState};
 use gecko_msgs::{
-    command_flags, make_node, node_kind, now_ns, open_topic, run_state, CommandSample,
+    command_flags, make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample,
     HealthSample, StateSample, Topic, TopicError,
 };
 
@@ -145,21 +145,9 @@ pub fn run_with_faults(
     let rt = scenario.realtime;
     let mut controller = Controller::new(scenario.controller.clone())?;
     let node = make_node("gecko-controller")?;
-    let state_sub = open_topic::<StateSample>(&node, prefix, Topic::State)?
-        .subscriber_builder()
-        .buffer_size(1)
-        .create()
-        .map_err(port_err)?;
-    let command_pub = open_topic::<CommandSample>(&node, prefix, Topic::Command)?
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(port_err)?;
-    let health_pub = open_topic::<HealthSample>(&node, prefix, Topic::Health)?
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(port_err)?;
+    let state_sub = subscriber::<StateSample>(&node, prefix, Topic::State, 1)?;
+    let command_pub = publisher::<CommandSample>(&node, prefix, Topic::Command)?;
+    let health_pub = publisher::<HealthSample>(&node, prefix, Topic::Health)?;
     if clocking == Clocking::RealTime {
         let got = gecko_msgs::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
         tracing::info!(

@@ -15,7 +15,10 @@ pub mod notify;
 pub mod ports;
 pub mod rt;
 
-pub use ports::{make_node, open_topic, quiet_iceoryx2, Topic, TopicError};
+pub use ports::{
+    make_node, open_topic, publisher, quiet_iceoryx2, subscriber, Publisher, Subscriber, Topic,
+    TopicError,
+};
 
 /// Now on CLOCK_MONOTONIC [ns].
 pub fn now_ns() -> u64 {

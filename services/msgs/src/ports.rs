@@ -104,3 +104,44 @@ pub fn open_topic<T: ZeroCopySend + std::fmt::Debug + 'static>(
             reason: format!("{e:?}"),
         })
 }
+
+/// A gecko publisher of `T`.
+pub type Publisher<T> = iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>;
+/// A gecko subscriber of `T`.
+pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
+
+fn port_error(what: &str, prefix: &str, topic: Topic, e: impl std::fmt::Debug) -> TopicError {
+    TopicError::Open {
+        what: format!("{what} on {prefix}/{}", topic.name()),
+        reason: format!("{e:?}"),
+    }
+}
+
+/// Opens `<prefix>/<topic>` and creates this process's publisher on it (one sample on loan at
+/// a time: each is written and sent at once).
+pub fn publisher<T: ZeroCopySend + std::fmt::Debug + 'static>(
+    node: &Node<ipc::Service>,
+    prefix: &str,
+    topic: Topic,
+) -> Result<Publisher<T>, TopicError> {
+    open_topic::<T>(node, prefix, topic)?
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .create()
+        .map_err(|e| port_error("publisher", prefix, topic, e))
+}
+
+/// Opens `<prefix>/<topic>` and creates a subscriber with `buffer` samples: 1 for the
+/// real-time ports (latest value), up to [`MAX_BUFFER`] for recorders.
+pub fn subscriber<T: ZeroCopySend + std::fmt::Debug + 'static>(
+    node: &Node<ipc::Service>,
+    prefix: &str,
+    topic: Topic,
+    buffer: usize,
+) -> Result<Subscriber<T>, TopicError> {
+    open_topic::<T>(node, prefix, topic)?
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| port_error("subscriber", prefix, topic, e))
+}

@@ -15,8 +15,8 @@ use std::time::Duration;
 use gecko_control::{Controller, ControllerParams, FilterMode};
 use gecko_msgs::rt::RealtimeParams;
 use gecko_msgs::{
-    make_node, node_kind, now_ns, open_topic, run_state, CommandSample, HealthSample, StateSample,
-    Topic, TopicError, TruthSample,
+    make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample, HealthSample,
+    StateSample, Topic, TopicError, TruthSample,
 };
 use iceoryx2::port::update_connections::UpdateConnections;
 
@@ -98,26 +98,10 @@ pub fn run(
     let hold_law = Controller::new(hold_params)?;
     let obstacles = scenario.controller.obstacles.clone();
     let node = make_node("gecko-plant")?;
-    let command_sub = open_topic::<CommandSample>(&node, prefix, Topic::Command)?
-        .subscriber_builder()
-        .buffer_size(1)
-        .create()
-        .map_err(port_err)?;
-    let state_pub = open_topic::<StateSample>(&node, prefix, Topic::State)?
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(port_err)?;
-    let truth_pub = open_topic::<TruthSample>(&node, prefix, Topic::Truth)?
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(port_err)?;
-    let health_pub = open_topic::<HealthSample>(&node, prefix, Topic::Health)?
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .create()
-        .map_err(port_err)?;
+    let command_sub = subscriber::<CommandSample>(&node, prefix, Topic::Command, 1)?;
+    let state_pub = publisher::<StateSample>(&node, prefix, Topic::State)?;
+    let truth_pub = publisher::<TruthSample>(&node, prefix, Topic::Truth)?;
+    let health_pub = publisher::<HealthSample>(&node, prefix, Topic::Health)?;
     if clocking == PlantClocking::RealTime {
         let got = gecko_msgs::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
         tracing::info!(
