@@ -174,19 +174,7 @@ fn spawn(role: &str, config: &Path, p: &str) -> Child {
 }
 
 fn stop(mut c: Child) {
-    let _ = nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(c.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    );
-    let until = Instant::now() + Duration::from_secs(5);
-    while Instant::now() < until {
-        if let Ok(Some(_)) = c.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = c.kill();
-    let _ = c.wait();
+    gecko_msgs::process::terminate(&mut c, Duration::from_secs(5));
 }
 
 #[test]

@@ -32,19 +32,7 @@ fn spawn(
 }
 
 fn stop(mut c: Child) {
-    let _ = nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(c.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    );
-    let until = Instant::now() + Duration::from_secs(3);
-    while Instant::now() < until {
-        if let Ok(Some(_)) = c.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let _ = c.kill();
-    let _ = c.wait();
+    gecko_msgs::process::terminate(&mut c, Duration::from_secs(3));
 }
 
 /// Runs the stack for `seconds` of real time and measures every command that reaches the plant.

@@ -67,21 +67,9 @@ fn spawn(exe: &Path, role: &str, args: &RunArgs, extra: &[&str]) -> Result<Child
 }
 
 fn terminate(child: &mut Child, name: &str) {
-    if let Ok(Some(_)) = child.try_wait() {
-        return;
+    if !gecko_msgs::process::terminate(child, Duration::from_secs(3)) {
+        tracing::warn!("{name} did not stop on SIGTERM within 3 s: killed");
     }
-    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
-    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-    let until = Instant::now() + Duration::from_secs(3);
-    while Instant::now() < until {
-        if let Ok(Some(_)) = child.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    tracing::warn!("{name} did not stop on SIGTERM within 3 s: SIGKILL");
-    let _ = child.kill();
-    let _ = child.wait();
 }
 
 /// Runs the stack and records it.

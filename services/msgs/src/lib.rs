@@ -13,6 +13,7 @@ use iceoryx2::prelude::*;
 
 pub mod notify;
 pub mod ports;
+pub mod process;
 pub mod rt;
 
 pub use ports::{
