@@ -220,6 +220,15 @@ fn load(path: &std::path::Path) -> Result<Scenario> {
     Ok(s)
 }
 
+/// Loads a config and applies the `--filter` override, if any.
+fn load_with_filter(path: &std::path::Path, filter: Option<Filter>) -> Result<Scenario> {
+    let s = load(path)?;
+    Ok(match filter {
+        Some(f) => gecko_sim::with_filter(s, f.into()),
+        None => s,
+    })
+}
+
 fn run(cli: Cli) -> Result<std::process::ExitCode> {
     match cli.command {
         Command::Sim {
@@ -228,10 +237,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             filter,
             no_plots,
         } => {
-            let mut scenario = load(&config)?;
-            if let Some(f) = filter {
-                scenario = gecko_sim::with_filter(scenario, f.into());
-            }
+            let scenario = load_with_filter(&config, filter)?;
             std::fs::create_dir_all(&out)
                 .with_context(|| format!("cannot create {}", out.display()))?;
             let started = Instant::now();
@@ -269,10 +275,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             filter,
             no_plots,
         } => {
-            let mut scenario = load(&config)?;
-            if let Some(f) = filter {
-                scenario = gecko_sim::with_filter(scenario, f.into());
-            }
+            let scenario = load_with_filter(&config, filter)?;
             let args = run::RunArgs {
                 config: config.clone(),
                 out: out.clone(),
@@ -308,10 +311,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             filter,
             fault_hang_after_ticks,
         } => {
-            let mut scenario = load(&config)?;
-            if let Some(f) = filter {
-                scenario = gecko_sim::with_filter(scenario, f.into());
-            }
+            let scenario = load_with_filter(&config, filter)?;
             let clocking = if lockstep {
                 gecko_controller::Clocking::Lockstep
             } else {

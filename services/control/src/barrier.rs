@@ -283,7 +283,7 @@ pub fn h_slip(model: &ModelParams, x: &WallState, mu: f64, thrust: f64) -> f64 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// The gripping motion in the variables [y, z, beta, gamma, V, beta', gamma'] with the thrust
@@ -334,10 +334,11 @@ mod tests {
         }
     }
 
-    /// Deterministic pseudo-random numbers in [lo, hi) (no dependency for a test helper).
-    struct Lcg(u64);
+    /// Deterministic pseudo-random numbers in [lo, hi) (no dependency for a test helper);
+    /// the crate's other tests use it too.
+    pub(crate) struct Lcg(pub(crate) u64);
     impl Lcg {
-        fn next(&mut self, lo: f64, hi: f64) -> f64 {
+        pub(crate) fn next(&mut self, lo: f64, hi: f64) -> f64 {
             self.0 = self
                 .0
                 .wrapping_mul(6364136223846793005)

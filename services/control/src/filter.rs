@@ -484,23 +484,13 @@ impl SafetyFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::barrier::tests::Lcg;
     use crate::barrier::{obstacle_constraint, slip_constraint, AccelModel, Frozen};
     use crate::model::{grip_force, thrust_for_accel, ModelParams};
     use clarabel::algebra::CscMatrix;
     use clarabel::solver::{
         DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
     };
-
-    struct Lcg(u64);
-    impl Lcg {
-        fn next(&mut self, lo: f64, hi: f64) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            lo + (hi - lo) * ((self.0 >> 11) as f64 / (1u64 << 53) as f64)
-        }
-    }
 
     /// argmin (u - u0)^2 s.t. c0 + c1 u >= 0 by Clarabel, from scratch (an independent solver).
     fn clarabel_1d(u0: f64, cons: &[(f64, f64)]) -> Option<f64> {
