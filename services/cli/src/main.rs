@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 mod run;
 mod status;
+mod sweep;
 
 use gecko_config::Scenario;
 use gecko_control::FilterMode;
@@ -147,6 +148,11 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// Randomised safety campaign: N scenarios drawn from ranges (obstacles, friction, pitch,
+    /// target shape and speed, start), run in-process in parallel; writes sweep.json (counts,
+    /// rates, worst case of each failure and the command that reruns it: `--only SEED`),
+    /// scenarios.csv and failures.png. Exit 1 if any scenario broke a barrier.
+    Sweep(sweep::SweepArgs),
     /// Validate a config without running anything; prints the error the services would give.
     CheckConfig {
         /// The config file.
@@ -425,6 +431,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             }
             Ok(std::process::ExitCode::SUCCESS)
         }
+        Command::Sweep(args) => sweep::run(args),
         Command::CheckConfig { file } => {
             let s = load(&file)?;
             println!(

@@ -270,6 +270,10 @@ enum RawTrajectory {
         start_m: [f64; 2],
         velocity_m_s: [f64; 2],
     },
+    Waypoints {
+        points_m: Vec<[f64; 2]>,
+        speed_m_s: f64,
+    },
 }
 
 #[derive(Debug, Deserialize)]
@@ -541,6 +545,30 @@ impl Scenario {
                 start: c.finite_n("trajectory.start_m", start_m)?,
                 velocity: c.finite_n("trajectory.velocity_m_s", velocity_m_s)?,
             },
+            RawTrajectory::Waypoints {
+                points_m,
+                speed_m_s,
+            } => {
+                let max = gecko_control::trajectory::MAX_WAYPOINTS;
+                if !(2..=max).contains(&points_m.len()) {
+                    return Err(c.fail(
+                        "trajectory.points_m",
+                        format!("{} point(s)", points_m.len()),
+                        &format!("must have 2 to {max} points [y, z]"),
+                    ));
+                }
+                for (i, pt) in points_m.iter().enumerate() {
+                    c.finite_n(&format!("trajectory.points_m[{i}]"), *pt)?;
+                }
+                let speed = c.positive("trajectory.speed_m_s", speed_m_s)?;
+                Trajectory::waypoints(&points_m, speed).map_err(|e| {
+                    c.fail(
+                        "trajectory.points_m",
+                        format!("{points_m:?}"),
+                        &e.to_string(),
+                    )
+                })?
+            }
         };
 
         let ri = &raw.initial;
