@@ -6,6 +6,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 
+mod hil;
 mod run;
 mod status;
 mod sweep;
@@ -69,6 +70,32 @@ enum Command {
         /// Skip the PNG plots.
         #[arg(long)]
         no_plots: bool,
+    },
+    /// Hardware-in-the-loop over MAVLink: gecko-sim-autopilot (the plant behind a MAVLink
+    /// link), gecko-bridge and the controller as processes; writes what `run` writes plus the
+    /// MAVLink hop's latency and link counters in summary.json.
+    Hil {
+        /// Scenario config with a [mavlink] table, e.g. configs/hil-udp.toml.
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory (created if missing).
+        #[arg(long, default_value = "out/hil")]
+        out: PathBuf,
+        /// Service-name prefix (default: gecko-hil-<pid>, so runs never meet).
+        #[arg(long)]
+        prefix: Option<String>,
+        /// Override the config's safety filter.
+        #[arg(long, value_enum)]
+        filter: Option<Filter>,
+        /// Skip the PNG plots.
+        #[arg(long)]
+        no_plots: bool,
+        /// (test only) SIGKILL the controller at this simulated time [s].
+        #[arg(long, hide = true)]
+        kill_controller_at_s: Option<f64>,
+        /// (test only) SIGKILL the bridge at this simulated time [s].
+        #[arg(long, hide = true)]
+        kill_bridge_at_s: Option<f64>,
     },
     /// The 1 kHz controller process (what `run` and the systemd unit start).
     Controller {
@@ -301,6 +328,41 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 started.elapsed().as_secs_f64(),
                 rec.states.len(),
                 rec.commands.len()
+            );
+            println!("{}", gecko_sim::describe(&summary));
+            println!("wrote {}", out.display());
+            Ok(if gecko_sim::is_safe(&summary) {
+                std::process::ExitCode::SUCCESS
+            } else {
+                std::process::ExitCode::from(1)
+            })
+        }
+        Command::Hil {
+            config,
+            out,
+            prefix,
+            filter,
+            no_plots,
+            kill_controller_at_s,
+            kill_bridge_at_s,
+        } => {
+            let scenario = load_with_filter(&config, filter)?;
+            let args = hil::HilArgs {
+                config: config.clone(),
+                out: out.clone(),
+                prefix: prefix.unwrap_or_else(|| format!("gecko-hil-{}", std::process::id())),
+                filter: filter.map(Filter::name),
+                no_plots,
+                kill_controller_at_s,
+                kill_bridge_at_s,
+            };
+            let started = Instant::now();
+            let summary = hil::run(&args, &scenario)?;
+            println!(
+                "{} ({}, HIL over MAVLink): {:.3} s wall",
+                scenario.name,
+                config.display(),
+                started.elapsed().as_secs_f64(),
             );
             println!("{}", gecko_sim::describe(&summary));
             println!("wrote {}", out.display());

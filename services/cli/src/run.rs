@@ -66,7 +66,8 @@ fn spawn(exe: &Path, role: &str, args: &RunArgs, extra: &[&str]) -> Result<Child
         .with_context(|| format!("cannot start {} {role}", exe.display()))
 }
 
-fn terminate(child: &mut Child, name: &str) {
+/// Stops a child with SIGTERM (SIGKILL after 3 s).
+pub fn terminate(child: &mut Child, name: &str) {
     if !gecko_msgs::process::terminate(child, Duration::from_secs(3)) {
         tracing::warn!("{name} did not stop on SIGTERM within 3 s: killed");
     }
@@ -256,7 +257,8 @@ pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
     rows
 }
 
-fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
+/// p50, p99, p999 and max of a histogram of nanoseconds, in microseconds.
+pub fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
     let us = |v: u64| v as f64 / 1000.0;
     if h.is_empty() {
         return json!({"n": 0, "p50": null, "p99": null, "p999": null, "max": null});
@@ -314,8 +316,20 @@ pub fn latency(rec: &Recording) -> Result<serde_json::Value> {
 
 /// Writes trace.csv, summary.json (with latency) and plots; returns the summary.
 pub fn write(args: &RunArgs, scenario: &Scenario, rec: &Recording) -> Result<Summary> {
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let extra = vec![("latency".to_string(), latency(rec)?)];
+    write_outputs(&args.out, args.no_plots, scenario, rec, extra)
+}
+
+/// Writes trace.csv, summary.json (the summary and the `extra` objects) and plots of a
+/// recorded run; returns the summary.
+pub fn write_outputs(
+    out: &Path,
+    no_plots: bool,
+    scenario: &Scenario,
+    rec: &Recording,
+    extra: Vec<(String, serde_json::Value)>,
+) -> Result<Summary> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let rows = trace(rec, scenario);
     let detached = rows.last().is_some_and(|r| r.truth.detached);
     let slack_ticks = rows
@@ -330,17 +344,19 @@ pub fn write(args: &RunArgs, scenario: &Scenario, rec: &Recording) -> Result<Sum
         detached,
         slack_ticks,
     );
-    gecko_sim::trace::write_csv(&args.out.join("trace.csv"), &rows)?;
+    gecko_sim::trace::write_csv(&out.join("trace.csv"), &rows)?;
     let mut value = serde_json::to_value(&summary)?;
     if let Some(obj) = value.as_object_mut() {
-        obj.insert("latency".into(), latency(rec)?);
+        for (k, v) in extra {
+            obj.insert(k, v);
+        }
     }
     std::fs::write(
-        args.out.join("summary.json"),
+        out.join("summary.json"),
         serde_json::to_string_pretty(&value)? + "\n",
     )?;
-    if !args.no_plots {
-        gecko_sim::plot::write_plots(&args.out, &rows, &scenario.controller.obstacles)?;
+    if !no_plots {
+        gecko_sim::plot::write_plots(out, &rows, &scenario.controller.obstacles)?;
     }
     Ok(summary)
 }

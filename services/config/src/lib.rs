@@ -11,6 +11,10 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod mavlink;
+
+pub use mavlink::{LinkAddress, MavlinkParams};
+
 use serde::Deserialize;
 
 use gecko_control::{
@@ -76,6 +80,8 @@ struct RawFile {
     sim: RawSim,
     #[serde(default)]
     realtime: RawRealtime,
+    #[serde(default)]
+    mavlink: Option<mavlink::RawMavlink>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -332,6 +338,8 @@ pub struct Scenario {
     pub warnings: Vec<String>,
     /// Real-time settings of the processes.
     pub realtime: RealtimeParams,
+    /// The MAVLink link (bridge and sim-autopilot), if the file has a `[mavlink]` table.
+    pub mavlink: Option<MavlinkParams>,
 }
 
 struct Checker<'a> {
@@ -625,6 +633,10 @@ impl Scenario {
             },
             warnings,
             realtime: realtime(&c, &raw.realtime)?,
+            mavlink: match &raw.mavlink {
+                Some(m) => Some(mavlink::validate(&c, m, rate_hz, file)?),
+                None => None,
+            },
         })
     }
 }

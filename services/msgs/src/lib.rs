@@ -157,6 +157,8 @@ pub mod node_kind {
     pub const PLANT: u8 = 2;
     /// The MAVLink bridge.
     pub const BRIDGE: u8 = 3;
+    /// The simulated autopilot of a HIL run.
+    pub const SIM_AUTOPILOT: u8 = 4;
 }
 
 /// A process's run state.
@@ -208,6 +210,61 @@ pub struct HealthSample {
     pub last_seq: u64,
 }
 
+/// Link state of the MAVLink bridge.
+pub mod link_state {
+    /// No autopilot heartbeat yet.
+    pub const WAITING: u8 = 0;
+    /// Autopilot heartbeats arrive.
+    pub const UP: u8 = 1;
+    /// No autopilot heartbeat for the configured limit: the bridge withholds the state.
+    pub const LOST: u8 = 2;
+}
+
+/// The MAVLink bridge's link health, published at 10 Hz on `<prefix>/link`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gecko::LinkSample")]
+pub struct LinkSample {
+    /// Sample time [ns].
+    pub stamp_ns: u64,
+    /// Frames received that passed CRC (and signature, when signing is on).
+    pub frames_ok: u64,
+    /// Frames whose CRC did not match.
+    pub crc_errors: u64,
+    /// Frames with a message id outside the dialect.
+    pub unknown_ids: u64,
+    /// Frames lost, from gaps in the sender's sequence numbers.
+    pub seq_lost: u64,
+    /// Frames refused by signing (unsigned, wrong key, or replayed).
+    pub signature_failures: u64,
+    /// Frames that decoded but whose values were refused (not finite, out of range).
+    pub rejected: u64,
+    /// Commands sent to the autopilot.
+    pub commands_sent: u64,
+    /// Commands whose values had to be clamped to the actuator limits.
+    pub clamped: u64,
+    /// Holds sent by the bridge itself because the controller's command went stale.
+    pub hold_sent: u64,
+    /// Transitions into "command stale".
+    pub command_stale_events: u64,
+    /// When the newest "command stale" began [ns] (0: never).
+    pub command_stale_since_ns: u64,
+    /// Transitions into [`link_state::LOST`].
+    pub link_lost_events: u64,
+    /// State samples published.
+    pub states_published: u64,
+    /// Newest TIMESYNC round trip [ns] (0: none yet).
+    pub timesync_rtt_ns: u64,
+    /// Newest TIMESYNC clock offset, the autopilot's clock minus ours [ns].
+    pub timesync_offset_ns: i64,
+    /// [`link_state`].
+    pub link: u8,
+    /// Heartbeats are being sent (the controller is alive and fresh).
+    pub heartbeat_on: u8,
+    /// Padding.
+    pub _pad: [u8; 6],
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -219,6 +276,7 @@ mod tests {
         assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 13 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
+        assert_eq!(std::mem::size_of::<LinkSample>(), 16 * 8 + 8);
     }
 
     #[test]

@@ -14,6 +14,8 @@ pub enum Topic {
     Truth,
     /// [`crate::HealthSample`], from every process.
     Health,
+    /// [`crate::LinkSample`], from the MAVLink bridge.
+    Link,
 }
 
 impl Topic {
@@ -24,6 +26,7 @@ impl Topic {
             Topic::Command => "command",
             Topic::Truth => "truth",
             Topic::Health => "health",
+            Topic::Link => "link",
         }
     }
 }

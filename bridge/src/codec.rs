@@ -1,0 +1,461 @@
+//! MAVLink 2 framing with counters: the receive path that turns untrusted bytes into
+//! messages, and the send path that numbers and (optionally) signs frames.
+//!
+//! The mavlink crate's own readers drop bad frames silently; the bridge must count what it
+//! drops (CRC errors, unknown ids, lost frames, signature failures), so it scans the bytes
+//! itself and leaves everything else to the crate: header fields, CRC with the dialect's
+//! extra CRC, signature checks (with replay protection) and payload decoding.
+//!
+//! Nothing here allocates per frame: the scan buffer is allocated once, and decoded messages
+//! live on the stack. (The crate's signing state keeps one map entry per signed stream.)
+
+use mavlink::dialects::common::MavMessage;
+use mavlink::{
+    MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, SigningConfig, SigningData,
+};
+
+/// MAVLink 2's start-of-frame marker.
+pub const STX_V2: u8 = 0xFD;
+/// The largest MAVLink 2 frame: marker, 9-byte header, 255-byte payload, CRC, signature.
+pub const MAX_FRAME: usize = 1 + 9 + 255 + 2 + 13;
+const HEADER: usize = 10;
+const SIGNATURE: usize = 13;
+const IFLAG_SIGNED: u8 = 0x01;
+
+/// What the receive path counted. Every byte that arrives ends in exactly one of: a good
+/// frame, a counted bad frame, or `junk_bytes`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RxCounters {
+    /// Frames that passed CRC (and signature) and decoded.
+    pub frames_ok: u64,
+    /// Frames whose CRC did not match.
+    pub crc_errors: u64,
+    /// Frames with a message id outside the dialect.
+    pub unknown_ids: u64,
+    /// Frames with incompatibility flags other than "signed" (not MAVLink 2 as we speak it).
+    pub bad_flags: u64,
+    /// Frames refused by signing: unsigned, wrongly signed or replayed.
+    pub signature_failures: u64,
+    /// Frames that passed CRC but whose payload did not decode (e.g. a bad enum value).
+    pub decode_errors: u64,
+    /// Frames cut short at the end of a datagram.
+    pub truncated: u64,
+    /// Frames lost, from gaps in each sender's sequence numbers.
+    pub seq_lost: u64,
+    /// Bytes outside any frame (noise, MAVLink 1, or the rest of a refused candidate).
+    pub junk_bytes: u64,
+}
+
+/// A decoded frame.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    /// Sender and sequence number.
+    pub header: MavHeader,
+    /// Whether it carried a valid signature.
+    pub signed: bool,
+    /// The message.
+    pub message: MavMessage,
+}
+
+/// Senders whose sequence numbers are tracked (the bridge talks to one autopilot; a few
+/// more components on the same link are tolerated, beyond that gaps are not counted).
+const TRACKED_SENDERS: usize = 8;
+
+/// The receive path.
+pub struct Decoder {
+    buf: Box<[u8]>,
+    len: usize,
+    signing: Option<SigningData>,
+    last_seq: [Option<(u32, u8, u8)>; TRACKED_SENDERS],
+    raw: Box<MAVLinkV2MessageRaw>,
+    /// What was counted so far.
+    pub counters: RxCounters,
+}
+
+impl Decoder {
+    /// A decoder; with a key, only frames signed with it are accepted (unsigned ones are
+    /// refused and counted).
+    pub fn new(key: Option<[u8; 32]>) -> Self {
+        Decoder {
+            buf: vec![0; 4 * MAX_FRAME].into_boxed_slice(),
+            len: 0,
+            signing: key.map(|k| SigningData::from_config(SigningConfig::new(k, 0, false, false))),
+            last_seq: [None; TRACKED_SENDERS],
+            raw: Box::new(MAVLinkV2MessageRaw::new()),
+            counters: RxCounters::default(),
+        }
+    }
+
+    /// Feeds bytes from a stream (serial): a frame may be split over calls.
+    pub fn push_stream(&mut self, mut bytes: &[u8], on_frame: &mut impl FnMut(Frame)) {
+        while !bytes.is_empty() {
+            let room = self.buf.len() - self.len;
+            let n = room.min(bytes.len());
+            self.buf[self.len..self.len + n].copy_from_slice(&bytes[..n]);
+            self.len += n;
+            bytes = &bytes[n..];
+            self.scan(on_frame);
+            if self.len == self.buf.len() {
+                // Cannot happen: after a scan less than one frame remains. Stay safe anyway.
+                self.counters.junk_bytes += self.len as u64;
+                self.len = 0;
+            }
+        }
+    }
+
+    /// Feeds one datagram (UDP): frames never span datagrams, so what is left at its end
+    /// is a truncated frame.
+    pub fn push_datagram(&mut self, bytes: &[u8], on_frame: &mut impl FnMut(Frame)) {
+        self.push_stream(bytes, on_frame);
+        if self.len > 0 {
+            if self.buf[0] == STX_V2 {
+                self.counters.truncated += 1;
+                self.counters.junk_bytes += self.len as u64 - 1;
+            } else {
+                self.counters.junk_bytes += self.len as u64;
+            }
+            self.len = 0;
+        }
+    }
+
+    /// Decodes every complete frame in the buffer and keeps the incomplete rest.
+    fn scan(&mut self, on_frame: &mut impl FnMut(Frame)) {
+        let mut pos = 0;
+        loop {
+            // Resynchronise on the next marker.
+            match self.buf[pos..self.len].iter().position(|&b| b == STX_V2) {
+                Some(i) => {
+                    self.counters.junk_bytes += i as u64;
+                    pos += i;
+                }
+                None => {
+                    self.counters.junk_bytes += (self.len - pos) as u64;
+                    pos = self.len;
+                    break;
+                }
+            }
+            let avail = self.len - pos;
+            if avail < HEADER {
+                break;
+            }
+            let payload_len = self.buf[pos + 1] as usize;
+            let flags = self.buf[pos + 2];
+            let signed = flags & IFLAG_SIGNED != 0;
+            let frame_len = HEADER + payload_len + 2 + if signed { SIGNATURE } else { 0 };
+            if flags & !IFLAG_SIGNED != 0 {
+                self.counters.bad_flags += 1;
+                self.counters.junk_bytes += 1;
+                pos += 1;
+                continue;
+            }
+            if avail < frame_len {
+                break;
+            }
+            let candidate = &self.buf[pos..pos + frame_len];
+            let raw = &mut *self.raw;
+            raw.as_mut_slice()[..frame_len].copy_from_slice(candidate);
+            let id = raw.message_id();
+            if MavMessage::default_message_from_id(id).is_none() {
+                // Without the dialect's extra CRC the frame cannot be checked: it may be
+                // noise, so only its marker is consumed.
+                self.counters.unknown_ids += 1;
+                self.counters.junk_bytes += 1;
+                pos += 1;
+                continue;
+            }
+            if !raw.has_valid_crc::<MavMessage>() {
+                self.counters.crc_errors += 1;
+                self.counters.junk_bytes += 1;
+                pos += 1;
+                continue;
+            }
+            // A real frame from here on: it is consumed whole, whatever happens to it.
+            pos += frame_len;
+            if let Some(signing) = &self.signing {
+                if !signing.verify_signature(raw) {
+                    self.counters.signature_failures += 1;
+                    continue;
+                }
+            }
+            let header = MavHeader {
+                sequence: raw.sequence(),
+                system_id: raw.system_id(),
+                component_id: raw.component_id(),
+            };
+            count_gap(&mut self.last_seq, &mut self.counters, &header);
+            match MavMessage::parse(MavlinkVersion::V2, id, raw.payload()) {
+                Ok(message) => {
+                    self.counters.frames_ok += 1;
+                    on_frame(Frame {
+                        header,
+                        signed: signed && self.signing.is_some(),
+                        message,
+                    });
+                }
+                Err(_) => self.counters.decode_errors += 1,
+            }
+        }
+        self.buf.copy_within(pos..self.len, 0);
+        self.len -= pos;
+    }
+}
+
+fn count_gap(
+    last_seq: &mut [Option<(u32, u8, u8)>; TRACKED_SENDERS],
+    counters: &mut RxCounters,
+    h: &MavHeader,
+) {
+    let key = (h.system_id, h.component_id);
+    for slot in last_seq.iter_mut() {
+        match slot {
+            Some((sys, comp, last)) if (*sys, *comp) == key => {
+                let gap = h.sequence.wrapping_sub(*last).wrapping_sub(1);
+                // A gap of 255 is a repeat or reordering, not 255 lost frames.
+                if gap != 255 {
+                    counters.seq_lost += u64::from(gap);
+                }
+                *last = h.sequence;
+                return;
+            }
+            None => {
+                *slot = Some((key.0, key.1, h.sequence));
+                return;
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The send path: numbers frames and signs them when a key is given.
+pub struct Encoder {
+    system_id: u8,
+    component_id: u8,
+    sequence: u8,
+    signing: Option<SigningData>,
+    raw: Box<MAVLinkV2MessageRaw>,
+}
+
+impl Encoder {
+    /// An encoder for frames from (`system_id`, `component_id`).
+    pub fn new(system_id: u8, component_id: u8, key: Option<[u8; 32]>, link_id: u8) -> Self {
+        Encoder {
+            system_id,
+            component_id,
+            sequence: 0,
+            signing: key
+                .map(|k| SigningData::from_config(SigningConfig::new(k, link_id, true, false))),
+            raw: Box::new(MAVLinkV2MessageRaw::new()),
+        }
+    }
+
+    /// Serialises (and signs) the next frame; the slice is valid until the next call.
+    pub fn encode(&mut self, message: &MavMessage) -> &[u8] {
+        let header = MavHeader {
+            system_id: self.system_id.into(),
+            component_id: self.component_id,
+            sequence: self.sequence,
+        };
+        self.sequence = self.sequence.wrapping_add(1);
+        let raw = &mut *self.raw;
+        match &self.signing {
+            Some(signing) => {
+                raw.serialize_message_for_signing(header, message);
+                signing.sign_message(raw);
+            }
+            None => raw.serialize_message(header, message),
+        }
+        raw.raw_bytes()
+    }
+
+    /// Whether frames are signed.
+    pub fn signs(&self) -> bool {
+        self.signing.is_some()
+    }
+}
+
+/// The largest size of a SET_ACTUATOR_CONTROL_TARGET frame [bytes]: 10 header + 43 payload
+/// + 2 CRC, and 13 more when signed. Used for the serial link's budget.
+pub fn actuator_frame_bytes(signed: bool) -> usize {
+    let payload = mavlink::dialects::common::SET_ACTUATOR_CONTROL_TARGET_DATA::ENCODED_LEN;
+    HEADER + payload + 2 + if signed { SIGNATURE } else { 0 }
+}
+
+/// The largest size of one state update (ATTITUDE_QUATERNION + LOCAL_POSITION_NED) [bytes].
+pub fn state_frames_bytes(signed: bool) -> usize {
+    let extra = 2 + if signed { SIGNATURE } else { 0 };
+    let att = mavlink::dialects::common::ATTITUDE_QUATERNION_DATA::ENCODED_LEN;
+    let pos = mavlink::dialects::common::LOCAL_POSITION_NED_DATA::ENCODED_LEN;
+    2 * (HEADER + extra) + att + pos
+}
+
+/// Checks that a serial link of `baud` (8N1: 10 bits a byte) carries `frames_per_s` frames of
+/// `frame_bytes`, with 10 % left for heartbeats and TIMESYNC.
+pub fn check_serial_budget(
+    baud: u32,
+    frames_per_s: f64,
+    frame_bytes: usize,
+    what: &str,
+) -> Result<(), String> {
+    let bytes_per_s = f64::from(baud) / 10.0;
+    let need = frames_per_s * frame_bytes as f64;
+    if need <= 0.9 * bytes_per_s {
+        Ok(())
+    } else {
+        let max_rate = 0.9 * bytes_per_s / frame_bytes as f64;
+        Err(format!(
+            "{baud} baud carries {bytes_per_s:.0} B/s; {what} at {frames_per_s} Hz x {frame_bytes} B needs \
+             {need:.0} B/s (+10 % for heartbeats and TIMESYNC): lower the rate to at most {:.0} Hz or raise the baud rate",
+            max_rate.floor()
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{HEARTBEAT_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA};
+
+    fn actuator(t: u64) -> MavMessage {
+        MavMessage::SET_ACTUATOR_CONTROL_TARGET(SET_ACTUATOR_CONTROL_TARGET_DATA {
+            time_usec: t,
+            controls: [0.1, -0.2, 0.3, 0.4, 0.0, 0.0, 0.0, 0.0],
+            group_mlx: 0,
+            target_system: 1,
+            target_component: 1,
+        })
+    }
+
+    fn collect(d: &mut Decoder, bytes: &[u8], datagram: bool) -> Vec<Frame> {
+        let mut out = Vec::new();
+        if datagram {
+            d.push_datagram(bytes, &mut |f| out.push(f));
+        } else {
+            d.push_stream(bytes, &mut |f| out.push(f));
+        }
+        out
+    }
+
+    #[test]
+    fn frames_round_trip_through_a_stream_split_anywhere() {
+        let mut e = Encoder::new(1, 191, None, 0);
+        let mut bytes = Vec::new();
+        for t in 0..20 {
+            bytes.extend_from_slice(e.encode(&actuator(t)));
+        }
+        for chunk in [1, 3, 7, 55, 1000] {
+            let mut d = Decoder::new(None);
+            let mut got = Vec::new();
+            for c in bytes.chunks(chunk) {
+                got.extend(collect(&mut d, c, false));
+            }
+            assert_eq!(got.len(), 20, "chunk {chunk}");
+            for (t, f) in got.iter().enumerate() {
+                assert_eq!(f.message, actuator(t as u64));
+                assert_eq!(f.header.component_id, 191);
+            }
+            assert_eq!(d.counters.frames_ok, 20);
+            assert_eq!(
+                d.counters,
+                RxCounters {
+                    frames_ok: 20,
+                    ..Default::default()
+                }
+            );
+        }
+    }
+
+    #[test]
+    fn bad_frames_are_counted_and_good_ones_still_pass() {
+        let mut e = Encoder::new(1, 1, None, 0);
+        let good = e.encode(&actuator(1)).to_vec();
+        let mut bad_crc = e.encode(&actuator(2)).to_vec();
+        let n = bad_crc.len();
+        bad_crc[n - 1] ^= 0xFF;
+        let mut unknown = e.encode(&actuator(3)).to_vec();
+        unknown[7] = 0xEE; // message id 0xEE.. not in the dialect
+        unknown[8] = 0xEE;
+        let good2 = e.encode(&actuator(4)).to_vec();
+        let mut d = Decoder::new(None);
+        let mut stream = Vec::new();
+        stream.extend_from_slice(&[0x00, 0x13, 0x37]);
+        stream.extend_from_slice(&good);
+        stream.extend_from_slice(&bad_crc);
+        stream.extend_from_slice(&unknown);
+        stream.extend_from_slice(&good[..20]); // truncated, then a good frame
+        stream.extend_from_slice(&good2);
+        let got = collect(&mut d, &stream, true);
+        assert_eq!(got.len(), 2);
+        assert_eq!(got[0].message, actuator(1));
+        assert_eq!(got[1].message, actuator(4));
+        assert!(d.counters.crc_errors >= 2, "{:?}", d.counters); // the bad CRC, the cut frame
+        assert_eq!(d.counters.unknown_ids, 1);
+        // Frames 2 and 3 never arrived as good frames: seq 0 then seq 3 is a gap of 2.
+        assert_eq!(d.counters.seq_lost, 2);
+    }
+
+    #[test]
+    fn a_datagram_cut_short_is_counted_as_truncated() {
+        let mut e = Encoder::new(1, 1, None, 0);
+        let good = e.encode(&actuator(1)).to_vec();
+        let mut d = Decoder::new(None);
+        assert!(collect(&mut d, &good[..good.len() - 3], true).is_empty());
+        assert_eq!(d.counters.truncated, 1);
+        assert_eq!(collect(&mut d, &good, true).len(), 1);
+    }
+
+    #[test]
+    fn signing_accepts_the_key_and_refuses_others_unsigned_and_replays() {
+        let key = [7u8; 32];
+        let mut signed = Encoder::new(1, 1, Some(key), 1);
+        let mut wrong = Encoder::new(1, 1, Some([8u8; 32]), 1);
+        let mut plain = Encoder::new(1, 1, None, 0);
+        let mut d = Decoder::new(Some(key));
+        let f1 = signed.encode(&actuator(1)).to_vec();
+        assert_eq!(f1.len(), actuator_frame_bytes(true));
+        let got = collect(&mut d, &f1, true);
+        assert_eq!(got.len(), 1);
+        assert!(got[0].signed);
+        assert!(collect(&mut d, wrong.encode(&actuator(2)), true).is_empty());
+        assert!(collect(&mut d, plain.encode(&actuator(3)), true).is_empty());
+        assert!(collect(&mut d, &f1, true).is_empty(), "a replay passed");
+        assert_eq!(d.counters.signature_failures, 3);
+        assert_eq!(collect(&mut d, signed.encode(&actuator(4)), true).len(), 1);
+    }
+
+    #[test]
+    fn random_bytes_never_panic_and_are_accounted_for() {
+        let mut x = 0x1234_5678_9abc_def0u64;
+        let mut d = Decoder::new(None);
+        let mut e = Encoder::new(1, 1, None, 0);
+        let mut good = 0;
+        for round in 0..2000 {
+            let mut bytes = Vec::new();
+            for _ in 0..(round % 300) {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                // Plenty of markers, so the scanner is exercised on plausible headers.
+                bytes.push(if x % 7 == 0 { STX_V2 } else { (x >> 24) as u8 });
+            }
+            if round % 3 == 0 {
+                bytes.extend_from_slice(e.encode(&actuator(round)));
+                good += 1;
+            }
+            let mut n = 0;
+            d.push_stream(&bytes, &mut |_| n += 1);
+        }
+        // Noise can swallow a good frame only by overlapping it; most must pass.
+        assert!(d.counters.frames_ok >= good * 9 / 10, "{:?}", d.counters);
+        assert!(d.counters.junk_bytes > 0);
+    }
+
+    #[test]
+    fn serial_budget_matches_the_issue_figures() {
+        assert_eq!(actuator_frame_bytes(false), 55);
+        assert_eq!(actuator_frame_bytes(true), 68);
+        assert!(check_serial_budget(921_600, 1000.0, 68, "commands").is_ok());
+        let e = check_serial_budget(57_600, 1000.0, 55, "commands").unwrap_err();
+        assert!(e.contains("at most 94 Hz"), "{e}");
+        let _ = HEARTBEAT_DATA::default();
+    }
+}

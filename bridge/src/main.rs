@@ -1,0 +1,52 @@
+//! `gecko-bridge`: the MAVLink bridge process (see the gecko_bridge library).
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Parser;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "gecko-bridge",
+    version,
+    about = "MAVLink bridge: gecko's commands to the autopilot as SET_ACTUATOR_CONTROL_TARGET, \
+             the autopilot's attitude and position back as gecko's state",
+    after_help = "The link, rates, watchdogs and signing key come from the config's [mavlink] \
+                  table (see configs/hil-udp.toml). Exit codes: 0 stopped by SIGTERM/SIGINT; \
+                  2 bad config, bad key file, a link that cannot carry the rate, or an error.\n\
+                  Logs go to stderr through tracing (RUST_LOG=debug for more)."
+)]
+struct Cli {
+    /// Config (TOML) with a [mavlink] table.
+    #[arg(long)]
+    config: PathBuf,
+    /// Service-name prefix of the stack.
+    #[arg(long, default_value = "gecko")]
+    prefix: String,
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    let scenario = gecko_config::Scenario::from_file(&cli.config)?;
+    for w in &scenario.warnings {
+        tracing::warn!("{}: {w}", cli.config.display());
+    }
+    gecko_bridge::run(&scenario, &cli.prefix)?;
+    Ok(())
+}

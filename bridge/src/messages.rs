@@ -1,0 +1,313 @@
+//! gecko's values as MAVLink messages and back: the actuator command (#139), the state
+//! messages (#31, #32), HEARTBEAT and TIMESYNC. Pure functions, shared by the bridge and the
+//! sim-autopilot so that both ends agree by construction (and pymavlink checks them from
+//! outside).
+
+use gecko_control::{ActuatorLimits, WallState};
+use mavlink::dialects::common::{
+    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA,
+    HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA, TIMESYNC_DATA,
+};
+
+use crate::frames::{torque_from_frd, torque_to_frd, NedState, WallFrame};
+
+/// The normalised actuator command of SET_ACTUATOR_CONTROL_TARGET group 0: roll, pitch, yaw
+/// torque in -1..1 and thrust in 0..1, scaled by the config's actuator limits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Normalised {
+    /// controls[0..4].
+    pub controls: [f32; 4],
+    /// Some value was outside the limits and was clamped.
+    pub clamped: bool,
+}
+
+/// The largest |torque| about forward, right, down [N m].
+fn torque_max_frd(l: &ActuatorLimits) -> [f64; 3] {
+    torque_to_frd(l.torque_max_nm).map(f64::abs)
+}
+
+/// Normalises a body torque and thrust; `None` if a value is not finite.
+pub fn normalise(thrust_n: f64, torque_nm: [f64; 3], l: &ActuatorLimits) -> Option<Normalised> {
+    if !thrust_n.is_finite() || torque_nm.iter().any(|t| !t.is_finite()) {
+        return None;
+    }
+    let frd = torque_to_frd(torque_nm);
+    let max = torque_max_frd(l);
+    let mut clamped = false;
+    let mut clamp = |v: f64, lo: f64, hi: f64| {
+        if v < lo || v > hi {
+            clamped = true;
+        }
+        v.clamp(lo, hi) as f32
+    };
+    let controls = [
+        clamp(frd[0] / max[0], -1.0, 1.0),
+        clamp(frd[1] / max[1], -1.0, 1.0),
+        clamp(frd[2] / max[2], -1.0, 1.0),
+        clamp(thrust_n / l.thrust_max_n, 0.0, 1.0),
+    ];
+    Some(Normalised { controls, clamped })
+}
+
+/// The thrust [N] and body torque [N m] of a received group-0 command; `None` when a value
+/// is not finite or outside its normalised range (refused, not clamped: it came from outside).
+pub fn denormalise(controls: &[f32; 8], l: &ActuatorLimits) -> Option<(f64, [f64; 3])> {
+    let c = controls.map(f64::from);
+    if c.iter().any(|v| !v.is_finite())
+        || c[..3].iter().any(|v| v.abs() > 1.0)
+        || !(0.0..=1.0).contains(&c[3])
+    {
+        return None;
+    }
+    let max = torque_max_frd(l);
+    let frd = [c[0] * max[0], c[1] * max[1], c[2] * max[2]];
+    Some((c[3] * l.thrust_max_n, torque_from_frd(frd)))
+}
+
+/// SET_ACTUATOR_CONTROL_TARGET (#139), group 0. `time_usec` carries the autopilot's time of
+/// the state the command answers, so the autopilot can measure the round trip.
+pub fn actuator_message(
+    n: &Normalised,
+    time_usec: u64,
+    target_system: u8,
+    target_component: u8,
+) -> MavMessage {
+    let mut controls = [0f32; 8];
+    controls[..4].copy_from_slice(&n.controls);
+    MavMessage::SET_ACTUATOR_CONTROL_TARGET(SET_ACTUATOR_CONTROL_TARGET_DATA {
+        time_usec,
+        controls,
+        group_mlx: 0,
+        target_system,
+        target_component,
+    })
+}
+
+/// The two state messages for one autopilot sample at `time_boot_ms`.
+pub fn state_messages(
+    frame: &WallFrame,
+    x: &WallState,
+    time_boot_ms: u32,
+) -> (MavMessage, MavMessage) {
+    let n = frame.to_ned(x);
+    let att = ATTITUDE_QUATERNION_DATA {
+        time_boot_ms,
+        q1: n.q[0] as f32,
+        q2: n.q[1] as f32,
+        q3: n.q[2] as f32,
+        q4: n.q[3] as f32,
+        rollspeed: n.rates[0] as f32,
+        pitchspeed: n.rates[1] as f32,
+        yawspeed: n.rates[2] as f32,
+        repr_offset_q: [0.0; 4],
+    };
+    let pos = LOCAL_POSITION_NED_DATA {
+        time_boot_ms,
+        x: n.position[0] as f32,
+        y: n.position[1] as f32,
+        z: n.position[2] as f32,
+        vx: n.velocity[0] as f32,
+        vy: n.velocity[1] as f32,
+        vz: n.velocity[2] as f32,
+    };
+    (
+        MavMessage::ATTITUDE_QUATERNION(att),
+        MavMessage::LOCAL_POSITION_NED(pos),
+    )
+}
+
+/// The wall state of a pair of state messages; `None` if a value is not finite or the
+/// quaternion is not a rotation (|q| off 1 by more than 1e-3).
+pub fn wall_state(
+    frame: &WallFrame,
+    att: &ATTITUDE_QUATERNION_DATA,
+    pos: &LOCAL_POSITION_NED_DATA,
+) -> Option<WallState> {
+    let q = [att.q1, att.q2, att.q3, att.q4].map(f64::from);
+    let n = NedState {
+        position: [pos.x, pos.y, pos.z].map(f64::from),
+        velocity: [pos.vx, pos.vy, pos.vz].map(f64::from),
+        q,
+        rates: [att.rollspeed, att.pitchspeed, att.yawspeed].map(f64::from),
+    };
+    let all = n
+        .position
+        .iter()
+        .chain(&n.velocity)
+        .chain(&n.q)
+        .chain(&n.rates);
+    if all.clone().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if (norm - 1.0).abs() > 1e-3 {
+        return None;
+    }
+    let x = frame.to_wall(&n);
+    x.is_finite().then_some(x)
+}
+
+/// HEARTBEAT of the bridge: an onboard controller, not an autopilot.
+pub fn bridge_heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+/// HEARTBEAT of the sim-autopilot; its system status is CRITICAL while its offboard-loss
+/// failsafe holds (as PX4 reports a failsafe).
+pub fn autopilot_heartbeat(failsafe: bool) -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_GENERIC,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+        system_status: if failsafe {
+            MavState::MAV_STATE_CRITICAL
+        } else {
+            MavState::MAV_STATE_ACTIVE
+        },
+        mavlink_version: 3,
+    })
+}
+
+/// A TIMESYNC request (tc1 = 0) stamped with our clock [ns].
+pub fn timesync_request(now_ns: i64, target_system: u8, target_component: u8) -> MavMessage {
+    MavMessage::TIMESYNC(TIMESYNC_DATA {
+        tc1: 0,
+        ts1: now_ns,
+        target_system,
+        target_component,
+    })
+}
+
+/// The answer to a TIMESYNC request: our clock in tc1, the request's stamp in ts1.
+pub fn timesync_answer(request: &TIMESYNC_DATA, now_ns: i64, sys: u8, comp: u8) -> MavMessage {
+    MavMessage::TIMESYNC(TIMESYNC_DATA {
+        tc1: now_ns,
+        ts1: request.ts1,
+        target_system: sys,
+        target_component: comp,
+    })
+}
+
+/// Round trip and offset (their clock minus ours) of a TIMESYNC answer received at `now_ns`.
+pub fn timesync_result(answer: &TIMESYNC_DATA, now_ns: i64) -> Option<(u64, i64)> {
+    let rtt = now_ns.checked_sub(answer.ts1)?;
+    if rtt < 0 {
+        return None;
+    }
+    let mid = answer.ts1 + rtt / 2;
+    Some((rtt as u64, answer.tc1 - mid))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> ActuatorLimits {
+        ActuatorLimits {
+            thrust_min_n: 0.0,
+            thrust_max_n: 20.0,
+            torque_max_nm: [0.5, 0.4, 0.3],
+        }
+    }
+
+    #[test]
+    fn commands_survive_normalisation_to_f32_precision() {
+        let l = limits();
+        let (f, tau) = (7.5, [0.1, -0.2, 0.25]);
+        let n = normalise(f, tau, &l).unwrap();
+        assert!(!n.clamped);
+        // roll = torque about b3 / 0.3, pitch about b2 / 0.4, yaw about -b1 / 0.5.
+        assert!((n.controls[0] - 0.25 / 0.3).abs() < 1e-6);
+        assert!((n.controls[1] + 0.2 / 0.4).abs() < 1e-6);
+        assert!((n.controls[2] + 0.1 / 0.5).abs() < 1e-6);
+        assert!((n.controls[3] - 7.5 / 20.0).abs() < 1e-6);
+        let mut c = [0f32; 8];
+        c[..4].copy_from_slice(&n.controls);
+        let (f2, tau2) = denormalise(&c, &l).unwrap();
+        assert!((f2 - f).abs() < 1e-5);
+        for i in 0..3 {
+            assert!((tau2[i] - tau[i]).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn out_of_range_commands_are_clamped_on_send_and_refused_on_receipt() {
+        let l = limits();
+        let n = normalise(25.0, [0.0, 0.0, -1.0], &l).unwrap();
+        assert!(n.clamped);
+        assert_eq!(n.controls[3], 1.0);
+        assert_eq!(n.controls[0], -1.0);
+        assert!(normalise(f64::NAN, [0.0; 3], &l).is_none());
+        let mut c = [0f32; 8];
+        c[0] = 1.5;
+        assert!(denormalise(&c, &l).is_none());
+        c[0] = 0.0;
+        c[3] = -0.1;
+        assert!(denormalise(&c, &l).is_none());
+        c[3] = f32::NAN;
+        assert!(denormalise(&c, &l).is_none());
+    }
+
+    #[test]
+    fn state_messages_carry_the_wall_state() {
+        let f = WallFrame::new(1.0);
+        let x = WallState {
+            y: 0.3,
+            z: 1.2,
+            y_dot: -0.1,
+            z_dot: 0.2,
+            beta: 0.5,
+            gamma: 0.26,
+            beta_dot: 0.3,
+            gamma_dot: -0.05,
+        };
+        let (a, p) = state_messages(&f, &x, 42);
+        let (MavMessage::ATTITUDE_QUATERNION(a), MavMessage::LOCAL_POSITION_NED(p)) = (a, p) else {
+            panic!("wrong messages");
+        };
+        let back = wall_state(&f, &a, &p).unwrap();
+        for (u, v) in [
+            (x.y, back.y),
+            (x.z, back.z),
+            (x.y_dot, back.y_dot),
+            (x.z_dot, back.z_dot),
+            (x.beta, back.beta),
+            (x.gamma, back.gamma),
+            (x.beta_dot, back.beta_dot),
+            (x.gamma_dot, back.gamma_dot),
+        ] {
+            assert!((u - v).abs() < 1e-6, "{u} {v}");
+        }
+        let mut bad = a.clone();
+        bad.q1 = 2.0;
+        assert!(wall_state(&f, &bad, &p).is_none());
+        let mut bad = p.clone();
+        bad.vx = f32::INFINITY;
+        assert!(wall_state(&f, &a, &bad).is_none());
+    }
+
+    #[test]
+    fn timesync_gives_round_trip_and_offset() {
+        let req = TIMESYNC_DATA {
+            tc1: 0,
+            ts1: 1_000,
+            ..Default::default()
+        };
+        let MavMessage::TIMESYNC(ans) = timesync_answer(&req, 5_600, 1, 1) else {
+            panic!()
+        };
+        // Sent at 1000, answered at their 5600, back at 1200: rtt 200, their clock is
+        // 5600 at our 1100: offset 4500.
+        assert_eq!(timesync_result(&ans, 1_200), Some((200, 4_500)));
+        assert_eq!(timesync_result(&ans, 900), None);
+    }
+}

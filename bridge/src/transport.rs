@@ -1,0 +1,239 @@
+//! The byte links under MAVLink: UDP (`udpin:`, `udpout:`), a serial port (the serialport
+//! crate), and a pseudo-terminal that the sim-autopilot creates to stand in for its UART.
+//!
+//! Every operation is non-blocking: `recv` returns `None` when nothing is there, and `send`
+//! drops a frame (the caller counts it) rather than wait for a full buffer.
+
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::os::fd::OwnedFd;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use gecko_config::LinkAddress;
+
+/// Why a link could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// The address did not resolve or could not be bound.
+    #[error("{link}: {reason}")]
+    Open {
+        /// The link as configured.
+        link: String,
+        /// What went wrong.
+        reason: String,
+    },
+}
+
+fn open_err(link: &LinkAddress, reason: impl std::fmt::Display) -> LinkError {
+    LinkError::Open {
+        link: link.to_string(),
+        reason: reason.to_string(),
+    }
+}
+
+/// An open link.
+pub enum Link {
+    /// A UDP socket; `peer` is where frames go (fixed for udpout, the last sender for udpin).
+    Udp {
+        /// The socket (non-blocking).
+        socket: UdpSocket,
+        /// Where to send.
+        peer: Option<SocketAddr>,
+        /// udpin: follow the sender of the newest datagram.
+        follow_sender: bool,
+    },
+    /// A serial port.
+    Serial(Box<dyn serialport::SerialPort>),
+    /// The master side of a pseudo-terminal; its slave is linked at `path`.
+    Pty {
+        /// The master (non-blocking).
+        master: std::fs::File,
+        /// Held open so that the master never reads EIO while the bridge reconnects.
+        _slave: OwnedFd,
+        /// The symlink to the slave, removed on drop.
+        path: PathBuf,
+    },
+}
+
+/// The outcome of a send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sent {
+    /// Written whole.
+    Ok,
+    /// Nobody to send to yet (udpin before the first datagram) or the buffer is full.
+    Dropped,
+}
+
+impl Link {
+    /// Opens a link.
+    pub fn open(addr: &LinkAddress) -> Result<Link, LinkError> {
+        match addr {
+            LinkAddress::UdpIn(a) => {
+                let socket = UdpSocket::bind(a.as_str()).map_err(|e| open_err(addr, e))?;
+                enlarge_buffers(&socket);
+                socket
+                    .set_nonblocking(true)
+                    .map_err(|e| open_err(addr, e))?;
+                Ok(Link::Udp {
+                    socket,
+                    peer: None,
+                    follow_sender: true,
+                })
+            }
+            LinkAddress::UdpOut(a) => {
+                let peer = a
+                    .to_socket_addrs()
+                    .map_err(|e| open_err(addr, e))?
+                    .next()
+                    .ok_or_else(|| open_err(addr, "resolves to no address"))?;
+                let local = if peer.is_ipv4() {
+                    "0.0.0.0:0"
+                } else {
+                    "[::]:0"
+                };
+                let socket = UdpSocket::bind(local).map_err(|e| open_err(addr, e))?;
+                enlarge_buffers(&socket);
+                socket
+                    .set_nonblocking(true)
+                    .map_err(|e| open_err(addr, e))?;
+                Ok(Link::Udp {
+                    socket,
+                    peer: Some(peer),
+                    follow_sender: false,
+                })
+            }
+            LinkAddress::Serial { path, baud } => {
+                let port = serialport::new(path.to_string_lossy(), *baud)
+                    .data_bits(serialport::DataBits::Eight)
+                    .parity(serialport::Parity::None)
+                    .stop_bits(serialport::StopBits::One)
+                    .flow_control(serialport::FlowControl::None)
+                    .timeout(Duration::from_millis(1))
+                    .open()
+                    .map_err(|e| open_err(addr, e))?;
+                Ok(Link::Serial(port))
+            }
+            LinkAddress::Pty(path) => open_pty(path).map_err(|e| open_err(addr, e)),
+        }
+    }
+
+    /// Whether frames arrive one datagram at a time (UDP) or as a byte stream.
+    pub fn is_datagram(&self) -> bool {
+        matches!(self, Link::Udp { .. })
+    }
+
+    /// Reads what is there, without waiting.
+    pub fn recv(&mut self, buf: &mut [u8]) -> std::io::Result<Option<usize>> {
+        let r = match self {
+            Link::Udp {
+                socket,
+                peer,
+                follow_sender,
+            } => match socket.recv_from(buf) {
+                Ok((n, from)) => {
+                    if *follow_sender {
+                        *peer = Some(from);
+                    }
+                    Ok(n)
+                }
+                Err(e) => Err(e),
+            },
+            Link::Serial(port) => match port.bytes_to_read() {
+                Ok(0) => return Ok(None),
+                Ok(_) => port.read(buf),
+                Err(e) => Err(std::io::Error::other(e)),
+            },
+            Link::Pty { master, .. } => master.read(buf),
+        };
+        match r {
+            Ok(0) if !self.is_datagram() => Ok(None),
+            Ok(n) => Ok(Some(n)),
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => Ok(None),
+            // A UDP peer that went away shows up as a refused datagram: not our error.
+            Err(e) if e.kind() == ErrorKind::ConnectionRefused => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Sends one frame.
+    pub fn send(&mut self, frame: &[u8]) -> std::io::Result<Sent> {
+        let r = match self {
+            Link::Udp { socket, peer, .. } => match peer {
+                Some(p) => socket.send_to(frame, *p).map(|_| ()),
+                None => return Ok(Sent::Dropped),
+            },
+            Link::Serial(port) => port.write_all(frame),
+            Link::Pty { master, .. } => master.write_all(frame),
+        };
+        match r {
+            Ok(()) => Ok(Sent::Ok),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::ConnectionRefused
+                ) =>
+            {
+                Ok(Sent::Dropped)
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        if let Link::Pty { path, .. } = self {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
+/// 1 MiB socket buffers: at 2000 datagrams/s the default (about 200 KiB) overflows within
+/// a few hundred ms of the reader being descheduled on a loaded machine.
+fn enlarge_buffers(socket: &UdpSocket) {
+    use nix::sys::socket::{setsockopt, sockopt};
+    for r in [
+        setsockopt(socket, sockopt::RcvBuf, &(1 << 20)),
+        setsockopt(socket, sockopt::SndBuf, &(1 << 20)),
+    ] {
+        if let Err(e) = r {
+            tracing::warn!("cannot enlarge the UDP socket buffers: {e}");
+        }
+    }
+}
+
+fn open_pty(path: &Path) -> Result<Link, String> {
+    use nix::sys::termios;
+    let pty = nix::pty::openpty(None, None).map_err(|e| format!("openpty: {e}"))?;
+    // Raw mode on both ends: no echo, no line discipline, 8-bit clean.
+    for fd in [&pty.master, &pty.slave] {
+        let mut t = termios::tcgetattr(fd).map_err(|e| format!("tcgetattr: {e}"))?;
+        termios::cfmakeraw(&mut t);
+        termios::tcsetattr(fd, termios::SetArg::TCSANOW, &t)
+            .map_err(|e| format!("tcsetattr: {e}"))?;
+    }
+    let name = nix::unistd::ttyname(&pty.slave).map_err(|e| format!("ttyname: {e}"))?;
+    let flags = nix::fcntl::fcntl(&pty.master, nix::fcntl::FcntlArg::F_GETFL)
+        .map_err(|e| format!("fcntl: {e}"))?;
+    let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
+    nix::fcntl::fcntl(&pty.master, nix::fcntl::FcntlArg::F_SETFL(flags))
+        .map_err(|e| format!("fcntl: {e}"))?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => {
+            std::fs::remove_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        }
+        Ok(_) => return Err(format!("{} exists and is not a symlink", path.display())),
+        Err(_) => {}
+    }
+    std::os::unix::fs::symlink(&name, path).map_err(|e| format!("{}: {e}", path.display()))?;
+    tracing::info!(pty = %name.display(), link = %path.display(), "pseudo-terminal ready");
+    Ok(Link::Pty {
+        master: std::fs::File::from(pty.master),
+        _slave: pty.slave,
+        path: path.to_path_buf(),
+    })
+}

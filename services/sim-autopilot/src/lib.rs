@@ -1,0 +1,548 @@
+//! gecko's simulated autopilot for HIL: a MAVLink peer that behaves like the drone's flight
+//! controller, with the plant physics ([`gecko_plant::Plant`]) behind it.
+//!
+//! On the link (the config's `mavlink.autopilot_link`): it applies each valid
+//! SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge, streams ATTITUDE_QUATERNION
+//! (#31) and LOCAL_POSITION_NED (#32) at `mavlink.state_rate_hz`, sends HEARTBEAT at 1 Hz,
+//! answers TIMESYNC, and checks signatures when a key is configured.
+//!
+//! Offboard-loss failsafe, like PX4's COM_OF_LOSS_T: no valid command for
+//! `mavlink.offboard_loss_timeout_ms` -> it applies the documented hold law
+//! ([`gecko_control::Controller::hold_command`]) itself and reports MAV_STATE_CRITICAL in its
+//! heartbeat until commands return.
+//!
+//! For the recorder (the rig's side, not MAVLink): the true state and the truth of every step
+//! on `<prefix>/rig/state` and `<prefix>/rig/truth`, in the loopback plant's format, where
+//! `TruthSample::command_seq` is the autopilot step whose state the applied command answered
+//! (from the command's `time_usec`), `u64::MAX` under the hold, and `0` when unknown.
+//!
+//! It measures `mavlink_state_to_command`: from sending a state to receiving the first
+//! command that answers it.
+
+use std::path::Path;
+use std::time::Duration;
+
+use gecko_bridge::codec::{Decoder, Encoder, Frame, RxCounters};
+use gecko_bridge::frames::WallFrame;
+use gecko_bridge::messages;
+use gecko_bridge::transport::{Link, LinkError};
+use gecko_bridge::BRIDGE_COMPONENT_ID;
+use gecko_config::Scenario;
+use gecko_control::{Controller, FilterMode};
+use gecko_msgs::{
+    make_node, node_kind, now_ns, publisher, run_state, HealthSample, StateSample, Topic,
+    TopicError, TruthSample,
+};
+use gecko_plant::{Plant, PlantState};
+use hdrhistogram::Histogram;
+use mavlink::dialects::common::MavMessage;
+
+/// Why the sim-autopilot stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum AutopilotError {
+    /// The config cannot run in HIL.
+    #[error("{0}")]
+    Config(String),
+    /// The bridge library refused (no [mavlink] table, a bad key file).
+    #[error(transparent)]
+    Bridge(#[from] gecko_bridge::BridgeError),
+    /// The link could not be opened.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// The link failed while running.
+    #[error("link I/O: {0}")]
+    Io(#[from] std::io::Error),
+    /// A node, service or port could not be opened.
+    #[error(transparent)]
+    Topic(#[from] TopicError),
+    /// A port could not be used.
+    #[error("iceoryx2: {0}")]
+    Port(String),
+    /// The hold law could not be built.
+    #[error(transparent)]
+    Control(#[from] gecko_control::ControlError),
+    /// The report could not be written.
+    #[error("cannot write the report {path}: {reason}")]
+    Report {
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+fn port_err(e: impl std::fmt::Debug) -> AutopilotError {
+    AutopilotError::Port(format!("{e:?}"))
+}
+
+/// Latency percentiles [us].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Percentiles {
+    /// Samples.
+    pub n: u64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// 99.9th percentile.
+    pub p999: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Percentiles {
+    fn of(h: &Histogram<u64>) -> Self {
+        if h.is_empty() {
+            return Percentiles::default();
+        }
+        let us = |v: u64| v as f64 / 1000.0;
+        Percentiles {
+            n: h.len(),
+            p50: us(h.value_at_quantile(0.5)),
+            p99: us(h.value_at_quantile(0.99)),
+            p999: us(h.value_at_quantile(0.999)),
+            max: us(h.max()),
+        }
+    }
+}
+
+/// What the sim-autopilot counted; written as JSON with `--report`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct AutopilotReport {
+    /// Plant steps.
+    pub steps: u64,
+    /// Steps under the offboard-loss hold.
+    pub hold_steps: u64,
+    /// Transitions into the offboard-loss failsafe.
+    pub offboard_loss_events: u64,
+    /// When each failsafe began, and how long after the last valid command [ms].
+    pub offboard_loss_detect_ms: Vec<f64>,
+    /// Valid #139 received.
+    pub commands: u64,
+    /// #139 refused: out of range, not finite, other group or target.
+    pub commands_rejected: u64,
+    /// State updates sent (pairs of #31 and #32).
+    pub states_sent: u64,
+    /// Frames that could not be sent (the link's buffer was full).
+    pub send_dropped: u64,
+    /// From a state's send to the receipt of the first command answering it.
+    pub mavlink_state_to_command_us: Percentiles,
+    /// The receive path's counters.
+    pub frames_ok: u64,
+    /// See [`RxCounters`].
+    pub crc_errors: u64,
+    /// See [`RxCounters`].
+    pub unknown_ids: u64,
+    /// See [`RxCounters`].
+    pub seq_lost: u64,
+    /// See [`RxCounters`].
+    pub signature_failures: u64,
+    /// See [`RxCounters`].
+    pub truncated: u64,
+    /// The drone left the wall.
+    pub detached: bool,
+    /// Stopped by SIGTERM/SIGINT before the scenario's end.
+    pub interrupted: bool,
+}
+
+impl AutopilotReport {
+    fn take_counters(&mut self, c: &RxCounters) {
+        self.frames_ok = c.frames_ok;
+        self.crc_errors = c.crc_errors + c.bad_flags + c.decode_errors;
+        self.unknown_ids = c.unknown_ids;
+        self.seq_lost = c.seq_lost;
+        self.signature_failures = c.signature_failures;
+        self.truncated = c.truncated;
+    }
+
+    /// Writes the report as JSON.
+    pub fn write(&self, path: &Path) -> Result<(), AutopilotError> {
+        let err = |reason: String| AutopilotError::Report {
+            path: path.display().to_string(),
+            reason,
+        };
+        let text = serde_json::to_string_pretty(self).map_err(|e| err(e.to_string()))?;
+        std::fs::write(path, text + "\n").map_err(|e| err(e.to_string()))
+    }
+}
+
+/// The newest valid command.
+#[derive(Debug, Clone, Copy)]
+struct Applied {
+    thrust_n: f64,
+    torque_nm: [f64; 3],
+    /// The autopilot step whose state it answers (0: unknown).
+    answers_step: u64,
+    received_ns: u64,
+    /// Already applied on an earlier step.
+    used: bool,
+}
+
+/// How long the autopilot waits for the first offboard command before it gives up.
+const WAIT_FOR_OFFBOARD_NS: u64 = 30_000_000_000;
+
+/// The send times of recent states, by step, to measure the answers.
+const SENT_RING: usize = 4096;
+
+/// Runs the scenario for its duration (or until SIGTERM/SIGINT) and returns its report.
+pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, AutopilotError> {
+    gecko_msgs::quiet_iceoryx2();
+    let m = gecko_bridge::mavlink_params(scenario)?.clone();
+    let dt = scenario.controller.dt_s;
+    let dt_ms = dt * 1e3;
+    if (dt_ms - dt_ms.round()).abs() > 1e-9 || dt_ms.round() < 1.0 {
+        return Err(AutopilotError::Config(format!(
+            "{}: controller.rate_hz must give a whole number of milliseconds per step for \
+             MAVLink's time_boot_ms (got {dt_ms} ms)",
+            scenario.source.display()
+        )));
+    }
+    let dt_ms = dt_ms.round() as u64;
+    let key = m
+        .signing_key_file
+        .as_deref()
+        .map(gecko_bridge::load_key)
+        .transpose()?;
+    let signed = key.is_some();
+    let state_every = ((1.0 / dt) / m.state_rate_hz).round().max(1.0) as u64;
+    if let Some(baud) = m.autopilot_link.baud() {
+        let rate = 1.0 / dt / state_every as f64;
+        gecko_bridge::codec::check_serial_budget(
+            baud,
+            rate,
+            gecko_bridge::codec::state_frames_bytes(signed),
+            "ATTITUDE_QUATERNION + LOCAL_POSITION_NED",
+        )
+        .map_err(AutopilotError::Config)?;
+    }
+    let mut hold_params = scenario.controller.clone();
+    hold_params.filter.mode = FilterMode::None;
+    let hold_law = Controller::new(hold_params)?;
+    let obstacles = scenario.controller.obstacles.clone();
+    let limits = scenario.controller.limits;
+    let frame = WallFrame::new(m.wall_azimuth_rad);
+
+    let mut link = Link::open(&m.autopilot_link)?;
+    let rig = format!("{prefix}/rig");
+    let node = make_node("gecko-sim-autopilot")?;
+    let state_pub = publisher::<StateSample>(&node, &rig, Topic::State)?;
+    let truth_pub = publisher::<TruthSample>(&node, &rig, Topic::Truth)?;
+    let health_pub = publisher::<HealthSample>(&node, prefix, Topic::Health)?;
+    let mut decoder = Decoder::new(key);
+    let mut encoder = Encoder::new(
+        m.system_id,
+        m.autopilot_component_id,
+        key,
+        m.signing_link_id,
+    );
+    let steps = (scenario.duration_s / dt).round() as u64;
+    let period_ns = (dt * 1e9).round() as u64;
+    tracing::info!(
+        link = %m.autopilot_link,
+        signing = signed,
+        state_rate_hz = 1.0 / dt / state_every as f64,
+        steps,
+        "sim-autopilot running"
+    );
+
+    let mut plant = Plant::new(scenario.plant, scenario.initial);
+    let mut report = AutopilotReport::default();
+    let mut latency = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
+        .map_err(|e| AutopilotError::Config(e.to_string()))?;
+    let mut sent_ns = vec![(u64::MAX, 0u64); SENT_RING];
+    let mut newest: Option<Applied> = None;
+    let mut holding = false;
+    let mut buf = vec![0u8; 4096];
+    let mut health = HealthSample {
+        node: node_kind::SIM_AUTOPILOT,
+        pid: std::process::id(),
+        ..Default::default()
+    };
+    let mut send = |link: &mut Link, msg: &MavMessage, report: &mut AutopilotReport| {
+        link.send(encoder.encode(msg)).map(|s| {
+            if s == gecko_bridge::transport::Sent::Dropped {
+                report.send_dropped += 1;
+            }
+        })
+    };
+
+    let publish_rig_state = |k: u64, s: &PlantState| -> Result<(), AutopilotError> {
+        let x = s.measure();
+        let sample = StateSample {
+            seq: k,
+            stamp_ns: now_ns(),
+            sim_time_s: k as f64 * dt,
+            y: x.y,
+            z: x.z,
+            y_dot: x.y_dot,
+            z_dot: x.z_dot,
+            beta: x.beta,
+            gamma: x.gamma,
+            beta_dot: x.beta_dot,
+            gamma_dot: x.gamma_dot,
+        };
+        state_pub
+            .loan_uninit()
+            .map_err(port_err)?
+            .write_payload(sample)
+            .send()
+            .map_err(port_err)?;
+        Ok(())
+    };
+
+    let start = now_ns();
+    let mut deadline = start;
+    let mut next_heartbeat = start;
+    let mut next_health = start;
+    let mut k = 0u64;
+    let mut periods = 0u64;
+    publish_rig_state(0, plant.state())?;
+    loop {
+        // Between steps: take frames as they come, so that arrival times are exact.
+        loop {
+            if node.wait(Duration::ZERO).is_err() {
+                report.interrupted = true;
+                break;
+            }
+            while let Some(n) = link.recv(&mut buf)? {
+                let now = now_ns();
+                let mut answers: [Option<MavMessage>; 1] = [None];
+                let mut handle = |f: Frame| {
+                    on_frame(
+                        f,
+                        now,
+                        &m,
+                        &limits,
+                        dt_ms,
+                        &sent_ns,
+                        &mut newest,
+                        &mut report,
+                        &mut latency,
+                        &mut answers,
+                    )
+                };
+                if link.is_datagram() {
+                    decoder.push_datagram(&buf[..n], &mut handle);
+                } else {
+                    decoder.push_stream(&buf[..n], &mut handle);
+                }
+                if let Some(a) = answers[0].take() {
+                    send(&mut link, &a, &mut report)?;
+                }
+            }
+            let now = now_ns();
+            if now >= deadline {
+                break;
+            }
+            gecko_msgs::rt::sleep_until_ns(deadline.min(now + 50_000));
+        }
+        if report.interrupted {
+            break;
+        }
+        let now = now_ns();
+
+        // The state of step k, to the bridge (at the state rate), then the step.
+        periods += 1;
+        if periods % state_every == 0 {
+            let x = plant.state().measure();
+            let (att, pos) = messages::state_messages(&frame, &x, (k * dt_ms) as u32);
+            send(&mut link, &att, &mut report)?;
+            send(&mut link, &pos, &mut report)?;
+            sent_ns[(k % SENT_RING as u64) as usize] = (k, now_ns());
+            report.states_sent += 1;
+        }
+        if k >= steps {
+            break;
+        }
+        if newest.is_none() {
+            // Before the first offboard command the scenario has not started (as before
+            // arming into offboard mode): the state stays the initial one and is re-sent.
+            if now.saturating_sub(start) > WAIT_FOR_OFFBOARD_NS {
+                return Err(AutopilotError::Config(format!(
+                    "no valid SET_ACTUATOR_CONTROL_TARGET within {} s on {}",
+                    WAIT_FOR_OFFBOARD_NS / 1_000_000_000,
+                    m.autopilot_link
+                )));
+            }
+            if now >= next_heartbeat {
+                next_heartbeat = now + 1_000_000_000;
+                send(
+                    &mut link,
+                    &messages::autopilot_heartbeat(false),
+                    &mut report,
+                )?;
+            }
+            deadline += period_ns;
+            continue;
+        }
+        let fresh =
+            newest.filter(|c| now.saturating_sub(c.received_ns) <= m.offboard_loss_timeout_ns);
+        if fresh.is_none() != holding {
+            holding = fresh.is_none();
+            if holding {
+                report.offboard_loss_events += 1;
+                let since = newest.map_or(0, |c| now.saturating_sub(c.received_ns));
+                report.offboard_loss_detect_ms.push(since as f64 / 1e6);
+                tracing::warn!(
+                    step = k,
+                    since_last_command_ms = since as f64 / 1e6,
+                    "offboard loss: the autopilot holds"
+                );
+            } else {
+                tracing::info!(step = k, "offboard commands again");
+            }
+        }
+        let (thrust, torque, command_seq, received) = match fresh {
+            Some(c) => {
+                let first = !c.used;
+                if let Some(n) = newest.as_mut() {
+                    n.used = true;
+                }
+                (
+                    c.thrust_n,
+                    c.torque_nm,
+                    c.answers_step,
+                    if first { c.received_ns } else { 0 },
+                )
+            }
+            None => {
+                report.hold_steps += 1;
+                let h = hold_law.hold_command(&plant.state().measure());
+                (h.thrust_n, h.torque_nm, u64::MAX, 0)
+            }
+        };
+        let before = *plant.state();
+        let truth = plant.step(thrust, torque);
+        let h_obst = obstacles
+            .iter()
+            .map(|o| o.h(before.y, before.z))
+            .fold(f64::INFINITY, f64::min);
+        let t = TruthSample {
+            seq: k,
+            command_seq,
+            command_received_ns: received,
+            thrust_n: thrust,
+            torque_nm: torque,
+            lambda1: truth.lambda1,
+            lambda2: truth.lambda2,
+            h_slip: truth.h_slip,
+            h_obst,
+            slide_distance_m: truth.slide_distance_m,
+            slide_speed_m_s: before.slide_speed,
+            slipping: u8::from(truth.slipping),
+            detached: u8::from(truth.detached),
+            holding: u8::from(holding),
+            _pad: [0; 5],
+        };
+        truth_pub
+            .loan_uninit()
+            .map_err(port_err)?
+            .write_payload(t)
+            .send()
+            .map_err(port_err)?;
+        k += 1;
+        report.steps = k;
+        if truth.detached || truth.non_finite {
+            report.detached = truth.detached;
+            tracing::error!(
+                step = k,
+                "the drone left the wall or the state is not finite"
+            );
+            break;
+        }
+        publish_rig_state(k, plant.state())?;
+
+        if now >= next_heartbeat {
+            next_heartbeat = now + 1_000_000_000;
+            send(
+                &mut link,
+                &messages::autopilot_heartbeat(holding),
+                &mut report,
+            )?;
+        }
+        if now >= next_health {
+            next_health = now + scenario.realtime.health_period_ns;
+            health.stamp_ns = now;
+            health.state = if holding {
+                run_state::FAILSAFE
+            } else {
+                run_state::RUNNING
+            };
+            health.ticks = k;
+            health.stale_events = report.offboard_loss_events;
+            health.failsafe_ticks = report.hold_steps;
+            health.rejected = report.commands_rejected;
+            health.last_seq = k;
+            health_pub
+                .loan_uninit()
+                .map_err(port_err)?
+                .write_payload(health)
+                .send()
+                .map_err(port_err)?;
+        }
+        deadline += period_ns;
+        if now_ns() > deadline + period_ns {
+            deadline = now_ns() + period_ns;
+        }
+    }
+    report.take_counters(&decoder.counters);
+    report.mavlink_state_to_command_us = Percentiles::of(&latency);
+    tracing::info!(?report, "sim-autopilot stopped");
+    Ok(report)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn on_frame(
+    f: Frame,
+    now: u64,
+    m: &gecko_config::MavlinkParams,
+    limits: &gecko_control::ActuatorLimits,
+    dt_ms: u64,
+    sent_ns: &[(u64, u64)],
+    newest: &mut Option<Applied>,
+    report: &mut AutopilotReport,
+    latency: &mut Histogram<u64>,
+    answers: &mut [Option<MavMessage>; 1],
+) {
+    match &f.message {
+        MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
+            answers[0] = Some(messages::timesync_answer(
+                t,
+                now as i64,
+                f.header.system_id as u8,
+                f.header.component_id,
+            ));
+        }
+        MavMessage::SET_ACTUATOR_CONTROL_TARGET(c) => {
+            let for_us = c.group_mlx == 0
+                && c.target_system == m.system_id
+                && (c.target_component == m.autopilot_component_id || c.target_component == 0)
+                && f.header.component_id == BRIDGE_COMPONENT_ID;
+            let Some((thrust_n, torque_nm)) = for_us
+                .then(|| messages::denormalise(&c.controls, limits))
+                .flatten()
+            else {
+                report.commands_rejected += 1;
+                return;
+            };
+            report.commands += 1;
+            let answers_step = c.time_usec / 1000 / dt_ms;
+            if c.time_usec > 0 {
+                let (step, sent) = sent_ns[(answers_step % SENT_RING as u64) as usize];
+                // Only the first command answering a state measures the round trip.
+                let first = newest.is_none_or(|n| n.answers_step < answers_step);
+                if step == answers_step && first {
+                    latency.saturating_record(now.saturating_sub(sent).max(1));
+                }
+            }
+            *newest = Some(Applied {
+                thrust_n,
+                torque_nm,
+                answers_step: if c.time_usec > 0 { answers_step } else { 0 },
+                received_ns: now,
+                used: false,
+            });
+        }
+        _ => {}
+    }
+}
