@@ -25,6 +25,25 @@ pub fn run(name: &str, mode: FilterMode) -> gecko_sim::SimRun {
     gecko_sim::simulate(&s).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// A fresh scratch directory for this test process: `<tmp>/gecko-test-<pid>-<name>`.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gecko-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
+    d
+}
+
+/// configs/paper.toml with another `sim.duration_s`, written into `dir`.
+pub fn paper_lasting(dir: &std::path::Path, duration_s: f64) -> PathBuf {
+    let text = std::fs::read_to_string(config_path("paper.toml")).unwrap_or_default();
+    assert!(text.contains("duration_s = 20.0"), "paper.toml changed");
+    let config = dir.join(format!("paper-{duration_s}s.toml"));
+    let new = format!("duration_s = {duration_s:.1}");
+    std::fs::write(&config, text.replace("duration_s = 20.0", &new))
+        .unwrap_or_else(|e| panic!("{e}"));
+    config
+}
+
 /// The `gecko` binary next to the test binaries (cargo builds it for `cargo test --workspace`).
 pub fn gecko_exe() -> PathBuf {
     let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));

@@ -1,15 +1,26 @@
-//! Fault injection on the controller's input (issue 7's first rows): a test publisher takes the
-//! plant's place and sends bad state samples; the controller must reject each kind, count it,
-//! go to its failsafe when no valid state remains, and come back when valid state returns.
+//! Issue 7's fault matrix, one test per row (the README's fault table lists them with the
+//! detection times these tests print; run with `-- --nocapture --test-threads 1` to see them):
+//!
+//! * bad state samples: a test publisher takes the plant's place and sends bad samples; the
+//!   controller rejects each kind, counts it, goes to its failsafe when no valid state remains
+//!   and comes back when valid state returns;
+//! * SIGSTOP of the controller (a hang), SIGSTOP and SIGKILL of the plant (SIGKILL of the
+//!   controller is in tests/stack.rs), each followed by the stack's recovery;
+//! * latency added on the state stream (the plant's hidden `--fault-state-delay-us`), below
+//!   and above the controller's stale-state watchdog;
+//! * a joint QP that Clarabel does not solve (`filter.joint.max_iter = 1`): the paper-cascade
+//!   fallback, counted, in the process and through the stack;
+//! * a full /dev/shm and services of another user: a clear error at start-up, not a hang.
 
 mod common;
 
-use std::process::{Command, Stdio};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gecko_msgs::{
     command_flags, make_node, node_kind, now_ns, publisher, subscriber, CommandSample,
-    HealthSample, StateSample, Topic,
+    HealthSample, StateSample, Subscriber, Topic, TruthSample,
 };
 
 #[test]
@@ -161,4 +172,699 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
         nix::sys::signal::Signal::SIGTERM,
     );
     let _ = controller.wait();
+}
+
+/// A fresh scratch directory of this file's tests.
+fn scratch(name: &str) -> PathBuf {
+    common::scratch(&format!("faults-{name}"))
+}
+
+fn spawn(role: &str, config: &Path, prefix: &str, extra: &[&str]) -> Child {
+    Command::new(common::gecko_exe())
+        .args([role, "--prefix", prefix, "--config"])
+        .arg(config)
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn signal(child: &Child, sig: nix::sys::signal::Signal) -> u64 {
+    let t = now_ns();
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), sig)
+        .unwrap_or_else(|e| panic!("{e}"));
+    t
+}
+
+/// Everything of one stack, recorded by a test node.
+struct Observer {
+    /// Kept alive for the subscribers.
+    _node: Box<dyn std::any::Any>,
+    truth_sub: Subscriber<TruthSample>,
+    state_sub: Subscriber<StateSample>,
+    command_sub: Subscriber<CommandSample>,
+    truths: Vec<TruthSample>,
+    /// States in arrival order, with their arrival time.
+    states: Vec<(StateSample, u64)>,
+    commands: Vec<CommandSample>,
+}
+
+impl Observer {
+    fn new(prefix: &str) -> Self {
+        gecko_msgs::quiet_iceoryx2();
+        let node = make_node("gecko-test-observer").unwrap_or_else(|e| panic!("{e}"));
+        let big = gecko_msgs::ports::MAX_BUFFER;
+        Observer {
+            truth_sub: subscriber(&node, prefix, Topic::Truth, big)
+                .unwrap_or_else(|e| panic!("{e}")),
+            state_sub: subscriber(&node, prefix, Topic::State, big)
+                .unwrap_or_else(|e| panic!("{e}")),
+            command_sub: subscriber(&node, prefix, Topic::Command, big)
+                .unwrap_or_else(|e| panic!("{e}")),
+            _node: Box::new(node),
+            truths: Vec::new(),
+            states: Vec::new(),
+            commands: Vec::new(),
+        }
+    }
+
+    fn drain(&mut self) {
+        while let Ok(Some(t)) = self.truth_sub.receive() {
+            self.truths.push(*t.payload());
+        }
+        while let Ok(Some(s)) = self.state_sub.receive() {
+            self.states.push((*s.payload(), now_ns()));
+        }
+        while let Ok(Some(c)) = self.command_sub.receive() {
+            self.commands.push(*c.payload());
+        }
+    }
+
+    /// Records until `done` holds (then true) or `timeout` passes (false).
+    fn until(&mut self, timeout: Duration, mut done: impl FnMut(&Observer) -> bool) -> bool {
+        let until = Instant::now() + timeout;
+        while Instant::now() < until {
+            self.drain();
+            if done(self) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        false
+    }
+
+    /// The first command published after `t` [ns] with (or without) the failsafe flag.
+    fn command_after(&self, t: u64, failsafe: bool) -> Option<CommandSample> {
+        self.commands
+            .iter()
+            .find(|c| c.publish_ns > t && (c.flags & command_flags::FAILSAFE != 0) == failsafe)
+            .copied()
+    }
+
+    /// The stamp of the state published right after plant step `seq` (the step that chose
+    /// whether to hold): an upper bound on when the plant decided.
+    fn decided_at(&self, seq: u64) -> Option<u64> {
+        self.states
+            .iter()
+            .find(|(s, _)| s.seq == seq + 1)
+            .map(|(s, _)| s.stamp_ns)
+    }
+
+    /// The first plant step after `t` [ns] that held (or followed), and when it was decided.
+    fn step_after(&self, t: u64, holding: bool) -> Option<(TruthSample, u64)> {
+        self.truths
+            .iter()
+            .filter(|tr| (tr.holding != 0) == holding)
+            .filter_map(|tr| Some((*tr, self.decided_at(tr.seq)?)))
+            .find(|(_, at)| *at > t)
+    }
+}
+
+fn ms(ns: u64) -> f64 {
+    ns as f64 / 1e6
+}
+
+/// A controller and a plant (paper.toml lasting 60 s, so that the plant outlives every phase
+/// of a test) on their own prefix, with an observer.
+struct Stack {
+    dir: PathBuf,
+    config: PathBuf,
+    prefix: String,
+    o: Observer,
+    controller: Child,
+    plant: Child,
+}
+
+impl Stack {
+    fn start(name: &str, plant_args: &[&str]) -> Stack {
+        let dir = scratch(name);
+        let config = common::paper_lasting(&dir, 60.0);
+        let prefix = format!("gecko-test-{}-{name}", std::process::id());
+        let o = Observer::new(&prefix);
+        let controller = spawn("controller", &config, &prefix, &[]);
+        let plant = spawn("plant", &config, &prefix, plant_args);
+        Stack {
+            dir,
+            config,
+            prefix,
+            o,
+            controller,
+            plant,
+        }
+    }
+
+    fn stop(mut self) {
+        for c in [&mut self.plant, &mut self.controller] {
+            if let Ok(None) = c.try_wait() {
+                // A stopped process would not see SIGTERM.
+                let _ = nix::sys::signal::kill(
+                    nix::unistd::Pid::from_raw(c.id() as i32),
+                    nix::sys::signal::Signal::SIGCONT,
+                );
+            }
+            gecko_msgs::process::terminate(c, Duration::from_secs(5));
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// The controller's first failsafe command after `t` [ns] (waits up to 2 s for it).
+fn failsafe_after(o: &mut Observer, t: u64, what: &str) -> CommandSample {
+    o.until(Duration::from_secs(2), |o| {
+        o.command_after(t, true).is_some()
+    });
+    o.command_after(t, true)
+        .unwrap_or_else(|| panic!("{what}: no failsafe command"))
+}
+
+/// Waits until the plant follows the controller's law (not its failsafe) for a while.
+fn wait_following(o: &mut Observer, what: &str) {
+    let ok = o.until(Duration::from_secs(15), |o| {
+        o.commands.len() > 1500
+            && o.commands
+                .iter()
+                .rev()
+                .take(200)
+                .all(|c| c.flags & command_flags::FAILSAFE == 0)
+            && o.truths.iter().rev().take(200).all(|t| t.holding == 0)
+    });
+    assert!(ok, "{what}: the plant never followed the controller");
+}
+
+#[test]
+fn sigstop_of_the_controller_makes_the_plant_hold_and_it_follows_again_on_sigcont() {
+    use nix::sys::signal::Signal;
+    let mut stack = Stack::start("ctl-stop", &[]);
+    let o = &mut stack.o;
+    wait_following(o, "start");
+
+    let stopped = signal(&stack.controller, Signal::SIGSTOP);
+    let held = o.until(Duration::from_secs(2), |o| {
+        o.step_after(stopped, true).is_some()
+    });
+    let continued = signal(&stack.controller, Signal::SIGCONT);
+    assert!(
+        held,
+        "the plant did not hold while the controller was stopped"
+    );
+    let (hold, hold_at) = o
+        .step_after(stopped, true)
+        .unwrap_or_else(|| unreachable!());
+    let detection = ms(hold_at.saturating_sub(stopped));
+    let back = o.until(Duration::from_secs(5), |o| {
+        o.truths
+            .iter()
+            .rev()
+            .take(100)
+            .filter(|t| t.seq > hold.seq)
+            .count()
+            == 100
+            && o.truths.iter().rev().take(100).all(|t| t.holding == 0)
+    });
+    assert!(
+        back,
+        "the plant did not follow the controller again after SIGCONT"
+    );
+    let (_, follow_at) = o
+        .step_after(continued, false)
+        .unwrap_or_else(|| panic!("no step followed the controller after SIGCONT"));
+    let resumed = ms(follow_at.saturating_sub(continued));
+    assert!(
+        detection <= 50.0,
+        "the plant held {detection:.2} ms after the controller stopped"
+    );
+    eprintln!(
+        "controller SIGSTOP: the plant holds {detection:.2} ms later; after SIGCONT it follows \
+         the controller again {resumed:.2} ms later"
+    );
+    stack.stop();
+}
+
+#[test]
+fn sigstop_and_sigkill_of_the_plant_make_the_controller_hold_and_a_new_plant_is_followed() {
+    use nix::sys::signal::Signal;
+    let mut stack = Stack::start("plant-stop", &[]);
+    let o = &mut stack.o;
+    wait_following(o, "start");
+
+    // SIGSTOP: the state stops; the controller's stale-state watchdog trips.
+    let stopped = signal(&stack.plant, Signal::SIGSTOP);
+    let failsafe = failsafe_after(o, stopped, "plant stopped");
+    let continued = signal(&stack.plant, Signal::SIGCONT);
+    let stop_detection = ms(failsafe.publish_ns.saturating_sub(stopped));
+    let back = o.until(Duration::from_secs(5), |o| {
+        o.command_after(continued, false).is_some()
+    });
+    assert!(
+        back,
+        "the control law did not resume after SIGCONT of the plant"
+    );
+    let stop_resume = ms(o
+        .command_after(continued, false)
+        .map_or(u64::MAX, |c| c.publish_ns.saturating_sub(continued)));
+    wait_following(o, "after SIGCONT");
+
+    // SIGKILL: the same watchdog; then a new plant (seq and time from 0 again) is followed.
+    let last_seq = o.states.last().map_or(0, |(s, _)| s.seq);
+    let killed = signal(&stack.plant, Signal::SIGKILL);
+    let _ = stack.plant.wait();
+    let failsafe = failsafe_after(o, killed, "plant killed");
+    let kill_detection = ms(failsafe.publish_ns.saturating_sub(killed));
+    std::thread::sleep(Duration::from_millis(200));
+    o.drain();
+    assert!(
+        o.commands
+            .iter()
+            .filter(|c| c.publish_ns > failsafe.publish_ns)
+            .all(|c| c.flags & command_flags::FAILSAFE != 0),
+        "the control law ran without a plant"
+    );
+    let restarted = now_ns();
+    stack.plant = spawn("plant", &stack.config, &stack.prefix, &[]);
+    let o = &mut stack.o;
+    let followed = o.until(Duration::from_secs(15), |o| {
+        o.commands
+            .iter()
+            .filter(|c| {
+                c.publish_ns > restarted
+                    && c.state_seq < last_seq / 2
+                    && c.flags & command_flags::FAILSAFE == 0
+            })
+            .count()
+            > 500
+    });
+    assert!(
+        followed,
+        "the controller did not follow the new plant (its seq starts at 0 again)"
+    );
+    assert!(
+        o.truths.iter().rev().take(200).all(|t| t.holding == 0),
+        "the new plant does not follow the controller"
+    );
+    for (what, v) in [("SIGSTOP", stop_detection), ("SIGKILL", kill_detection)] {
+        assert!(
+            v <= 50.0,
+            "plant {what}: the controller's failsafe came {v:.2} ms later"
+        );
+    }
+    eprintln!(
+        "plant SIGSTOP: controller failsafe {stop_detection:.2} ms later, control law again \
+         {stop_resume:.2} ms after SIGCONT; plant SIGKILL: failsafe {kill_detection:.2} ms later, \
+         a new plant followed"
+    );
+    stack.stop();
+}
+
+/// Runs the stack with the state stream delayed by `delay_us` from sim time 3 s; returns the
+/// stopped stack with what it recorded, and the wall time at which the first delayed state was measured.
+fn with_state_delay(delay_us: u64) -> (Stack, u64) {
+    let delay = delay_us.to_string();
+    let plant_args = [
+        "--fault-state-delay-us",
+        &delay,
+        "--fault-state-delay-from-s",
+        "3",
+    ];
+    let mut stack = Stack::start(&format!("delay-{delay_us}"), &plant_args);
+    let onset_seq = 3000;
+    let ran = stack.o.until(Duration::from_secs(20), |o| {
+        o.states.iter().any(|(s, _)| s.seq > onset_seq + 2000)
+    });
+    let Stack {
+        plant, controller, ..
+    } = &mut stack;
+    for c in [plant, controller] {
+        gecko_msgs::process::terminate(c, Duration::from_secs(5));
+    }
+    stack.o.drain();
+    assert!(ran, "delay {delay_us} us: the stack did not run 5 s");
+    let o = &stack.o;
+    let onset = o
+        .states
+        .iter()
+        .find(|(s, _)| s.seq == onset_seq)
+        .map(|(s, _)| s.stamp_ns)
+        .unwrap_or_else(|| panic!("state {onset_seq} not seen"));
+    // The knob really delays: each delayed state arrives at least its delay after its stamp.
+    let arrivals: Vec<u64> = o
+        .states
+        .iter()
+        .filter(|(s, _)| s.seq >= onset_seq)
+        .map(|(s, at)| at.saturating_sub(s.stamp_ns))
+        .collect();
+    assert!(
+        arrivals.iter().all(|&a| a >= delay_us * 1000),
+        "a state arrived sooner than {delay_us} us after its stamp"
+    );
+    (stack, onset)
+}
+
+#[test]
+fn state_latency_is_tolerated_below_the_stale_state_watchdog_and_trips_it_above() {
+    let stale_ms = common::load("paper.toml").realtime.stale_state_ns as f64 / 1e6;
+    // 2 ms: below the 5 ms watchdog (the state also waits up to one 1 ms tick).
+    let (stack, onset) = with_state_delay(2000);
+    let o = &stack.o;
+    let window: Vec<&CommandSample> = o
+        .commands
+        .iter()
+        .filter(|c| c.publish_ns > onset + 100_000_000 && c.publish_ns < onset + 2_000_000_000)
+        .collect();
+    assert!(window.len() > 1000, "{} commands", window.len());
+    let failsafe_below = window
+        .iter()
+        .filter(|c| c.flags & command_flags::FAILSAFE != 0)
+        .count() as f64
+        / window.len() as f64;
+    let mut ages: Vec<u64> = window
+        .iter()
+        .map(|c| c.publish_ns.saturating_sub(c.state_stamp_ns))
+        .collect();
+    ages.sort_unstable();
+    let median_age = ms(ages[ages.len() / 2]);
+    assert!(
+        median_age >= 2.0,
+        "commands answer states {median_age:.2} ms old: the delay did not apply"
+    );
+    assert!(
+        failsafe_below < 0.25,
+        "{:.0} % of the commands were failsafe with 2 ms of latency",
+        100.0 * failsafe_below
+    );
+
+    // 10 ms: every state is older than the watchdog's 5 ms when it arrives.
+    stack.stop();
+    let (stack, onset) = with_state_delay(10_000);
+    let o = &stack.o;
+    let trip = o
+        .command_after(onset, true)
+        .unwrap_or_else(|| panic!("10 ms of state latency never tripped the watchdog"));
+    let detection = ms(trip.publish_ns.saturating_sub(onset));
+    let after: Vec<&CommandSample> = o
+        .commands
+        .iter()
+        .filter(|c| c.publish_ns > onset + 20_000_000 && c.publish_ns < onset + 2_000_000_000)
+        .collect();
+    assert!(after.len() > 1000, "{} commands", after.len());
+    assert!(
+        after.iter().all(|c| c.flags & command_flags::FAILSAFE != 0),
+        "a 10 ms old state was used by the control law"
+    );
+    assert!(
+        o.truths.iter().rev().take(500).all(|t| t.holding == 0),
+        "the plant did not apply the controller's (failsafe) commands"
+    );
+    // It trips once the newest state is older than the threshold: not before (minus the one
+    // step between states), and without a long wait.
+    assert!(
+        detection >= stale_ms - 1.5 && detection <= 50.0,
+        "failsafe {detection:.2} ms after the latency began (watchdog {stale_ms} ms)"
+    );
+    eprintln!(
+        "state latency 2 ms: {:.1} % failsafe commands, median state age at the command \
+         {median_age:.2} ms; 10 ms: failsafe {detection:.2} ms after the first late state, \
+         then every command",
+        100.0 * failsafe_below
+    );
+    stack.stop();
+}
+
+#[test]
+fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_counted() {
+    use gecko_control::{Controller, FilterStatus};
+    let mut s = common::load("paper.toml");
+    s.controller.filter.joint_max_iter = 1;
+    // In the process: every tick that calls Clarabel ends at max_iter (MaxIterations, not
+    // Solved) and gets the paper cascade's answer within the same tick.
+    let mut ctl = Controller::new(s.controller.clone()).unwrap_or_else(|e| panic!("{e}"));
+    let mut plant = gecko_plant::Plant::new(s.plant, s.initial);
+    let mut fallbacks = 0u64;
+    // Tick times [us] of the fallback ticks and of the others.
+    let (mut fallback_us, mut other_us) = (Vec::new(), Vec::new());
+    let mut min_h_obst = f64::INFINITY;
+    let steps = (s.duration_s / s.controller.dt_s).round() as u64;
+    for k in 0..steps {
+        let x = plant.state().measure();
+        let started = Instant::now();
+        let cmd = ctl.step(k as f64 * s.controller.dt_s, &x);
+        let us = started.elapsed().as_secs_f64() * 1e6;
+        if cmd.status == FilterStatus::SolverFallback {
+            fallbacks += 1;
+            fallback_us.push(us);
+            assert_eq!(cmd.qp_iterations, 1, "tick {k}: Clarabel ran past max_iter");
+        } else {
+            other_us.push(us);
+        }
+        min_h_obst = min_h_obst.min(cmd.h_obst);
+        let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
+        assert!(
+            !truth.detached && !truth.non_finite,
+            "tick {k}: the run failed"
+        );
+    }
+    assert!(
+        fallbacks > 1000,
+        "only {fallbacks} fallbacks with max_iter = 1"
+    );
+    assert_eq!(ctl.counters().solver_fallback, fallbacks, "not counted");
+    assert!(
+        min_h_obst >= -0.02,
+        "the fallback entered the obstacle: {min_h_obst}"
+    );
+
+    // Through the processes (lockstep: deterministic), from the config key: the same ticks
+    // fall back, the commands say so, and the controller logs the count.
+    let dir = scratch("qp");
+    let text = std::fs::read_to_string(common::config_path("paper.toml")).unwrap_or_default();
+    assert!(text.contains("max_iter = 50"));
+    let config = dir.join("qp-fails.toml");
+    std::fs::write(&config, text.replace("max_iter = 50", "max_iter = 1"))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let p = format!("gecko-test-{}-qp", std::process::id());
+    let out = Command::new(common::gecko_exe())
+        .args([
+            "run",
+            "--lockstep",
+            "--no-plots",
+            "--prefix",
+            &p,
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let trace = std::fs::read_to_string(dir.join("trace.csv")).unwrap_or_default();
+    let in_trace = trace
+        .lines()
+        .filter(|l| l.ends_with(",solver_fallback"))
+        .count() as u64;
+    assert_eq!(in_trace, fallbacks, "fallback ticks through the stack");
+    assert!(
+        stderr.contains("joint QP not solved"),
+        "the controller did not log its fallbacks"
+    );
+    eprintln!(
+        "QP not solved (max_iter = 1): {fallbacks} of {steps} ticks fell back, each within its \
+         tick (p50 / p99 {:.1} / {:.1} us; other ticks {:.1} / {:.1} us); min h_obst \
+         {min_h_obst:+.4} m^2",
+        quantile(&mut fallback_us, 0.5),
+        quantile(&mut fallback_us, 0.99),
+        quantile(&mut other_us, 0.5),
+        quantile(&mut other_us, 0.99),
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(((v.len() as f64 - 1.0) * q).round() as usize)
+        .copied()
+        .unwrap_or(f64::NAN)
+}
+
+/// Runs `cmd` and waits at most `limit`; returns (exit code, stderr, elapsed).
+fn exits_within(mut cmd: Command, limit: Duration) -> (Option<i32>, String, Duration) {
+    let started = Instant::now();
+    let mut child = cmd
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
+    loop {
+        if let Some(status) = child.try_wait().unwrap_or(None) {
+            let mut err = String::new();
+            if let Some(mut e) = child.stderr.take() {
+                let _ = std::io::Read::read_to_string(&mut e, &mut err);
+            }
+            return (status.code(), err, started.elapsed());
+        }
+        if started.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{cmd:?} still running after {limit:?}: a hang");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn is_root() -> bool {
+    std::fs::read_to_string("/proc/self/status")
+        .unwrap_or_default()
+        .lines()
+        .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0"))
+}
+
+#[test]
+fn a_full_dev_shm_is_a_clear_error_at_start_up() {
+    assert!(
+        is_root(),
+        "this test mounts a 16 KiB tmpfs over /dev/shm in a private mount namespace: run as root"
+    );
+    let exe = common::gecko_exe();
+    let config = common::config_path("paper.toml");
+    let p = format!("gecko-test-{}-shm", std::process::id());
+    for role in ["controller", "plant", "run", "soak"] {
+        let mut cmd = Command::new("unshare");
+        cmd.args([
+            "-m",
+            "sh",
+            "-c",
+            "mount -t tmpfs -o size=16k tmpfs /dev/shm && exec \"$@\"",
+            "sh",
+        ])
+        .arg(&exe)
+        .arg(role)
+        .arg("--config")
+        .arg(&config);
+        match role {
+            "soak" => cmd
+                .args(["--minutes", "1", "--out"])
+                .arg(scratch("shm-soak")),
+            "run" => cmd.args(["--prefix", &p, "--out"]).arg(scratch("shm-run")),
+            _ => cmd.args(["--prefix", &p]),
+        };
+        let (code, err, took) = exits_within(cmd, Duration::from_secs(10));
+        assert_eq!(code, Some(2), "{role}: {err}");
+        assert!(
+            err.contains("/dev/shm has less than"),
+            "{role}: no clear error: {err}"
+        );
+        eprintln!(
+            "full /dev/shm, gecko {role}: exit 2 after {:.0} ms: {}",
+            took.as_secs_f64() * 1e3,
+            err.lines().last().unwrap_or_default()
+        );
+    }
+}
+
+/// `cmd` run as `user` (setpriv, no supplementary groups) in `cwd`.
+fn as_user(user: &str, group: &str, cwd: &Path, args: &[&str], config: &Path) -> Command {
+    let mut cmd = Command::new("setpriv");
+    cmd.args([
+        &format!("--reuid={user}"),
+        &format!("--regid={group}"),
+        "--clear-groups",
+    ])
+    .arg(common::gecko_exe())
+    .args(args)
+    .arg("--config")
+    .arg(config)
+    .current_dir(cwd);
+    cmd
+}
+
+fn chmod(p: &Path, mode: u32) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(p, std::fs::Permissions::from_mode(mode))
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+}
+
+#[test]
+fn services_of_another_user_are_a_clear_error_at_start_up() {
+    assert!(
+        is_root(),
+        "this test runs gecko as the users nobody and daemon (setpriv): run as root"
+    );
+    // A stack of its own: an iceoryx2 root and a config/iceoryx2.toml in the working directory
+    // that points there (the default /tmp/iceoryx2 is shared with every other test).
+    let dir = scratch("users");
+    chmod(&dir, 0o755);
+    let config = common::config_path("paper.toml");
+    let p = format!("gecko-test-{}-users", std::process::id());
+    for (case, shared) in [("shared", true), ("private", false)] {
+        let root = dir.join(format!("iox2-{case}"));
+        let cwd = dir.join(format!("cwd-{case}"));
+        std::fs::create_dir_all(cwd.join("config")).unwrap_or_else(|e| panic!("{e}"));
+        chmod(&cwd, 0o755);
+        chmod(&cwd.join("config"), 0o755);
+        std::fs::write(
+            cwd.join("config/iceoryx2.toml"),
+            format!(
+                "[global]\nroot-path = \"{}/\"\nprefix = \"gx{}{case}_\"\n",
+                root.display(),
+                std::process::id()
+            ),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        if shared {
+            // Directories every user may write (as an administrator might prepare them):
+            // the service files themselves are then what belongs to the other user.
+            for d in [root.clone(), root.join("nodes"), root.join("services")] {
+                std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
+                chmod(&d, 0o1777);
+            }
+        } else {
+            // iceoryx2 creates its directories itself, 0750 for the first user.
+            chmod(&dir, 0o1777);
+        }
+        let mut first = as_user(
+            "nobody",
+            "nogroup",
+            &cwd,
+            &["controller", "--prefix", &p],
+            &config,
+        )
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{e}"));
+        let services = root.join("services");
+        let until = Instant::now() + Duration::from_secs(10);
+        while std::fs::read_dir(&services).map_or(0, |d| d.count()) < 3 {
+            assert!(
+                Instant::now() < until,
+                "{case}: the controller of user nobody did not create its services"
+            );
+            assert!(
+                first.try_wait().unwrap_or(None).is_none(),
+                "{case}: the controller of user nobody exited"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        for role in ["plant", "controller"] {
+            let cmd = as_user("daemon", "daemon", &cwd, &[role, "--prefix", &p], &config);
+            let (code, err, took) = exits_within(cmd, Duration::from_secs(10));
+            assert_eq!(code, Some(2), "{case} {role}: {err}");
+            let clear = if shared {
+                err.contains("InsufficientPermissions") && err.contains(&p)
+            } else {
+                err.contains("belongs to uid 65534") && err.contains("cannot write to it")
+            };
+            assert!(clear, "{case} {role}: no clear error: {err}");
+            eprintln!(
+                "services of user nobody ({case} directories), gecko {role} as daemon: exit 2 \
+                 after {:.0} ms: {}",
+                took.as_secs_f64() * 1e3,
+                err.lines().last().unwrap_or_default()
+            );
+        }
+        gecko_msgs::process::terminate(&mut first, Duration::from_secs(5));
+        chmod(&dir, 0o755);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 mod hil;
 mod run;
+mod soak;
 mod status;
 mod sweep;
 
@@ -129,6 +130,34 @@ enum Command {
         /// Override the config's sim.duration_s [s].
         #[arg(long)]
         duration_s: Option<f64>,
+        /// At the end of the duration start again from the initial state, until stopped.
+        #[arg(long)]
+        looping: bool,
+        /// (test only) publish each state sample this long after it was measured [us].
+        #[arg(long, hide = true, default_value_t = 0)]
+        fault_state_delay_us: u64,
+        /// (test only) from this simulated time on [s].
+        #[arg(long, hide = true, default_value_t = 0.0)]
+        fault_state_delay_from_s: f64,
+    },
+    /// The real-time stack for M minutes on a looping scenario: resident memory of each
+    /// process, deadline misses, watchdog events; exit 1 if memory grows after the warm-up.
+    Soak {
+        /// How long [min].
+        #[arg(long)]
+        minutes: f64,
+        /// Scenario config (TOML); one pass of the loop is its sim.duration_s.
+        #[arg(long, default_value = "configs/paper.toml")]
+        config: PathBuf,
+        /// Memory is compared from this point on [s] (at most a third of the run).
+        #[arg(long, default_value_t = 60.0)]
+        warmup_s: f64,
+        /// Memory growth allowed after the warm-up [KiB].
+        #[arg(long, default_value_t = 1024)]
+        max_growth_kib: u64,
+        /// Where soak.json goes.
+        #[arg(long, default_value = "out/soak")]
+        out: PathBuf,
     },
     /// Print the live health of a running stack.
     Status {
@@ -309,6 +338,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             no_plots,
         } => {
             let scenario = load_with_filter(&config, filter)?;
+            gecko_controller::preflight::check()?;
             let args = run::RunArgs {
                 config: config.clone(),
                 out: out.clone(),
@@ -396,6 +426,9 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             prefix,
             lockstep,
             duration_s,
+            looping,
+            fault_state_delay_us,
+            fault_state_delay_from_s,
         } => {
             let mut s = load(&config)?;
             if let Some(d) = duration_s {
@@ -417,8 +450,38 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             } else {
                 gecko_plant::loopback::PlantClocking::RealTime
             };
-            gecko_plant::loopback::run(&params, &prefix, clocking)?;
+            let options = gecko_plant::loopback::PlantOptions {
+                looping,
+                faults: gecko_plant::loopback::PlantFaults {
+                    state_delay_ns: fault_state_delay_us.saturating_mul(1000),
+                    state_delay_from_s: fault_state_delay_from_s,
+                },
+            };
+            gecko_controller::preflight::check()?;
+            gecko_plant::loopback::run_with(&params, &prefix, clocking, options)?;
             Ok(std::process::ExitCode::SUCCESS)
+        }
+        Command::Soak {
+            minutes,
+            config,
+            warmup_s,
+            max_growth_kib,
+            out,
+        } => {
+            let scenario = load(&config)?;
+            let args = soak::SoakArgs {
+                config,
+                minutes,
+                warmup_s,
+                max_growth_kib,
+                out,
+                prefix: format!("gecko-soak-{}", std::process::id()),
+            };
+            Ok(if soak::run(&args, &scenario)? {
+                std::process::ExitCode::SUCCESS
+            } else {
+                std::process::ExitCode::from(1)
+            })
         }
         Command::Status { prefix, wait_s } => status::print(&prefix, wait_s),
         Command::Bench {

@@ -11,12 +11,26 @@
 //! from the newest valid state, says so on its health topic and in the log, and goes back to
 //! the control law as soon as fresh state returns. Input states that are not finite, not
 //! physical, stamped in the future or whose seq goes backwards are rejected and counted
-//! ([`validate_state`]).
+//! ([`validate_state`]); seq is compared per publisher, so a restarted plant (a new publisher,
+//! seq from 0 again) is followed.
+//!
+//! The control law restarts (the controller is built again: its trajectory clock, held heading
+//! and the joint filter's last thrust) when the state's `sim_time_s` goes back or a new
+//! publisher sends the state: a looping plant (`gecko soak`) or a restarted one. That rebuild
+//! allocates (once per restart, not per tick) and is counted (`resets`).
+//!
+//! A joint-QP answer that Clarabel did not solve (its status not Solved/AlmostSolved, e.g.
+//! `MaxIterations`, or our own row check failed) is replaced by the paper cascade within the
+//! same tick (`FilterStatus::SolverFallback` on the command); the loop counts those ticks
+//! (`solver_fallbacks`) and logs the count. Before any port is opened, [`preflight::check`]
+//! refuses to start on a /dev/shm without room or on iceoryx2 directories of another user.
+
+pub mod preflight;
 
 use std::time::Duration;
 
 use gecko_config::Scenario;
-use gecko_control::{Command, Controller, WallState};
+use gecko_control::{Command, Controller, FilterStatus, WallState};
 use gecko_msgs::{
     command_flags, make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample,
     HealthSample, StateSample, Topic, TopicError,
@@ -34,6 +48,9 @@ pub enum ControllerError {
     /// A port could not be created or used.
     #[error("iceoryx2: {0}")]
     Port(String),
+    /// A start-up check failed.
+    #[error(transparent)]
+    Preflight(#[from] preflight::PreflightError),
 }
 
 fn port_err(e: impl std::fmt::Debug) -> ControllerError {
@@ -64,6 +81,10 @@ pub struct Counters {
     pub failsafe_ticks: u64,
     /// Input states rejected.
     pub rejected: u64,
+    /// Ticks whose joint-QP answer was rejected and replaced by the paper cascade.
+    pub solver_fallbacks: u64,
+    /// Restarts of the control law (state time went back, or a new state publisher).
+    pub resets: u64,
     /// Worst lateness [ns].
     pub worst_lateness_ns: u64,
     /// Worst compute [ns].
@@ -125,6 +146,14 @@ pub struct Faults {
     pub hang_after_ticks: Option<u64>,
 }
 
+/// The newest valid state, with the publisher it came from.
+#[derive(Debug, Clone, Copy)]
+struct Latest {
+    sample: StateSample,
+    state: WallState,
+    origin: u128,
+}
+
 /// Runs the controller loop until SIGTERM/SIGINT. Returns its counters.
 pub fn run(
     scenario: &Scenario,
@@ -142,6 +171,7 @@ pub fn run_with_faults(
     faults: Faults,
 ) -> Result<Counters, ControllerError> {
     gecko_msgs::quiet_iceoryx2();
+    preflight::check()?;
     let rt = scenario.realtime;
     let mut controller = Controller::new(scenario.controller.clone())?;
     let node = make_node("gecko-controller")?;
@@ -171,7 +201,8 @@ pub fn run_with_faults(
         max_future_ns: 1_000_000,
     };
     let mut c = Counters::default();
-    let mut latest: Option<(StateSample, WallState)> = None;
+    let mut latest: Option<Latest> = None;
+    let mut logged_fallbacks = 0u64;
     let mut last_answered: Option<u64> = None;
     let mut seq = 0u64;
     let mut stale = false;
@@ -198,12 +229,24 @@ pub fn run_with_faults(
             }
         }
         // Newest valid state; never blocks.
+        let mut restart = false;
         loop {
             match state_sub.receive() {
                 Ok(Some(sample)) => {
                     let s = *sample.payload();
-                    match validate_state(&s, latest.map(|l| l.0.seq), &limits, now_ns()) {
-                        Ok(x) => latest = Some((s, x)),
+                    let origin = sample.origin().value();
+                    let same = latest.filter(|l| l.origin == origin);
+                    match validate_state(&s, same.map(|l| l.sample.seq), &limits, now_ns()) {
+                        Ok(x) => {
+                            restart |= latest.is_some_and(|l| {
+                                l.origin != origin || s.sim_time_s < l.sample.sim_time_s
+                            });
+                            latest = Some(Latest {
+                                sample: s,
+                                state: x,
+                                origin,
+                            });
+                        }
                         Err(why) => {
                             c.rejected += 1;
                             tracing::warn!(seq = s.seq, why, "state rejected");
@@ -214,9 +257,19 @@ pub fn run_with_faults(
                 Err(e) => return Err(port_err(e)),
             }
         }
+        if restart {
+            // Time went back or another plant took over: the scenario starts again.
+            controller = Controller::new(scenario.controller.clone())?;
+            c.resets += 1;
+            last_answered = None;
+            tracing::info!(
+                resets = c.resets,
+                "state time went back or a new state publisher: the control law starts again"
+            );
+        }
         if clocking == Clocking::Lockstep {
             // Answer each state once; wait briefly for the next one.
-            let fresh = latest.is_some_and(|(s, _)| last_answered.is_none_or(|a| s.seq > a));
+            let fresh = latest.is_some_and(|l| last_answered.is_none_or(|a| l.sample.seq > a));
             if !fresh {
                 std::thread::sleep(Duration::from_micros(10));
                 continue;
@@ -230,7 +283,12 @@ pub fn run_with_faults(
             consecutive_misses = 0;
         }
         c.worst_lateness_ns = c.worst_lateness_ns.max(lateness);
-        let Some((s, x)) = latest else {
+        let Some(Latest {
+            sample: s,
+            state: x,
+            ..
+        }) = latest
+        else {
             // Nothing to hold from yet: the plant holds on its own while no command comes.
             deadline += period_ns;
             continue;
@@ -254,6 +312,7 @@ pub fn run_with_faults(
         } else {
             controller.step(s.sim_time_s, &x)
         };
+        c.solver_fallbacks += u64::from(cmd.status == FilterStatus::SolverFallback);
         let compute = now_ns().saturating_sub(woke);
         c.worst_compute_ns = c.worst_compute_ns.max(compute);
         c.over_budget += u64::from(compute > rt.compute_budget_ns);
@@ -265,6 +324,14 @@ pub fn run_with_faults(
 
         if woke >= next_health {
             next_health = woke + rt.health_period_ns;
+            if c.solver_fallbacks > logged_fallbacks {
+                tracing::warn!(
+                    new = c.solver_fallbacks - logged_fallbacks,
+                    total = c.solver_fallbacks,
+                    "joint QP not solved: the paper cascade answered instead"
+                );
+                logged_fallbacks = c.solver_fallbacks;
+            }
             let h = health(
                 &c,
                 seq,

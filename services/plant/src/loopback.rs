@@ -9,14 +9,21 @@
 //! Watchdog: a command older than `[realtime] stale_command_ms` (or none yet) makes the plant
 //! apply the controller's documented hold law itself ([`gecko_control::Controller::hold_command`]);
 //! the event is counted, logged and flagged in the truth and health samples.
+//!
+//! Looping ([`PlantOptions::looping`], `gecko plant --looping`, what `gecko soak` runs): at the
+//! end of the duration the scenario starts again from its initial state; seq goes on, the
+//! state's `sim_time_s` goes back to 0 (the controller starts its law again when it sees that).
+//! Test-only fault ([`PlantFaults`]): each state sample published a fixed time after it was
+//! measured and stamped, added latency on the state stream for the controller's watchdog.
 
+use std::collections::VecDeque;
 use std::time::Duration;
 
 use gecko_control::{Controller, ControllerParams, FilterMode};
 use gecko_msgs::rt::RealtimeParams;
 use gecko_msgs::{
     make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample, HealthSample,
-    StateSample, Topic, TopicError, TruthSample,
+    Publisher, StateSample, Topic, TopicError, TruthSample,
 };
 use iceoryx2::port::update_connections::UpdateConnections;
 
@@ -64,6 +71,89 @@ pub struct PlantReport {
     pub detached: bool,
     /// Stopped by SIGTERM/SIGINT before the end.
     pub interrupted: bool,
+    /// Times the scenario started again from its initial state (looping).
+    pub loops: u64,
+}
+
+/// Test-only faults of the plant process (hidden `gecko plant --fault-...` flags).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlantFaults {
+    /// Each state sample is published this long after it was measured and stamped [ns]
+    /// (0: no delay): latency added on the state stream. The physics does not wait for it.
+    pub state_delay_ns: u64,
+    /// The delay applies to the states from this simulated time on [s].
+    pub state_delay_from_s: f64,
+}
+
+/// How the plant process runs, besides its scenario.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlantOptions {
+    /// At the end of the duration, start again from the initial state (until stopped).
+    pub looping: bool,
+    /// Test-only faults.
+    pub faults: PlantFaults,
+}
+
+/// The state publisher, with the test-only delay line in front of it. The queue is sized once
+/// for the delay, so holding samples back allocates nothing per step.
+struct StateOut {
+    publisher: Publisher<StateSample>,
+    delay_ns: u64,
+    delay_from_s: f64,
+    queue: VecDeque<StateSample>,
+}
+
+impl StateOut {
+    fn new(publisher: Publisher<StateSample>, faults: &PlantFaults, period_ns: u64) -> Self {
+        let held = if faults.state_delay_ns > 0 {
+            (faults.state_delay_ns / period_ns.max(1)) as usize + 16
+        } else {
+            0
+        };
+        StateOut {
+            publisher,
+            delay_ns: faults.state_delay_ns,
+            delay_from_s: faults.state_delay_from_s,
+            queue: VecDeque::with_capacity(held),
+        }
+    }
+
+    fn publish(&self, s: StateSample) -> Result<(), LoopbackError> {
+        self.publisher
+            .loan_uninit()
+            .map_err(port_err)?
+            .write_payload(s)
+            .send()
+            .map_err(port_err)?;
+        Ok(())
+    }
+
+    /// Publishes `s` now, or queues it until its stamp plus the delay.
+    fn send(&mut self, s: StateSample) -> Result<(), LoopbackError> {
+        if self.delay_ns == 0 || s.sim_time_s < self.delay_from_s {
+            return self.publish(s);
+        }
+        if self.queue.len() == self.queue.capacity() {
+            // Cannot happen with the queue sized for the delay; never grow it on the hot path.
+            if let Some(oldest) = self.queue.pop_front() {
+                self.publish(oldest)?;
+            }
+        }
+        self.queue.push_back(s);
+        self.flush(now_ns())
+    }
+
+    /// Publishes the queued samples that are due.
+    fn flush(&mut self, now: u64) -> Result<(), LoopbackError> {
+        while let Some(s) = self.queue.front().copied() {
+            if s.stamp_ns.saturating_add(self.delay_ns) > now {
+                break;
+            }
+            self.queue.pop_front();
+            self.publish(s)?;
+        }
+        Ok(())
+    }
 }
 
 fn valid(c: &CommandSample) -> bool {
@@ -90,6 +180,16 @@ pub fn run(
     scenario: &LoopbackParams,
     prefix: &str,
     clocking: PlantClocking,
+) -> Result<PlantReport, LoopbackError> {
+    run_with(scenario, prefix, clocking, PlantOptions::default())
+}
+
+/// [`run`], looping and with test-only faults as `options` say.
+pub fn run_with(
+    scenario: &LoopbackParams,
+    prefix: &str,
+    clocking: PlantClocking,
+    options: PlantOptions,
 ) -> Result<PlantReport, LoopbackError> {
     gecko_msgs::quiet_iceoryx2();
     let rt = scenario.realtime;
@@ -121,17 +221,35 @@ pub fn run(
     let mut holding = false;
     let mut worst_age = 0u64;
     let mut next_health = now_ns();
-    tracing::info!(prefix, ?clocking, steps, "plant running");
+    tracing::info!(
+        prefix,
+        ?clocking,
+        steps,
+        looping = options.looping,
+        "plant running"
+    );
+    if options.faults.state_delay_ns > 0 {
+        tracing::warn!(
+            delay_us = options.faults.state_delay_ns / 1000,
+            from_s = options.faults.state_delay_from_s,
+            "test fault: state samples are published late"
+        );
+    }
+    let mut state_out = StateOut::new(state_pub, &options.faults, period_ns);
     let mut notifier = gecko_msgs::notify::Notifier::from_env();
     notifier.ready();
 
-    let publish_state = |k: u64, s: &PlantState| -> Result<u64, LoopbackError> {
+    let publish_state = |out: &mut StateOut,
+                         k: u64,
+                         sim_time_s: f64,
+                         s: &PlantState|
+     -> Result<u64, LoopbackError> {
         let x = s.measure();
         let stamp = now_ns();
         let sample = StateSample {
             seq: k,
             stamp_ns: stamp,
-            sim_time_s: k as f64 * dt,
+            sim_time_s,
             y: x.y,
             z: x.z,
             y_dot: x.y_dot,
@@ -141,18 +259,15 @@ pub fn run(
             beta_dot: x.beta_dot,
             gamma_dot: x.gamma_dot,
         };
-        state_pub
-            .loan_uninit()
-            .map_err(port_err)?
-            .write_payload(sample)
-            .send()
-            .map_err(port_err)?;
+        out.send(sample)?;
         Ok(stamp)
     };
-    let mut state_stamp = publish_state(0, plant.state())?;
+    let mut state_stamp = publish_state(&mut state_out, 0, 0.0, plant.state())?;
     let mut deadline = state_stamp + period_ns;
     let mut k = 0u64;
-    while k < steps {
+    // The step at which the current pass through the scenario began.
+    let mut loop_start = 0u64;
+    while options.looping || k < steps {
         // Collect commands until it is time to step (real time) or the answer is here (lockstep).
         loop {
             if node.wait(Duration::ZERO).is_err() {
@@ -177,6 +292,7 @@ pub fn run(
                 }
             }
             let now = now_ns();
+            state_out.flush(now)?;
             match clocking {
                 PlantClocking::RealTime if now >= deadline => break,
                 PlantClocking::RealTime => {
@@ -187,7 +303,7 @@ pub fn run(
                     // A controller that subscribed after the last send gets it from the
                     // history only on the publisher's next action: offer it again.
                     if now.saturating_sub(state_stamp) > 1_000_000 {
-                        state_pub.update_connections().map_err(port_err)?;
+                        state_out.publisher.update_connections().map_err(port_err)?;
                         state_stamp = now;
                     }
                     std::thread::sleep(Duration::from_micros(10))
@@ -282,7 +398,18 @@ pub fn run(
             );
             break;
         }
-        state_stamp = publish_state(k, plant.state())?;
+        if options.looping && k - loop_start >= steps {
+            plant = Plant::new(scenario.plant, scenario.initial);
+            loop_start = k;
+            report.loops += 1;
+            tracing::info!(
+                step = k,
+                loops = report.loops,
+                "end of the scenario: it starts again from its initial state"
+            );
+        }
+        let sim_time_s = (k - loop_start) as f64 * dt;
+        state_stamp = publish_state(&mut state_out, k, sim_time_s, plant.state())?;
         if now >= next_health {
             next_health = now + rt.health_period_ns;
             let h = health(
