@@ -1,0 +1,377 @@
+//! HIL through the real binaries: `gecko hil` starts gecko-sim-autopilot, gecko-bridge and
+//! the controller, talking MAVLink 2 over UDP or a serial pseudo-terminal. Each test writes
+//! its own config (own UDP port or pty path, own iceoryx2 prefix), so they run side by side.
+//!
+//! Also: the bridge alone against a hostile link (random bytes, truncated frames, bad CRCs,
+//! unknown ids, replayed signed frames), and the bridge's start-up refusals.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gecko_bridge::codec::Encoder;
+use gecko_bridge::frames::WallFrame;
+use gecko_bridge::messages;
+use gecko_control::WallState;
+use gecko_msgs::{make_node, subscriber, LinkSample, StateSample, Topic};
+
+fn exe(name: &str) -> PathBuf {
+    common::gecko_exe().with_file_name(name)
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gecko-hil-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A shipped HIL config with its `[mavlink]` links and duration replaced.
+fn hil_config(
+    dir: &Path,
+    base: &str,
+    links: (&str, &str),
+    duration_s: f64,
+    extra: &str,
+) -> PathBuf {
+    let text = std::fs::read_to_string(common::config_path(base)).unwrap();
+    let mut out = String::new();
+    for line in text.lines() {
+        let l = if line.starts_with("bridge_link") {
+            format!("bridge_link = \"{}\"", links.0)
+        } else if line.starts_with("autopilot_link") {
+            format!("autopilot_link = \"{}\"", links.1)
+        } else if line.starts_with("duration_s") {
+            format!("duration_s = {duration_s:.1}")
+        } else {
+            line.to_string()
+        };
+        out.push_str(&l);
+        out.push('\n');
+    }
+    out.push_str(extra);
+    let path = dir.join(base);
+    std::fs::write(&path, out).unwrap();
+    path
+}
+
+fn udp_config(dir: &Path, duration_s: f64) -> PathBuf {
+    let port = free_udp_port();
+    hil_config(
+        dir,
+        "hil-udp.toml",
+        (
+            &format!("udpin:127.0.0.1:{port}"),
+            &format!("udpout:127.0.0.1:{port}"),
+        ),
+        duration_s,
+        "",
+    )
+}
+
+fn hil(config: &Path, out: &Path, extra: &[&str]) -> (serde_json::Value, std::process::Output) {
+    let o = Command::new(common::gecko_exe())
+        .arg("hil")
+        .arg("--config")
+        .arg(config)
+        .arg("--out")
+        .arg(out)
+        .arg("--no-plots")
+        .args(extra)
+        .output()
+        .unwrap();
+    let text = std::fs::read_to_string(out.join("summary.json")).unwrap_or_else(|e| {
+        panic!(
+            "no summary ({e}); gecko hil said:\n{}\n{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        )
+    });
+    (serde_json::from_str(&text).unwrap(), o)
+}
+
+fn assert_safe(s: &serde_json::Value, o: &std::process::Output) {
+    let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k} missing: {s}"));
+    assert!(
+        f("min_h_obst") >= 0.0 && f("min_h_slip") >= 0.0 && f("slip_distance_m") == 0.0,
+        "unsafe HIL run: {s}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{:?}", o.status);
+}
+
+fn check_hop(s: &serde_json::Value) {
+    let lat = &s["mavlink_state_to_command_us"];
+    assert!(lat["n"].as_u64().unwrap() > 1000, "{lat}");
+    let (p50, p99, max) = (
+        lat["p50"].as_f64().unwrap(),
+        lat["p99"].as_f64().unwrap(),
+        lat["max"].as_f64().unwrap(),
+    );
+    assert!(p50 > 0.0 && p50 <= p99 && p99 <= max, "{lat}");
+    // Clean links: nothing corrupted, nothing refused.
+    for end in ["bridge", "autopilot"] {
+        let l = &s["link"][end];
+        assert_eq!(l["crc_errors"], 0, "{end}: {l}");
+        assert_eq!(l["unknown_ids"], 0, "{end}: {l}");
+        assert_eq!(l["signature_failures"], 0, "{end}: {l}");
+    }
+    assert!(s["link"]["bridge"]["commands_sent"].as_u64().unwrap() > 1000);
+    assert!(s["link"]["bridge"]["timesync_rtt_us"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn hil_over_udp_passes_the_safety_checks() {
+    let dir = scratch("udp");
+    let (s, o) = hil(&udp_config(&dir, 20.0), &dir.join("out"), &[]);
+    assert_safe(&s, &o);
+    check_hop(&s);
+    assert_eq!(s["duration_s"].as_f64(), Some(20.0), "{s}");
+}
+
+#[test]
+fn hil_over_a_serial_pty_at_921600_baud_passes_the_safety_checks() {
+    let dir = scratch("serial");
+    let pty = dir.join("ttyAP");
+    let config = hil_config(
+        &dir,
+        "hil-serial.toml",
+        (
+            &format!("serial:{}:921600", pty.display()),
+            &format!("pty:{}", pty.display()),
+        ),
+        20.0,
+        "",
+    );
+    let (s, o) = hil(&config, &dir.join("out"), &[]);
+    assert_safe(&s, &o);
+    check_hop(&s);
+    assert!(s["transport"]["bridge"]
+        .as_str()
+        .unwrap()
+        .starts_with("serial:"));
+    assert!(!pty.exists(), "the sim-autopilot left its pty link behind");
+}
+
+#[test]
+fn killing_the_controller_makes_the_bridge_hold_within_its_limit() {
+    let dir = scratch("kill-controller");
+    let (s, _) = hil(
+        &udp_config(&dir, 8.0),
+        &dir.join("out"),
+        &["--kill-controller-at-s", "4"],
+    );
+    let f = &s["faults"][0];
+    assert_eq!(f["killed"], "controller", "{s}");
+    let ms = f["noticed_after_ms"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{f}"));
+    // command_timeout_ms = 20 plus the bridge's send slot and scheduling (generous).
+    assert!((15.0..250.0).contains(&ms), "hold after {ms} ms");
+    let b = &s["link"]["bridge"];
+    assert!(b["hold_sent"].as_u64().unwrap() > 1000, "{b}"); // ~4 s at 1 kHz
+    assert!(b["command_stale_events"].as_u64().unwrap() >= 1, "{b}");
+    // The autopilot kept getting commands (the bridge's hold): no offboard loss.
+    assert_eq!(s["link"]["autopilot"]["offboard_loss_events"], 0, "{s}");
+}
+
+#[test]
+fn killing_the_bridge_fires_the_autopilots_offboard_loss_failsafe() {
+    let dir = scratch("kill-bridge");
+    let (s, _) = hil(
+        &udp_config(&dir, 8.0),
+        &dir.join("out"),
+        &["--kill-bridge-at-s", "4"],
+    );
+    let a = &s["link"]["autopilot"];
+    assert_eq!(a["offboard_loss_events"], 1, "{a}");
+    let detect = a["offboard_loss_detect_ms"][0].as_f64().unwrap();
+    // offboard_loss_timeout_ms = 100, checked every 1 ms step.
+    assert!(
+        (100.0..160.0).contains(&detect),
+        "failsafe {detect} ms after the last command"
+    );
+    assert!(a["hold_steps"].as_u64().unwrap() > 3000, "{a}");
+    let f = &s["faults"][0];
+    assert_eq!(f["killed"], "bridge");
+    assert!(f["noticed_after_ms"].as_f64().is_some(), "{f}");
+}
+
+#[test]
+fn hil_without_a_mavlink_table_is_refused() {
+    let dir = scratch("no-mavlink");
+    let o = Command::new(common::gecko_exe())
+        .args(["hil", "--config"])
+        .arg(common::config_path("paper.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no [mavlink] table"), "{err}");
+}
+
+#[test]
+fn a_serial_link_too_slow_for_the_command_rate_is_refused_at_start_up() {
+    let dir = scratch("slow-serial");
+    let config = hil_config(
+        &dir,
+        "hil-serial.toml",
+        ("serial:/dev/null:57600", "pty:/tmp/unused"),
+        1.0,
+        "",
+    );
+    let o = Command::new(exe("gecko-bridge"))
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("57600 baud") && err.contains("at most 94 Hz"),
+        "{err}"
+    );
+}
+
+/// Plays the autopilot against a real gecko-bridge and mixes every kind of bad input into a
+/// stream of good frames.
+#[test]
+fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
+    let dir = scratch("bad-input");
+    let port = free_udp_port();
+    let key = [0x5au8; 32];
+    let key_file = dir.join("hil.key");
+    std::fs::write(&key_file, key).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&key_file, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let config = hil_config(
+        &dir,
+        "hil-udp.toml",
+        (&format!("udpin:127.0.0.1:{port}"), "udpout:127.0.0.1:1"),
+        1.0,
+        "",
+    );
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace(
+            "# signing_key_file = \"hil.key\"",
+            "signing_key_file = \"hil.key\"",
+        ),
+    )
+    .unwrap();
+    let prefix = format!("gecko-hil-{}-bad", std::process::id());
+    let node = make_node("hil-test").unwrap();
+    let states = subscriber::<StateSample>(&node, &prefix, Topic::State, 4096).unwrap();
+    let links = subscriber::<LinkSample>(&node, &prefix, Topic::Link, 4096).unwrap();
+    let mut bridge = Command::new(exe("gecko-bridge"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--prefix")
+        .arg(&prefix)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = format!("127.0.0.1:{port}");
+    let mut good = Encoder::new(1, 1, Some(key), 1);
+    let mut plain = Encoder::new(1, 1, None, 0);
+    let frame = WallFrame::new(90f64.to_radians());
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    let mut replay = Vec::new();
+    let t0 = Instant::now();
+    let mut k = 0u32;
+    let mut sent_states = Vec::new();
+    while t0.elapsed() < Duration::from_secs(3) {
+        k += 1;
+        let x = WallState {
+            y: 0.001 * f64::from(k),
+            z: 0.5,
+            gamma: 0.2,
+            ..Default::default()
+        };
+        let (att, pos) = messages::state_messages(&frame, &x, k);
+        if k % 50 == 1 {
+            sock.send_to(good.encode(&messages::autopilot_heartbeat(false)), &to)
+                .unwrap();
+        }
+        let a = good.encode(&att).to_vec();
+        let p = good.encode(&pos).to_vec();
+        if k == 10 {
+            replay = a.clone();
+        }
+        sock.send_to(&a, &to).unwrap();
+        sock.send_to(&p, &to).unwrap();
+        sent_states.push(x.y);
+        // One bad datagram per good pair, of every kind in turn.
+        let bad: Vec<u8> = match k % 6 {
+            0 => (0..(next() % 300)).map(|_| next() as u8).collect(),
+            1 => a[..a.len() / 2].to_vec(), // truncated
+            2 => {
+                let mut b = p.clone();
+                b[12] ^= 0x40; // payload bit flip: CRC mismatch
+                b
+            }
+            3 => {
+                let mut b = a.clone();
+                b[7] = 0xf0; // an id outside the dialect
+                b[8] = 0xf0;
+                b
+            }
+            4 if !replay.is_empty() => replay.clone(), // a replayed signed frame
+            _ => plain.encode(&att).to_vec(),          // unsigned
+        };
+        sock.send_to(&bad, &to).unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let mut got = Vec::new();
+    while let Some(s) = states.receive().unwrap() {
+        got.push(*s.payload());
+    }
+    let mut last = LinkSample::default();
+    while let Some(l) = links.receive().unwrap() {
+        last = *l.payload();
+    }
+    assert!(bridge.try_wait().unwrap().is_none(), "the bridge died");
+    gecko_msgs::process::terminate(&mut bridge, Duration::from_secs(3));
+    // Nearly every good pair passed (the link comes up with the first heartbeat).
+    assert!(
+        got.len() as f64 >= 0.95 * sent_states.len() as f64,
+        "{} of {} states republished; link {last:?}",
+        got.len(),
+        sent_states.len()
+    );
+    for s in &got {
+        assert!(sent_states.iter().any(|y| (y - s.y).abs() < 1e-6), "{s:?}");
+        assert!(
+            (s.z - 0.5).abs() < 1e-6 && (s.gamma - 0.2).abs() < 1e-6,
+            "{s:?}"
+        );
+    }
+    let rounds = u64::from(k / 6);
+    assert!(last.crc_errors >= rounds, "{last:?}"); // bit flips and truncations
+    assert!(last.unknown_ids >= rounds / 2, "{last:?}");
+    // Unsigned frames and replays.
+    assert!(last.signature_failures >= rounds, "{last:?}");
+    assert_eq!(last.link, gecko_msgs::link_state::UP);
+}
