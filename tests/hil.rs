@@ -5,6 +5,9 @@
 //! Also: the bridge alone against a hostile link (random bytes, truncated frames, bad CRCs,
 //! unknown ids, replayed signed frames), and the bridge's start-up refusals.
 
+// Tests may unwrap (clippy.toml allows it inside #[test] only; the helpers here too).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::path::{Path, PathBuf};
