@@ -22,8 +22,9 @@ const HEADER: usize = 10;
 const SIGNATURE: usize = 13;
 const IFLAG_SIGNED: u8 = 0x01;
 
-/// What the receive path counted. Every byte that arrives ends in exactly one of: a good
-/// frame, a counted bad frame, or `junk_bytes`.
+/// What the receive path counted. Every byte that arrives ends in a good frame, a counted
+/// bad frame (a refused candidate counts its marker byte), or `junk_bytes`; so no more counts
+/// than bytes.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RxCounters {
     /// Frames that passed CRC (and signature) and decoded.
@@ -144,7 +145,6 @@ impl Decoder {
             let frame_len = HEADER + payload_len + 2 + if signed { SIGNATURE } else { 0 };
             if flags & !IFLAG_SIGNED != 0 {
                 self.counters.bad_flags += 1;
-                self.counters.junk_bytes += 1;
                 pos += 1;
                 continue;
             }
@@ -159,13 +159,11 @@ impl Decoder {
                 // Without the dialect's extra CRC the frame cannot be checked: it may be
                 // noise, so only its marker is consumed.
                 self.counters.unknown_ids += 1;
-                self.counters.junk_bytes += 1;
                 pos += 1;
                 continue;
             }
             if !raw.has_valid_crc::<MavMessage>() {
                 self.counters.crc_errors += 1;
-                self.counters.junk_bytes += 1;
                 pos += 1;
                 continue;
             }
