@@ -59,3 +59,15 @@ pub fn gecko_exe() -> PathBuf {
     );
     exe
 }
+
+/// The `gecko-bridge` binary next to `gecko` (cargo builds it for `cargo build --workspace`
+/// and `cargo test --workspace`).
+pub fn bridge_exe() -> PathBuf {
+    let exe = gecko_exe().with_file_name("gecko-bridge");
+    assert!(
+        exe.exists(),
+        "{} not built: run `cargo build --release -p gecko-bridge` (or cargo test --workspace)",
+        exe.display()
+    );
+    exe
+}
