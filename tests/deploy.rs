@@ -31,6 +31,7 @@ fn systemd_units_verify() {
     for unit in [
         "gecko-controller.service",
         "gecko-plant.service",
+        "gecko-bridge.service",
         "gecko.target",
     ] {
         // The units name the installed path; verify them against the binary just built.
@@ -47,6 +48,7 @@ fn systemd_units_verify() {
         .args([
             "gecko-controller.service",
             "gecko-plant.service",
+            "gecko-bridge.service",
             "gecko.target",
         ])
         .current_dir(&dir)

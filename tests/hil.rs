@@ -378,3 +378,92 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
     assert!(last.signature_failures >= rounds, "{last:?}");
     assert_eq!(last.link, gecko_msgs::link_state::UP);
 }
+
+/// gecko-bridge.service is Type=notify with WatchdogSec: the bridge says READY=1 once its
+/// services and link are open and pings from its loop.
+#[test]
+fn the_bridge_speaks_sd_notify() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = scratch("notify");
+    let path = dir.join("notify.sock");
+    let sock = UnixDatagram::bind(&path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let port = free_udp_port();
+    let config = hil_config(
+        &dir,
+        "hil-udp.toml",
+        (&format!("udpin:127.0.0.1:{port}"), "udpout:127.0.0.1:1"),
+        1.0,
+        "",
+    );
+    let mut bridge = Command::new(exe("gecko-bridge"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--prefix")
+        .arg(format!("gecko-hil-{}-notify", std::process::id()))
+        .env("NOTIFY_SOCKET", &path)
+        .env("WATCHDOG_USEC", "100000")
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut buf = [0u8; 64];
+    let mut recv = || {
+        let n = sock.recv(&mut buf).unwrap();
+        String::from_utf8_lossy(&buf[..n]).into_owned()
+    };
+    assert_eq!(recv(), "READY=1");
+    let t0 = Instant::now();
+    let mut pings = 0;
+    while t0.elapsed() < Duration::from_millis(500) {
+        assert_eq!(recv(), "WATCHDOG=1");
+        pings += 1;
+    }
+    // Every half period (50 ms) while the loop runs, however loaded the machine.
+    assert!(pings >= 3, "{pings} pings");
+    gecko_msgs::process::terminate(&mut bridge, Duration::from_secs(3));
+}
+
+/// `gecko check-config` gives the bridge's own start-up errors: a key file others can read.
+#[test]
+fn check_config_refuses_a_key_file_others_can_read() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = scratch("check-key");
+    let key = dir.join("hil.key");
+    std::fs::write(&key, [1u8; 32]).unwrap();
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let config = hil_config(
+        &dir,
+        "hil-udp.toml",
+        ("udpin:127.0.0.1:9", "udpout:127.0.0.1:9"),
+        1.0,
+        "",
+    );
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace(
+            "# signing_key_file = \"hil.key\"",
+            "signing_key_file = \"hil.key\"",
+        ),
+    )
+    .unwrap();
+    let check = || {
+        Command::new(common::gecko_exe())
+            .arg("check-config")
+            .arg(&config)
+            .output()
+            .unwrap()
+    };
+    let o = check();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("hil.key") && err.contains("mode 0644"),
+        "{err}"
+    );
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let o = check();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("signed"));
+}

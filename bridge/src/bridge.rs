@@ -325,10 +325,10 @@ impl Bridge<'_> {
     }
 }
 
-/// Runs the bridge until SIGTERM/SIGINT.
-pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeError> {
-    gecko_msgs::quiet_iceoryx2();
-    let m = mavlink_params(scenario)?.clone();
+/// Checks what the bridge checks before it opens anything: the `[mavlink]` table, the
+/// signing key file, and that a serial link can carry the command rate. Returns the key.
+pub fn preflight(scenario: &Scenario) -> Result<Option<[u8; 32]>, BridgeError> {
+    let m = mavlink_params(scenario)?;
     let key = m.signing_key_file.as_deref().map(load_key).transpose()?;
     if let Some(baud) = m.bridge_link.baud() {
         let bytes = crate::codec::actuator_frame_bytes(key.is_some());
@@ -343,6 +343,14 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
             reason,
         })?;
     }
+    Ok(key)
+}
+
+/// Runs the bridge until SIGTERM/SIGINT.
+pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeError> {
+    gecko_msgs::quiet_iceoryx2();
+    let key = preflight(scenario)?;
+    let m = mavlink_params(scenario)?.clone();
     let mut hold_params = scenario.controller.clone();
     hold_params.filter.mode = FilterMode::None;
     let hold_law = Controller::new(hold_params)?;

@@ -17,5 +17,5 @@ pub mod frames;
 pub mod messages;
 pub mod transport;
 
-pub use bridge::{load_key, mavlink_params, run, BridgeError, BridgeReport};
+pub use bridge::{load_key, mavlink_params, preflight, run, BridgeError, BridgeReport};
 pub use gecko_config::mavlink::BRIDGE_COMPONENT_ID;

@@ -119,7 +119,7 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
         ],
     )?;
     // The bridge opens the autopilot's pseudo-terminal as its serial port: wait for it.
-    if let LinkAddress::Pty(path) = &m.autopilot_link {
+    if let Some(LinkAddress::Pty(path)) = &m.autopilot_link {
         let t0 = Instant::now();
         while !path.exists() {
             if let Some(status) = autopilot.try_wait()? {
@@ -373,7 +373,7 @@ fn write(
             "transport".to_string(),
             json!({
                 "bridge": scenario.mavlink.as_ref().map(|m| m.bridge_link.to_string()),
-                "autopilot": scenario.mavlink.as_ref().map(|m| m.autopilot_link.to_string()),
+                "autopilot": scenario.mavlink.as_ref().and_then(|m| m.autopilot_link.as_ref()).map(|a| a.to_string()),
                 "signed": scenario.mavlink.as_ref().is_some_and(|m| m.signing_key_file.is_some()),
             }),
         ),

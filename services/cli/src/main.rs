@@ -559,6 +559,20 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
         Command::Sweep(args) => sweep::run(args),
         Command::CheckConfig { file } => {
             let s = load(&file)?;
+            if let Some(m) = &s.mavlink {
+                // What gecko-bridge checks before it opens its link: the key file, the baud budget.
+                gecko_bridge::preflight(&s)?;
+                println!(
+                    "{}: [mavlink] ok (bridge link {}, {})",
+                    file.display(),
+                    m.bridge_link,
+                    if m.signing_key_file.is_some() {
+                        "signed"
+                    } else {
+                        "unsigned"
+                    }
+                );
+            }
             println!(
                 "{}: ok (scenario {:?}, filter {}, {} obstacle(s), {} warning(s))",
                 file.display(),

@@ -90,8 +90,9 @@ impl std::fmt::Display for LinkAddress {
 pub struct MavlinkParams {
     /// The bridge's end of the link.
     pub bridge_link: LinkAddress,
-    /// The sim-autopilot's end (HIL only; a real autopilot is configured on its own).
-    pub autopilot_link: LinkAddress,
+    /// The sim-autopilot's end (HIL only; a real autopilot is configured on its own, and a
+    /// deployment config leaves it out).
+    pub autopilot_link: Option<LinkAddress>,
     /// The vehicle's MAVLink system id (the autopilot's; the bridge uses it too).
     pub system_id: u8,
     /// The autopilot's component id (1: MAV_COMP_ID_AUTOPILOT1).
@@ -119,7 +120,8 @@ pub struct MavlinkParams {
 #[serde(deny_unknown_fields)]
 pub(crate) struct RawMavlink {
     bridge_link: String,
-    autopilot_link: String,
+    #[serde(default)]
+    autopilot_link: Option<String>,
     #[serde(default = "one")]
     system_id: u8,
     #[serde(default = "one")]
@@ -178,7 +180,11 @@ pub(crate) fn validate(
             "pty: is for the sim-autopilot; the bridge opens the pty as serial:PATH:BAUD",
         ));
     }
-    let autopilot_link = link("mavlink.autopilot_link", &r.autopilot_link)?;
+    let autopilot_link = r
+        .autopilot_link
+        .as_deref()
+        .map(|a| link("mavlink.autopilot_link", a))
+        .transpose()?;
     let rate = |key: &str, v: f64| -> Result<f64, ConfigError> {
         c.finite(key, v)?;
         if (2.0..=controller_rate_hz).contains(&v) {

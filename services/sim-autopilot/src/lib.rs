@@ -188,6 +188,12 @@ const SENT_RING: usize = 4096;
 pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, AutopilotError> {
     gecko_msgs::quiet_iceoryx2();
     let m = gecko_bridge::mavlink_params(scenario)?.clone();
+    let autopilot_link = m.autopilot_link.clone().ok_or_else(|| {
+        AutopilotError::Config(format!(
+            "{}: [mavlink] has no autopilot_link: the sim-autopilot's end of the link",
+            scenario.source.display()
+        ))
+    })?;
     let dt = scenario.controller.dt_s;
     let dt_ms = dt * 1e3;
     if (dt_ms - dt_ms.round()).abs() > 1e-9 || dt_ms.round() < 1.0 {
@@ -205,7 +211,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         .transpose()?;
     let signed = key.is_some();
     let state_every = ((1.0 / dt) / m.state_rate_hz).round().max(1.0) as u64;
-    if let Some(baud) = m.autopilot_link.baud() {
+    if let Some(baud) = autopilot_link.baud() {
         let rate = 1.0 / dt / state_every as f64;
         gecko_bridge::codec::check_serial_budget(
             baud,
@@ -222,7 +228,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let limits = scenario.controller.limits;
     let frame = WallFrame::new(m.wall_azimuth_rad);
 
-    let mut link = Link::open(&m.autopilot_link)?;
+    let mut link = Link::open(&autopilot_link)?;
     let rig = format!("{prefix}/rig");
     let node = make_node("gecko-sim-autopilot")?;
     let state_pub = publisher::<StateSample>(&node, &rig, Topic::State)?;
@@ -238,7 +244,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let steps = (scenario.duration_s / dt).round() as u64;
     let period_ns = (dt * 1e9).round() as u64;
     tracing::info!(
-        link = %m.autopilot_link,
+        link = %autopilot_link,
         signing = signed,
         state_rate_hz = 1.0 / dt / state_every as f64,
         steps,
@@ -361,7 +367,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
                 return Err(AutopilotError::Config(format!(
                     "no valid SET_ACTUATOR_CONTROL_TARGET within {} s on {}",
                     WAIT_FOR_OFFBOARD_NS / 1_000_000_000,
-                    m.autopilot_link
+                    autopilot_link
                 )));
             }
             if now >= next_heartbeat {
