@@ -330,7 +330,9 @@ fn spawn_bridge(s: &Setup) -> (Child, PathBuf) {
 
 /// Runs the bridge and the peer (with `peer_key`: its signing key file), playing the
 /// controller at 1 kHz until the peer stops; returns what both saw.
-fn run_link(s: &Setup, peer_key: Option<&Path>) -> Outcome {
+/// Runs the bridge against the pymavlink peer (signing with `peer_key`; `other_key`: the peer
+/// also checks every received signature against it, by hand).
+fn run_link(s: &Setup, peer_key: Option<&Path>, other_key: Option<&[u8; 32]>) -> Outcome {
     let node = make_node(&format!("interop-{}", s.name)).unwrap();
     let command_pub = publisher::<CommandSample>(&node, &s.prefix, Topic::Command).unwrap();
     let state_sub = subscriber::<StateSample>(
@@ -388,6 +390,10 @@ fn run_link(s: &Setup, peer_key: Option<&Path>) -> Outcome {
         .stderr(std::fs::File::create(&peer_log).unwrap());
     if let Some(k) = peer_key {
         peer_cmd.arg("--key-file").arg(k);
+    }
+    if let Some(k) = other_key {
+        let hex: String = k.iter().map(|b| format!("{b:02x}")).collect();
+        peer_cmd.arg("--also-check-key-hex").arg(hex);
     }
     let mut peer = peer_cmd.spawn().unwrap();
 
@@ -706,7 +712,7 @@ fn pymavlink_decodes_the_commands_and_the_bridge_republishes_its_states() {
     }
     let _turn = LINK_TESTS.lock().unwrap_or_else(|e| e.into_inner());
     let s = setup(name, 90.0, None);
-    let o = run_link(&s, None);
+    let o = run_link(&s, None, None);
     check_commands(&s, &o);
     check_states(&s, &o);
     check_clean_link(&o);
@@ -726,7 +732,8 @@ fn signed_link_with_the_right_key_verifies_both_ways() {
     write_key(&key_file, &key(1), 0o600);
     // Another wall azimuth: e1 and e2 both have north and east parts.
     let s = setup(name, 37.5, Some(&key_file));
-    let o = run_link(&s, Some(&key_file));
+    // The peer also checks the bridge's signatures against a wrong key: all must fail.
+    let o = run_link(&s, Some(&key_file), Some(&key(2)));
     let sig = &o.report["signing"];
     let frames = actuator_frames(&o);
     eprintln!("{name}: peer signing {sig}");
@@ -735,6 +742,8 @@ fn signed_link_with_the_right_key_verifies_both_ways() {
     assert_eq!(sig["unsigned"], 0, "{sig}");
     assert_eq!(sig["pymavlink_badsig_count"], 0, "{sig}");
     assert_eq!(sig["pymavlink_goodsig_count"], sig["good"], "{sig}");
+    assert_eq!(sig["other_key"]["good"], 0, "{sig}");
+    assert_eq!(sig["other_key"]["bad"], sig["good"], "{sig}");
     assert!(frames
         .iter()
         .all(|f| f["signed"] == true && f["verified"] == true));
@@ -744,7 +753,7 @@ fn signed_link_with_the_right_key_verifies_both_ways() {
 }
 
 #[test]
-fn a_peer_with_the_wrong_key_is_refused_and_sees_bad_signatures() {
+fn a_peer_with_the_wrong_key_is_refused_and_never_gets_the_command_stream() {
     let name = "wrongkey";
     if !have_pymavlink(name) {
         return;
@@ -756,23 +765,17 @@ fn a_peer_with_the_wrong_key_is_refused_and_sees_bad_signatures() {
     write_key(&bridge_key, &key(1), 0o600);
     write_key(&peer_key, &key(2), 0o600);
     let s = setup(name, 90.0, Some(&bridge_key));
-    let o = run_link(&s, Some(&peer_key));
+    let o = run_link(&s, Some(&peer_key), None);
     let sig = &o.report["signing"];
-    let frames = actuator_frames(&o);
-    let received: u64 = o.report["received"]
-        .as_object()
-        .unwrap()
-        .values()
-        .map(|v| v.as_u64().unwrap())
-        .sum();
     eprintln!("{name}: peer signing {sig}, bridge {:?}", o.link);
+    // A udpin bridge answers only a sender whose frames it accepted: the wrong-key peer
+    // never gets the command stream (nor anything else).
     assert_eq!(sig["good"], 0, "{sig}");
-    assert_eq!(sig["unsigned"], 0, "{sig}");
-    assert_eq!(sig["bad"].as_u64().unwrap(), received, "{sig}");
-    assert_eq!(sig["pymavlink_badsig_count"].as_u64().unwrap(), received);
-    assert!(frames
-        .iter()
-        .all(|f| f["signed"] == true && f["verified"] == false));
+    assert_eq!(
+        o.report["actuator"].as_array().map(Vec::len),
+        Some(0),
+        "{sig}"
+    );
     check_refused(&o);
 }
 
@@ -787,10 +790,10 @@ fn an_unsigned_peer_is_refused_by_a_signing_bridge() {
     let bridge_key = dir.join("bridge.key");
     write_key(&bridge_key, &key(1), 0o600);
     let s = setup(name, 90.0, Some(&bridge_key));
-    let o = run_link(&s, None);
+    let o = run_link(&s, None, None);
     eprintln!("{name}: bridge {:?}", o.link);
-    // The bridge still signs what it sends (the peer, without a key, does not check).
-    assert!(actuator_frames(&o).iter().all(|f| f["signed"] == true));
+    // Nothing it sent was accepted, so the bridge never answers it.
+    assert_eq!(o.report["actuator"].as_array().map(Vec::len), Some(0));
     check_refused(&o);
 }
 

@@ -464,6 +464,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
                 while let Some(n) = link.recv(&mut buf)? {
                     let datagram = link.is_datagram();
                     let mut handle = |f: Frame| {
+                        link.follow_last_sender();
                         if let Err(e) = b.on_frame(f, link, now) {
                             b.error.get_or_insert(e);
                         }

@@ -40,8 +40,10 @@ pub enum Link {
         socket: UdpSocket,
         /// Where to send.
         peer: Option<SocketAddr>,
-        /// udpin: follow the sender of the newest datagram.
+        /// udpin: follow the sender of the newest accepted frame.
         follow_sender: bool,
+        /// The sender of the newest datagram, not yet trusted.
+        last_from: Option<SocketAddr>,
     },
     /// A serial port.
     Serial(Box<dyn serialport::SerialPort>),
@@ -79,6 +81,7 @@ impl Link {
                     socket,
                     peer: None,
                     follow_sender: true,
+                    last_from: None,
                 })
             }
             LinkAddress::UdpOut(a) => {
@@ -101,6 +104,7 @@ impl Link {
                     socket,
                     peer: Some(peer),
                     follow_sender: false,
+                    last_from: None,
                 })
             }
             LinkAddress::Serial { path, baud } => {
@@ -127,14 +131,10 @@ impl Link {
     pub fn recv(&mut self, buf: &mut [u8]) -> std::io::Result<Option<usize>> {
         let r = match self {
             Link::Udp {
-                socket,
-                peer,
-                follow_sender,
+                socket, last_from, ..
             } => match socket.recv_from(buf) {
                 Ok((n, from)) => {
-                    if *follow_sender {
-                        *peer = Some(from);
-                    }
+                    *last_from = Some(from);
                     Ok(n)
                 }
                 Err(e) => Err(e),
@@ -153,6 +153,21 @@ impl Link {
             // A UDP peer that went away shows up as a refused datagram: not our error.
             Err(e) if e.kind() == ErrorKind::ConnectionRefused => Ok(None),
             Err(e) => Err(e),
+        }
+    }
+
+    /// udpin: answer the sender of the newest datagram from now on. Called for frames that
+    /// passed CRC and signature only, so that garbage or a wrong key from another address
+    /// cannot take the command stream over.
+    pub fn follow_last_sender(&mut self) {
+        if let Link::Udp {
+            peer,
+            follow_sender: true,
+            last_from: Some(from),
+            ..
+        } = self
+        {
+            *peer = Some(*from);
         }
     }
 

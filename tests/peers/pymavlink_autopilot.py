@@ -48,6 +48,7 @@ arguments.
 
 import argparse
 import importlib.util
+import hashlib
 import json
 import math
 import os
@@ -217,6 +218,9 @@ def main():
     key.add_argument("--key-file", help="signing key: 32 raw bytes or 64 hex digits")
     key.add_argument("--key-hex", help="signing key as 64 hex digits")
     p.add_argument("--link-id", type=int, default=7, help="link id of our signatures (default 7)")
+    p.add_argument("--also-check-key-hex",
+                   help="also check every received signature against this other key (64 hex "
+                        "digits), by hand: sha256(key + frame without its signature)[:6]")
     p.add_argument("--mavlink-xml",
                    help="generate the dialect from this common.xml (the Rust crate's copy)")
     args = p.parse_args()
@@ -254,6 +258,8 @@ def main():
     received = {}
     bad_data = []
     sig = {"good": 0, "bad": 0, "unsigned": 0}
+    other_key = bytes.fromhex(args.also_check_key_hex) if args.also_check_key_hex else None
+    other = {"good": 0, "bad": 0}
     sent = {"heartbeat": 0, "state_pairs": 0, "timesync_answers": 0, "frames": 0}
 
     def send(msg):
@@ -278,6 +284,10 @@ def main():
         else:
             verified = bool(m.get_signed())
             sig["good" if verified else "bad"] += 1
+        if other_key is not None and signed:
+            buf = bytes(m.get_msgbuf())
+            mine = hashlib.sha256(other_key + buf[:-6]).digest()[:6]
+            other["good" if mine == buf[-6:] else "bad"] += 1
         if kind == "SET_ACTUATOR_CONTROL_TARGET":
             actuator.append({
                 "time_usec": m.time_usec,
@@ -377,6 +387,7 @@ def main():
             "bad": sig["bad"],
             "unsigned": sig["unsigned"],
             "pymavlink_goodsig_count": mav.signing.goodsig_count,
+            "other_key": None if other_key is None else other,
             "pymavlink_badsig_count": mav.signing.badsig_count,
             "pymavlink_sig_count": mav.signing.sig_count,
         },

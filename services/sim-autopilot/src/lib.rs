@@ -313,7 +313,9 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
             while let Some(n) = link.recv(&mut buf)? {
                 let now = now_ns();
                 let mut answers: [Option<MavMessage>; 1] = [None];
+                let mut follow = false;
                 let mut handle = |f: Frame| {
+                    follow = true;
                     on_frame(
                         f,
                         now,
@@ -331,6 +333,9 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
                     decoder.push_datagram(&buf[..n], &mut handle);
                 } else {
                     decoder.push_stream(&buf[..n], &mut handle);
+                }
+                if follow {
+                    link.follow_last_sender();
                 }
                 if let Some(a) = answers[0].take() {
                     send(&mut link, &a, &mut report)?;
