@@ -2,7 +2,8 @@
 //! crate), and a pseudo-terminal that the sim-autopilot creates to stand in for its UART.
 //!
 //! Every operation is non-blocking: `recv` returns `None` when nothing is there, and `send`
-//! drops a frame (the caller counts it) rather than wait for a full buffer.
+//! drops a whole frame (the caller counts it) rather than wait for a full buffer; a stream
+//! link queues what a write did not take ([`TxQueue`]) so that frames are never cut.
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
@@ -46,7 +47,12 @@ pub enum Link {
         last_from: Option<SocketAddr>,
     },
     /// A serial port.
-    Serial(Box<dyn serialport::SerialPort>),
+    Serial {
+        /// The port (writes time out after 1 ms).
+        port: Box<dyn serialport::SerialPort>,
+        /// Bytes not yet written.
+        tx: TxQueue,
+    },
     /// The master side of a pseudo-terminal; its slave is linked at `path`.
     Pty {
         /// The master (non-blocking).
@@ -55,7 +61,58 @@ pub enum Link {
         _slave: OwnedFd,
         /// The symlink to the slave, removed on drop.
         path: PathBuf,
+        /// Bytes not yet written.
+        tx: TxQueue,
     },
+}
+
+/// The bytes a stream link has not written yet. A non-blocking write can take part of a
+/// frame; the rest goes out on the next poll, so frames on the wire stay whole, and a frame
+/// that does not fit is dropped whole (and counted by the caller).
+pub struct TxQueue {
+    buf: Vec<u8>,
+}
+
+/// Room for about 50 ms of a 921600-baud link.
+const TX_QUEUE_BYTES: usize = 4096;
+
+impl TxQueue {
+    fn new() -> Self {
+        TxQueue {
+            buf: Vec::with_capacity(TX_QUEUE_BYTES),
+        }
+    }
+
+    /// Queues a whole frame, or refuses it if it does not fit.
+    fn push(&mut self, frame: &[u8]) -> bool {
+        if self.buf.len() + frame.len() > TX_QUEUE_BYTES {
+            return false;
+        }
+        self.buf.extend_from_slice(frame);
+        true
+    }
+
+    /// Writes as much as the device takes now.
+    fn flush(&mut self, w: &mut impl Write) -> std::io::Result<()> {
+        let mut done = 0;
+        while done < self.buf.len() {
+            match w.write(&self.buf[done..]) {
+                Ok(0) => break,
+                Ok(n) => done += n,
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
+                    ) =>
+                {
+                    break
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        self.buf.drain(..done);
+        Ok(())
+    }
 }
 
 /// The outcome of a send.
@@ -116,7 +173,10 @@ impl Link {
                     .timeout(Duration::from_millis(1))
                     .open()
                     .map_err(|e| open_err(addr, e))?;
-                Ok(Link::Serial(port))
+                Ok(Link::Serial {
+                    port,
+                    tx: TxQueue::new(),
+                })
             }
             LinkAddress::Pty(path) => open_pty(path).map_err(|e| open_err(addr, e)),
         }
@@ -139,12 +199,18 @@ impl Link {
                 }
                 Err(e) => Err(e),
             },
-            Link::Serial(port) => match port.bytes_to_read() {
-                Ok(0) => return Ok(None),
-                Ok(_) => port.read(buf),
-                Err(e) => Err(std::io::Error::other(e)),
-            },
-            Link::Pty { master, .. } => master.read(buf),
+            Link::Serial { port, tx } => {
+                tx.flush(port)?;
+                match port.bytes_to_read() {
+                    Ok(0) => return Ok(None),
+                    Ok(_) => port.read(buf),
+                    Err(e) => Err(std::io::Error::other(e)),
+                }
+            }
+            Link::Pty { master, tx, .. } => {
+                tx.flush(master)?;
+                master.read(buf)
+            }
         };
         match r {
             Ok(0) if !self.is_datagram() => Ok(None),
@@ -178,8 +244,18 @@ impl Link {
                 Some(p) => socket.send_to(frame, *p).map(|_| ()),
                 None => return Ok(Sent::Dropped),
             },
-            Link::Serial(port) => port.write_all(frame),
-            Link::Pty { master, .. } => master.write_all(frame),
+            Link::Serial { port, tx } => {
+                if !tx.push(frame) {
+                    return Ok(Sent::Dropped);
+                }
+                tx.flush(port)
+            }
+            Link::Pty { master, tx, .. } => {
+                if !tx.push(frame) {
+                    return Ok(Sent::Dropped);
+                }
+                tx.flush(master)
+            }
         };
         match r {
             Ok(()) => Ok(Sent::Ok),
@@ -250,5 +326,60 @@ fn open_pty(path: &Path) -> Result<Link, String> {
         master: std::fs::File::from(pty.master),
         _slave: pty.slave,
         path: path.to_path_buf(),
+        tx: TxQueue::new(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A device that takes `per_call` bytes, then says it is full until `open` again.
+    struct Slow {
+        got: Vec<u8>,
+        per_call: usize,
+        budget: usize,
+    }
+
+    impl Write for Slow {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            if self.budget == 0 {
+                return Err(ErrorKind::WouldBlock.into());
+            }
+            let n = b.len().min(self.per_call).min(self.budget);
+            self.budget -= n;
+            self.got.extend_from_slice(&b[..n]);
+            Ok(n)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn partial_writes_never_cut_a_frame_and_full_queues_drop_whole_frames() {
+        let mut q = TxQueue::new();
+        let mut dev = Slow {
+            got: Vec::new(),
+            per_call: 7,
+            budget: 30,
+        };
+        let frame: Vec<u8> = (0..55).collect();
+        assert!(q.push(&frame));
+        q.flush(&mut dev).unwrap();
+        assert_eq!(dev.got.len(), 30); // part of it went out
+        let mut pushed = 1;
+        while q.push(&frame) {
+            pushed += 1;
+        }
+        assert!(q.buf.len() <= TX_QUEUE_BYTES && q.buf.len() + frame.len() > TX_QUEUE_BYTES);
+        dev.budget = usize::MAX;
+        q.flush(&mut dev).unwrap();
+        assert!(q.buf.is_empty());
+        // What reached the device is whole frames, in order.
+        assert_eq!(dev.got.len(), pushed * frame.len());
+        for chunk in dev.got.chunks(frame.len()) {
+            assert_eq!(chunk, &frame[..]);
+        }
+    }
 }
