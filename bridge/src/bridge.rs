@@ -390,7 +390,8 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         newest_state: None,
         newest_cmd: None,
         last_heartbeat_ns: None,
-        command_stale: false,
+        // No command yet: stale from the start (not an event; the first command ends it).
+        command_stale: true,
         timesync_ts1: 0,
         send_dropped: 0,
         error: None,
