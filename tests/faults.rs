@@ -187,13 +187,21 @@ fn scratch(name: &str) -> PathBuf {
     common::scratch(&format!("faults-{name}"))
 }
 
+/// Starts `gecko <role>`; its log goes to `<config's directory>/<role>.log` (appended).
 fn spawn(role: &str, config: &Path, prefix: &str, extra: &[&str]) -> Child {
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(config.with_file_name(format!("{role}.log")))
+        .unwrap_or_else(|e| panic!("{e}"));
     Command::new(common::gecko_exe())
         .args([role, "--prefix", prefix, "--config"])
         .arg(config)
         .args(extra)
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(log)
         .spawn()
         .unwrap_or_else(|e| panic!("{e}"))
 }
@@ -322,7 +330,21 @@ impl Stack {
         }
     }
 
-    fn stop(mut self) {
+    /// The last lines of a process's log, for a failure message.
+    fn log_tail(&self, role: &str) -> String {
+        let text =
+            std::fs::read_to_string(self.dir.join(format!("{role}.log"))).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(15)..].join("\n")
+    }
+
+    /// Stops both processes and removes the directory (what dropping it does).
+    fn stop(self) {}
+}
+
+impl Drop for Stack {
+    /// Also on a failed assertion: no process of a test outlives it.
+    fn drop(&mut self) {
         for c in [&mut self.plant, &mut self.controller] {
             if let Ok(None) = c.try_wait() {
                 // A stopped process would not see SIGTERM.
@@ -465,7 +487,10 @@ fn sigstop_and_sigkill_of_the_plant_make_the_controller_hold_and_a_new_plant_is_
     });
     assert!(
         followed,
-        "the controller did not follow the new plant (its seq starts at 0 again)"
+        "the controller did not follow the new plant (its seq starts at 0 again); controller \
+         log:\n{}\nplant log:\n{}",
+        stack.log_tail("controller"),
+        stack.log_tail("plant")
     );
     wait_following(o, "the new plant");
     for (what, v) in [("SIGSTOP", stop_detection), ("SIGKILL", kill_detection)] {
@@ -633,8 +658,9 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
         min_h_obst = min_h_obst.min(cmd.h_obst);
         let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
         assert!(
-            !truth.detached && !truth.non_finite,
-            "tick {k}: the run failed"
+            !truth.detached && !truth.non_finite && truth.slide_distance_m == 0.0,
+            "tick {k}: the fallback lost the drone (slide {} m)",
+            truth.slide_distance_m
         );
     }
     assert!(
@@ -656,22 +682,20 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
     std::fs::write(&config, text.replace("max_iter = 50", "max_iter = 1"))
         .unwrap_or_else(|e| panic!("{e}"));
     let p = format!("gecko-test-{}-qp", std::process::id());
-    let out = Command::new(common::gecko_exe())
-        .args([
-            "run",
-            "--lockstep",
-            "--no-plots",
-            "--prefix",
-            &p,
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--out")
-        .arg(&dir)
-        .output()
-        .unwrap_or_else(|e| panic!("{e}"));
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
+    let mut run = Command::new(common::gecko_exe());
+    run.args([
+        "run",
+        "--lockstep",
+        "--no-plots",
+        "--prefix",
+        &p,
+        "--config",
+    ])
+    .arg(&config)
+    .arg("--out")
+    .arg(&dir);
+    let (code, stderr, _) = exits_within(run, Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{stderr}");
     let trace = std::fs::read_to_string(dir.join("trace.csv")).unwrap_or_default();
     let in_trace = trace
         .lines()

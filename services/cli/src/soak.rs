@@ -211,15 +211,21 @@ fn watch(
     }
     let me = std::process::id();
     let all = [w.pids.0, w.pids.1, me];
-    let read_all = || -> Result<[u64; 3]> {
-        Ok([
-            vm_rss_kib(all[0])?,
-            vm_rss_kib(all[1])?,
-            vm_rss_kib(all[2])?,
-        ])
+    // A process that has just died (a zombie has no VmRSS) keeps its last figures; the
+    // watch loop notices the death itself.
+    let sample = |rss: &mut [Rss; 3], warm: bool| {
+        for (r, pid) in rss.iter_mut().zip(all) {
+            if let Ok(v) = vm_rss_kib(pid) {
+                r.end = v;
+                r.max = r.max.max(v);
+                if warm {
+                    r.warm = v;
+                }
+            }
+        }
     };
-    let first = read_all()?;
-    for (r, v) in w.rss.iter_mut().zip(first) {
+    for (r, pid) in w.rss.iter_mut().zip(all) {
+        let v = vm_rss_kib(pid)?;
         *r = Rss {
             start: v,
             warm: v,
@@ -255,15 +261,9 @@ fn watch(
         }
         if Instant::now() >= next_sample {
             next_sample += Duration::from_secs(1);
-            let now = read_all()?;
-            for (r, v) in w.rss.iter_mut().zip(now) {
-                r.end = v;
-                r.max = r.max.max(v);
-                if !warm_taken && started.elapsed() >= warmup {
-                    r.warm = v;
-                }
-            }
-            warm_taken |= started.elapsed() >= warmup;
+            let warm = !warm_taken && started.elapsed() >= warmup;
+            sample(&mut w.rss, warm);
+            warm_taken |= warm;
         }
         if Instant::now() >= next_progress {
             next_progress += Duration::from_secs(10);
@@ -284,10 +284,11 @@ fn watch(
         std::thread::sleep(Duration::from_millis(50));
     }
     if w.died.is_none() {
-        let last = read_all()?;
-        for (r, v) in w.rss.iter_mut().zip(last) {
-            r.end = v;
-            r.max = r.max.max(v);
+        sample(&mut w.rss, false);
+        for (name, child) in children.iter_mut() {
+            if let Some(status) = child.try_wait()? {
+                w.died = Some(format!("{name} exited during the soak: {status}"));
+            }
         }
     }
     w.wall_s = started.elapsed().as_secs_f64();

@@ -41,7 +41,19 @@ pub enum LoopbackError {
     /// The hold law could not be built.
     #[error(transparent)]
     Control(#[from] gecko_control::ControlError),
+    /// Lockstep: no command answered a state (a controller that is gone, or that rejected the
+    /// state as not valid), so the plant would wait for ever.
+    #[error("lockstep: no command answered state {seq} within {waited_s} s (is the controller running, and did it accept the state?)")]
+    NoAnswer {
+        /// The state's seq.
+        seq: u64,
+        /// How long the plant waited [s].
+        waited_s: u64,
+    },
 }
+
+/// Lockstep: how long the plant waits for the command that answers a state.
+const LOCKSTEP_ANSWER_TIMEOUT_NS: u64 = 10_000_000_000;
 
 fn port_err(e: impl std::fmt::Debug) -> LoopbackError {
     LoopbackError::Port(format!("{e:?}"))
@@ -263,6 +275,7 @@ pub fn run_with(
         Ok(stamp)
     };
     let mut state_stamp = publish_state(&mut state_out, 0, 0.0, plant.state())?;
+    let mut waiting_since = state_stamp;
     let mut deadline = state_stamp + period_ns;
     let mut k = 0u64;
     // The step at which the current pass through the scenario began.
@@ -300,6 +313,12 @@ pub fn run_with(
                 }
                 PlantClocking::Lockstep if newest.is_some_and(|c| c.state_seq == k) => break,
                 PlantClocking::Lockstep => {
+                    if now.saturating_sub(waiting_since) > LOCKSTEP_ANSWER_TIMEOUT_NS {
+                        return Err(LoopbackError::NoAnswer {
+                            seq: k,
+                            waited_s: LOCKSTEP_ANSWER_TIMEOUT_NS / 1_000_000_000,
+                        });
+                    }
                     // A controller that subscribed after the last send gets it from the
                     // history only on the publisher's next action: offer it again.
                     if now.saturating_sub(state_stamp) > 1_000_000 {
@@ -410,6 +429,7 @@ pub fn run_with(
         }
         let sim_time_s = (k - loop_start) as f64 * dt;
         state_stamp = publish_state(&mut state_out, k, sim_time_s, plant.state())?;
+        waiting_since = state_stamp;
         if now >= next_health {
             next_health = now + rt.health_period_ns;
             let h = health(
