@@ -12,7 +12,10 @@ fn every_shipped_config_loads() {
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
         let path = entry.unwrap_or_else(|e| panic!("{e}")).path();
-        if path.extension().is_some_and(|e| e == "toml") {
+        if path.file_name().is_some_and(|f| f == "sweep-ranges.toml") {
+            // Not a scenario: the default ranges of `gecko sweep`.
+            gecko_sweep::ranges::Ranges::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+        } else if path.extension().is_some_and(|e| e == "toml") {
             Scenario::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
             n += 1;
         }
