@@ -85,7 +85,10 @@ fn each_kind_of_bad_frame_is_counted_under_its_reason() {
     // file is younger than a minute: signing refuses a new stream stamped older than that,
     // as the MAVLink spec asks, so a committed signed frame ages into a refusal.)
     let (c, f) = run("replay");
-    assert!(f <= 1 && c.signature_failures >= 1 && c.signature_failures + f == 2, "{c:?}");
+    assert!(
+        f <= 1 && c.signature_failures >= 1 && c.signature_failures + f == 2,
+        "{c:?}"
+    );
     let (c, f) = run("huge_len_cut");
     assert_eq!((c.truncated, f), (1, 0), "{c:?}");
     let (_, f) = run("markers_only");
