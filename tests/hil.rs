@@ -467,3 +467,54 @@ fn check_config_refuses_a_key_file_others_can_read() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("signed"));
 }
+
+/// SIGSTOP of the controller (a hang) for 1 s: the bridge holds within its limit, then
+/// forwards the controller's commands again when it continues.
+#[test]
+fn a_hung_controller_makes_the_bridge_hold_and_it_is_followed_again_after() {
+    let dir = scratch("stop-controller");
+    let (s, o) = hil(
+        &udp_config(&dir, 7.0),
+        &dir.join("out"),
+        &["--stop-controller-at-s", "3"],
+    );
+    let f = &s["faults"][0];
+    assert_eq!(
+        (&f["killed"], &f["fault"]),
+        (&"controller".into(), &"SIGSTOP for 1 s".into()),
+        "{f}"
+    );
+    let ms = f["noticed_after_ms"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{f}"));
+    assert!((15.0..250.0).contains(&ms), "hold after {ms} ms");
+    let b = &s["link"]["bridge"];
+    // About 1 s of holds at 1 kHz, not the rest of the run.
+    let holds = b["hold_sent"].as_u64().unwrap();
+    assert!((500..2500).contains(&holds), "{b}");
+    assert_eq!(s["link"]["autopilot"]["offboard_loss_events"], 0, "{s}");
+    assert_safe(&s, &o);
+}
+
+/// SIGSTOP of the bridge for 1 s: the sim-autopilot's offboard-loss failsafe fires, and it
+/// follows the commands again when the bridge continues.
+#[test]
+fn a_hung_bridge_fires_the_offboard_loss_failsafe_until_it_continues() {
+    let dir = scratch("stop-bridge");
+    let (s, _) = hil(
+        &udp_config(&dir, 7.0),
+        &dir.join("out"),
+        &["--stop-bridge-at-s", "3"],
+    );
+    let a = &s["link"]["autopilot"];
+    assert!(a["offboard_loss_events"].as_u64().unwrap() >= 1, "{a}");
+    let detect = a["offboard_loss_detect_ms"][0].as_f64().unwrap();
+    assert!(
+        (100.0..160.0).contains(&detect),
+        "failsafe {detect} ms after the last command"
+    );
+    // Held for about the 0.9 s between the failsafe and SIGCONT, then commands again.
+    let holds = a["hold_steps"].as_u64().unwrap();
+    assert!((500..2500).contains(&holds), "{a}");
+    assert!(a["commands"].as_u64().unwrap() > 4000, "{a}");
+}

@@ -42,6 +42,18 @@ pub struct HilArgs {
     pub kill_controller_at_s: Option<f64>,
     /// SIGKILL the bridge at this simulated time [s].
     pub kill_bridge_at_s: Option<f64>,
+    /// SIGSTOP the controller for [`PAUSE`] at this simulated time [s].
+    pub stop_controller_at_s: Option<f64>,
+    /// SIGSTOP the bridge for [`PAUSE`] at this simulated time [s].
+    pub stop_bridge_at_s: Option<f64>,
+}
+
+/// How long a stopped (SIGSTOP) process stays stopped before SIGCONT.
+pub const PAUSE: Duration = Duration::from_secs(1);
+
+fn signal(child: &Child, sig: nix::sys::signal::Signal) -> Result<()> {
+    let pid = nix::unistd::Pid::from_raw(i32::try_from(child.id()).context("pid out of range")?);
+    nix::sys::signal::kill(pid, sig).with_context(|| format!("cannot send {sig} to {pid}"))
 }
 
 /// A sibling executable of this one (cargo puts every binary of the workspace together).
@@ -194,6 +206,9 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let (mut controller_dead, mut bridge_dead) = (false, false);
+    // (name, resume at) of a stopped process.
+    let mut paused: Option<(&'static str, Instant)> = None;
+    let (mut controller_stopped, mut bridge_stopped) = (false, false);
     loop {
         drain(&mut rec)?;
         if node.wait(Duration::ZERO).is_err() {
@@ -232,6 +247,43 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
             rec.killed.push(("bridge", now_ns(), t));
             bridge_dead = true;
             tracing::warn!(t_s = t, "fault injection: bridge killed (SIGKILL)");
+        }
+        for (name, at, done, child) in [
+            (
+                "controller",
+                args.stop_controller_at_s,
+                &mut controller_stopped,
+                &controller,
+            ),
+            (
+                "bridge",
+                args.stop_bridge_at_s,
+                &mut bridge_stopped,
+                &bridge,
+            ),
+        ] {
+            if !*done && paused.is_none() && at.is_some_and(|a| t >= a) {
+                signal(child, nix::sys::signal::Signal::SIGSTOP)?;
+                *done = true;
+                paused = Some((name, Instant::now() + PAUSE));
+                rec.killed.push((name, now_ns(), t));
+                tracing::warn!(
+                    t_s = t,
+                    "fault injection: {name} stopped (SIGSTOP) for {PAUSE:?}"
+                );
+            }
+        }
+        if let Some((name, until)) = paused {
+            if Instant::now() >= until {
+                let child = if name == "controller" {
+                    &controller
+                } else {
+                    &bridge
+                };
+                signal(child, nix::sys::signal::Signal::SIGCONT)?;
+                paused = None;
+                tracing::warn!("fault injection: {name} continued (SIGCONT)");
+            }
         }
         if last_progress.elapsed() > Duration::from_millis(500) {
             last_progress = Instant::now();
@@ -321,7 +373,10 @@ fn write(
                 })
                 .map(|h| (h.stamp_ns - at_ns) as f64 / 1e6),
         };
+        let stopped = (*what == "controller" && args.stop_controller_at_s.is_some())
+            || (*what == "bridge" && args.stop_bridge_at_s.is_some());
         faults.push(json!({
+            "fault": if stopped { "SIGSTOP for 1 s" } else { "SIGKILL" },
             "killed": what,
             "at_s": t,
             "noticed_after_ms": noticed,

@@ -97,6 +97,12 @@ enum Command {
         /// (test only) SIGKILL the bridge at this simulated time [s].
         #[arg(long, hide = true)]
         kill_bridge_at_s: Option<f64>,
+        /// (test only) SIGSTOP the controller for 1 s at this simulated time [s].
+        #[arg(long, hide = true)]
+        stop_controller_at_s: Option<f64>,
+        /// (test only) SIGSTOP the bridge for 1 s at this simulated time [s].
+        #[arg(long, hide = true)]
+        stop_bridge_at_s: Option<f64>,
     },
     /// The 1 kHz controller process (what `run` and the systemd unit start).
     Controller {
@@ -375,6 +381,8 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             no_plots,
             kill_controller_at_s,
             kill_bridge_at_s,
+            stop_controller_at_s,
+            stop_bridge_at_s,
         } => {
             let scenario = load_with_filter(&config, filter)?;
             let args = hil::HilArgs {
@@ -385,6 +393,8 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 no_plots,
                 kill_controller_at_s,
                 kill_bridge_at_s,
+                stop_controller_at_s,
+                stop_bridge_at_s,
             };
             let started = Instant::now();
             let summary = hil::run(&args, &scenario)?;

@@ -232,17 +232,30 @@ impl Controller {
         cmd
     }
 
-    /// The failsafe hold ([`nominal::failsafe_hold`]): the thrust balances gravity along the
-    /// heading, the heading and pitch rates are damped, the pitch goes to gamma_d or to what the
-    /// heading needs to grip (with the joint filter's grip margin); no safety filter, no target.
+    /// The failsafe hold ([`nominal::failsafe_hold`]): it brakes to a stop (V' = -k3 V, no
+    /// harder than the grip allows), the heading and pitch rates are damped, the pitch goes to
+    /// gamma_d or to what the heading needs to grip (with the joint filter's grip margin); no
+    /// safety filter, no target.
     /// Used by the controller when its state is stale or its deadlines slip, and by the plant
     /// when commands stop.
     pub fn hold_command(&self, x: &WallState) -> Command {
         let f = &self.params.filter;
         let mu = f.mu * (1.0 - f.joint_grip_margin);
         let h = nominal::failsafe_hold(&self.params.gains, x, mu, f.max_pitch);
-        let mut cmd = self.finish(x, h.tau_beta, h.tau_gamma, h.accel);
-        cmd.nominal = (h.tau_beta, h.tau_gamma, h.accel);
+        // Braking lowers the thrust and with it the wall's normal force lambda2 = f sin g:
+        // brake no harder than mu lambda2 >= |lambda1| allows (with the grip margin), and
+        // never speed up to grip (at worst the hold keeps its speed, V' = 0).
+        let m = &self.params.model;
+        let lambda1 = model::grip_force(m, x.speed(), x.beta, x.beta_dot).abs();
+        let sg = x.gamma.sin();
+        let accel = if sg > 1e-3 {
+            let a_grip = model::accel_for_thrust(m, x.beta, x.gamma, lambda1 / (mu * sg));
+            h.accel.max(a_grip.min(0.0))
+        } else {
+            h.accel.max(0.0)
+        };
+        let mut cmd = self.finish(x, h.tau_beta, h.tau_gamma, accel);
+        cmd.nominal = (h.tau_beta, h.tau_gamma, accel);
         cmd
     }
 
@@ -285,5 +298,56 @@ impl Controller {
             saturated,
             ..Command::default()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The state where a 1 s controller hang started in HIL (tests/hil.rs): heading -15 deg,
+    /// pitch 33 deg, climbing at 0.22 m/s, the grip near its margin.
+    fn hang_state() -> WallState {
+        let (beta, v) = (-0.258f64, 0.217);
+        WallState {
+            y: 0.1,
+            z: 0.39,
+            y_dot: -beta.sin() * v,
+            z_dot: beta.cos() * v,
+            beta,
+            gamma: 0.584,
+            beta_dot: -0.07,
+            gamma_dot: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_hold_brakes_no_harder_than_the_grip_allows() {
+        let c = Controller::new(ControllerParams::paper_corrected()).unwrap();
+        let p = ControllerParams::paper_corrected();
+        let x = hang_state();
+        let cmd = c.hold_command(&x);
+        let m = &p.model;
+        // It brakes: less thrust than holding the speed would take...
+        let coast = model::thrust_for_accel(m, x.beta, x.gamma, 0.0);
+        assert!(cmd.thrust_n < coast - 0.1, "{} vs {coast}", cmd.thrust_n);
+        assert!(cmd.accel < 0.0);
+        // ...but keeps mu (1 - margin) lambda2 >= |lambda1|.
+        let mu = p.filter.mu * (1.0 - p.filter.joint_grip_margin);
+        let lambda1 = model::grip_force(m, x.speed(), x.beta, x.beta_dot).abs();
+        let lambda2 = model::normal_force(cmd.thrust_n, x.gamma);
+        assert!(
+            mu * lambda2 >= lambda1 - 1e-9,
+            "{} < {lambda1}",
+            mu * lambda2
+        );
+        // With grip to spare (straight up, slow) it brakes at the full V' = -k3 V.
+        let easy = WallState {
+            z_dot: 0.1,
+            gamma: 0.5,
+            ..Default::default()
+        };
+        let h = c.hold_command(&easy);
+        assert!((h.accel + p.gains.k3 * 0.1).abs() < 1e-12, "{}", h.accel);
     }
 }

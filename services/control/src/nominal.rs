@@ -89,17 +89,20 @@ pub fn hold(gains: &TrackingGains, x: &WallState, beta_hold: f64) -> Nominal {
     }
 }
 
-/// The failsafe hold (gecko's, not the paper's): V' = 0 (the thrust balances gravity along the
-/// heading, f = m g cos b / cos g), damping on the heading rate (the heading is held where it
-/// is), pitch to gamma_d or, if the current heading needs more to grip, to the pitch at which
+/// The failsafe hold (gecko's, not the paper's): the drone brakes to a stop, V' = -k3 V (the
+/// velocity feedback's gain of 3.5; at rest the thrust balances gravity along the heading,
+/// f = m g cos b / cos g), damping on the heading rate (the heading is held where it is),
+/// pitch to gamma_d or, if the current heading needs more to grip, to the pitch at which
 /// |lambda1| <= mu lambda2 holds at this heading: tan g = |tan b| / mu, at most `max_pitch`.
+/// (Holding the speed instead, V' = 0, let a 1 s controller hang coast the drone into the
+/// obstacle in HIL: tests/hil.rs.)
 pub fn failsafe_hold(gains: &TrackingGains, x: &WallState, mu: f64, max_pitch: f64) -> Nominal {
     let grip_pitch = (x.beta.tan().abs() / mu).atan().min(max_pitch);
     let target = gains.gamma_d.max(grip_pitch);
     Nominal {
         tau_beta: roll(gains, x, x.beta, 0.0, 0.0),
         tau_gamma: -gains.kp_gamma * (x.gamma - target) - gains.kd_gamma * x.gamma_dot,
-        accel: 0.0,
+        accel: -gains.k3 * x.speed(),
         beta_d: x.beta,
         v3d: x.speed() * x.gamma.cos(),
     }
@@ -198,10 +201,14 @@ mod tests {
             beta: 30f64.to_radians(),
             gamma: 20f64.to_radians(),
             beta_dot: 0.2,
+            y_dot: -0.05,
+            z_dot: 0.1,
             ..Default::default()
         };
         let h = failsafe_hold(&g, &x, 0.5, 60f64.to_radians());
-        assert_eq!(h.accel, 0.0);
+        // Brakes: V = d . p' = -sin(b) y' + cos(b) z' > 0 here, and V' = -k3 V.
+        let v = -x.beta.sin() * x.y_dot + x.beta.cos() * x.z_dot;
+        assert!(v > 0.0 && (h.accel + g.k3 * v).abs() < 1e-12, "{}", h.accel);
         assert!(h.tau_beta < 0.0, "damps a positive heading rate");
         let grip = (30f64.to_radians().tan() / 0.5).atan();
         assert!((h.tau_gamma - (-g.kp_gamma * (x.gamma - grip))).abs() < 1e-12);
