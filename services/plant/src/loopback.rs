@@ -172,6 +172,70 @@ fn valid(c: &CommandSample) -> bool {
     c.thrust_n.is_finite() && c.torque_nm.iter().all(|t| t.is_finite())
 }
 
+/// The state sample of plant step `k` at `sim_time_s`, stamped `stamp_ns`.
+pub fn state_sample(k: u64, sim_time_s: f64, s: &PlantState, stamp_ns: u64) -> StateSample {
+    let x = s.measure();
+    StateSample {
+        seq: k,
+        stamp_ns,
+        sim_time_s,
+        y: x.y,
+        z: x.z,
+        y_dot: x.y_dot,
+        z_dot: x.z_dot,
+        beta: x.beta,
+        gamma: x.gamma,
+        beta_dot: x.beta_dot,
+        gamma_dot: x.gamma_dot,
+    }
+}
+
+/// What a plant applied over one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AppliedCommand {
+    /// Thrust [N].
+    pub thrust_n: f64,
+    /// Body torque [N m].
+    pub torque_nm: [f64; 3],
+    /// [`TruthSample::command_seq`].
+    pub command_seq: u64,
+    /// [`TruthSample::command_received_ns`].
+    pub received_ns: u64,
+}
+
+/// The truth sample of step `k`, which began in `before` with `applied` held over it; h_obst
+/// is the nearest obstacle's, from the plant's own position.
+pub fn truth_sample(
+    k: u64,
+    applied: &AppliedCommand,
+    truth: &crate::Truth,
+    before: &PlantState,
+    obstacles: &[gecko_control::Obstacle],
+    holding: bool,
+) -> TruthSample {
+    let h_obst = obstacles
+        .iter()
+        .map(|o| o.h(before.y, before.z))
+        .fold(f64::INFINITY, f64::min);
+    TruthSample {
+        seq: k,
+        command_seq: applied.command_seq,
+        command_received_ns: applied.received_ns,
+        thrust_n: applied.thrust_n,
+        torque_nm: applied.torque_nm,
+        lambda1: truth.lambda1,
+        lambda2: truth.lambda2,
+        h_slip: truth.h_slip,
+        h_obst,
+        slide_distance_m: truth.slide_distance_m,
+        slide_speed_m_s: before.slide_speed,
+        slipping: u8::from(truth.slipping),
+        detached: u8::from(truth.detached),
+        holding: u8::from(holding),
+        _pad: [0; 5],
+    }
+}
+
 /// What the plant process runs.
 #[derive(Debug, Clone)]
 pub struct LoopbackParams {
@@ -256,22 +320,8 @@ pub fn run_with(
                          sim_time_s: f64,
                          s: &PlantState|
      -> Result<u64, LoopbackError> {
-        let x = s.measure();
         let stamp = now_ns();
-        let sample = StateSample {
-            seq: k,
-            stamp_ns: stamp,
-            sim_time_s,
-            y: x.y,
-            z: x.z,
-            y_dot: x.y_dot,
-            z_dot: x.z_dot,
-            beta: x.beta,
-            gamma: x.gamma,
-            beta_dot: x.beta_dot,
-            gamma_dot: x.gamma_dot,
-        };
-        out.send(sample)?;
+        out.send(state_sample(k, sim_time_s, s, stamp))?;
         Ok(stamp)
     };
     let mut state_stamp = publish_state(&mut state_out, 0, 0.0, plant.state())?;
@@ -379,27 +429,13 @@ pub fn run_with(
         };
         let state_before = *plant.state();
         let truth = plant.step(thrust, torque);
-        let h_obst = obstacles
-            .iter()
-            .map(|o| o.h(state_before.y, state_before.z))
-            .fold(f64::INFINITY, f64::min);
-        let t = TruthSample {
-            seq: k,
-            command_seq,
-            command_received_ns: received,
+        let applied = AppliedCommand {
             thrust_n: thrust,
             torque_nm: torque,
-            lambda1: truth.lambda1,
-            lambda2: truth.lambda2,
-            h_slip: truth.h_slip,
-            h_obst,
-            slide_distance_m: truth.slide_distance_m,
-            slide_speed_m_s: state_before.slide_speed,
-            slipping: u8::from(truth.slipping),
-            detached: u8::from(truth.detached),
-            holding: u8::from(is_holding),
-            _pad: [0; 5],
+            command_seq,
+            received_ns: received,
         };
+        let t = truth_sample(k, &applied, &truth, &state_before, &obstacles, is_holding);
         truth_pub
             .loan_uninit()
             .map_err(port_err)?

@@ -33,6 +33,7 @@ use gecko_msgs::{
     make_node, node_kind, now_ns, publisher, run_state, HealthSample, StateSample, Topic,
     TopicError, TruthSample,
 };
+use gecko_plant::loopback::{state_sample, truth_sample, AppliedCommand};
 use gecko_plant::{Plant, PlantState};
 use hdrhistogram::Histogram;
 use mavlink::dialects::common::MavMessage;
@@ -273,20 +274,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     };
 
     let publish_rig_state = |k: u64, s: &PlantState| -> Result<(), AutopilotError> {
-        let x = s.measure();
-        let sample = StateSample {
-            seq: k,
-            stamp_ns: now_ns(),
-            sim_time_s: k as f64 * dt,
-            y: x.y,
-            z: x.z,
-            y_dot: x.y_dot,
-            z_dot: x.z_dot,
-            beta: x.beta,
-            gamma: x.gamma,
-            beta_dot: x.beta_dot,
-            gamma_dot: x.gamma_dot,
-        };
+        let sample = state_sample(k, k as f64 * dt, s, now_ns());
         state_pub
             .loan_uninit()
             .map_err(port_err)?
@@ -424,27 +412,13 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         };
         let before = *plant.state();
         let truth = plant.step(thrust, torque);
-        let h_obst = obstacles
-            .iter()
-            .map(|o| o.h(before.y, before.z))
-            .fold(f64::INFINITY, f64::min);
-        let t = TruthSample {
-            seq: k,
-            command_seq,
-            command_received_ns: received,
+        let applied = AppliedCommand {
             thrust_n: thrust,
             torque_nm: torque,
-            lambda1: truth.lambda1,
-            lambda2: truth.lambda2,
-            h_slip: truth.h_slip,
-            h_obst,
-            slide_distance_m: truth.slide_distance_m,
-            slide_speed_m_s: before.slide_speed,
-            slipping: u8::from(truth.slipping),
-            detached: u8::from(truth.detached),
-            holding: u8::from(holding),
-            _pad: [0; 5],
+            command_seq,
+            received_ns: received,
         };
+        let t = truth_sample(k, &applied, &truth, &before, &obstacles, holding);
         truth_pub
             .loan_uninit()
             .map_err(port_err)?
