@@ -280,6 +280,18 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// Prints a finished run's figures and where they went; exit 1 if a barrier broke in the
+/// plant's truth, the drone left the wall or the run diverged.
+fn report_run(summary: &gecko_sim::Summary, out: &std::path::Path) -> std::process::ExitCode {
+    println!("{}", gecko_sim::describe(summary));
+    println!("wrote {}", out.display());
+    if gecko_sim::is_safe(summary) {
+        std::process::ExitCode::SUCCESS
+    } else {
+        std::process::ExitCode::from(1)
+    }
+}
+
 fn load(path: &std::path::Path) -> Result<Scenario> {
     let s = Scenario::from_file(path)?;
     for w in &s.warnings {
@@ -327,13 +339,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 config.display(),
                 elapsed.as_secs_f64()
             );
-            println!("{}", gecko_sim::describe(&run.summary));
-            println!("wrote {}", out.display());
-            Ok(if gecko_sim::is_safe(&run.summary) {
-                std::process::ExitCode::SUCCESS
-            } else {
-                std::process::ExitCode::from(1)
-            })
+            Ok(report_run(&run.summary, &out))
         }
         Command::Run {
             config,
@@ -365,13 +371,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 rec.states.len(),
                 rec.commands.len()
             );
-            println!("{}", gecko_sim::describe(&summary));
-            println!("wrote {}", out.display());
-            Ok(if gecko_sim::is_safe(&summary) {
-                std::process::ExitCode::SUCCESS
-            } else {
-                std::process::ExitCode::from(1)
-            })
+            Ok(report_run(&summary, &out))
         }
         Command::Hil {
             config,
@@ -404,13 +404,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 config.display(),
                 started.elapsed().as_secs_f64(),
             );
-            println!("{}", gecko_sim::describe(&summary));
-            println!("wrote {}", out.display());
-            Ok(if gecko_sim::is_safe(&summary) {
-                std::process::ExitCode::SUCCESS
-            } else {
-                std::process::ExitCode::from(1)
-            })
+            Ok(report_run(&summary, &out))
         }
         Command::Controller {
             config,
