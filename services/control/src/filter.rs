@@ -387,27 +387,6 @@ impl SafetyFilter {
             );
             row += 1;
         }
-        let f0 = thrust_for_accel(&model, x.beta, x.gamma, a0);
-        let mu = p.mu * (1.0 - p.joint_grip_margin);
-        let frozen = Frozen {
-            accel: a0,
-            thrust: f0,
-        };
-        let always = Constraint {
-            k0: 1.0,
-            ..Default::default()
-        };
-        let grip: [Constraint; N_GRIP_ROWS] = if p.slip_barrier {
-            [
-                slip_constraint(&model, x, mu, 1.0, p.slip_alphas, &frozen),
-                slip_constraint(&model, x, mu, -1.0, p.slip_alphas, &frozen),
-                slip_next_tick_constraint(&model, x, mu, 1.0, input.dt, &frozen),
-                slip_next_tick_constraint(&model, x, mu, -1.0, input.dt, &frozen),
-            ]
-        } else {
-            [always; N_GRIP_ROWS]
-        };
-        self.rows[row..].copy_from_slice(&grip);
         // The thrust box in terms of a (f is increasing in a), intersected with the jerk limit
         // around the last tick's a; if the two do not meet, the thrust box wins.
         let a_lo = accel_for_thrust(&model, x.beta, x.gamma, self.limits.thrust_min_n);
@@ -427,6 +406,32 @@ impl SafetyFilter {
         // The speed limit is an upper bound on a; it gives way to the lower bound.
         let speed = speed_limit_constraint(x, p.max_speed_m_s, SPEED_LIMIT_RATE);
         let accel_bounds = (lo, hi.min(speed.k0).max(lo));
+        // The products a tau_beta~ and f tau_gamma~ in h_slip'' are frozen at the nominal a
+        // moved into this tick's bounds on a: a is kept within max_jerk dt of the last tick's,
+        // so the nominal itself can be far from any a the QP may choose (2.8 against at most
+        // 0.30 m/s^2 on a sweep tick), and freezing at it gave tau_beta~ the wrong effect on
+        // the grip and made a feasible slip row look infeasible.
+        let a_frozen = a0.clamp(accel_bounds.0, accel_bounds.1);
+        let mu = p.mu * (1.0 - p.joint_grip_margin);
+        let frozen = Frozen {
+            accel: a_frozen,
+            thrust: thrust_for_accel(&model, x.beta, x.gamma, a_frozen),
+        };
+        let always = Constraint {
+            k0: 1.0,
+            ..Default::default()
+        };
+        let grip: [Constraint; N_GRIP_ROWS] = if p.slip_barrier {
+            [
+                slip_constraint(&model, x, mu, 1.0, p.slip_alphas, &frozen),
+                slip_constraint(&model, x, mu, -1.0, p.slip_alphas, &frozen),
+                slip_next_tick_constraint(&model, x, mu, 1.0, input.dt, &frozen),
+                slip_next_tick_constraint(&model, x, mu, -1.0, input.dt, &frozen),
+            ]
+        } else {
+            [always; N_GRIP_ROWS]
+        };
+        self.rows[row..].copy_from_slice(&grip);
         // The pitch range bounds tau_gamma~ (upper: k0 - tau >= 0, lower: k0 + tau >= 0).
         let (pitch_hi, pitch_lo) = pitch_range_constraints(x, p.max_pitch, PITCH_RANGE_RATE);
         let (g_lo, g_hi) = (-pitch_lo.k0, pitch_hi.k0);
@@ -472,11 +477,23 @@ impl SafetyFilter {
                     iterations,
                 }
             }
-            JointOutcome::Rejected(_) => FilterOutput {
-                status: FilterStatus::SolverFallback,
-                iterations,
-                ..self.paper(input)
-            },
+            JointOutcome::Rejected(_) => {
+                // The paper cascade, moved into the hard box: the cascade alone knows no
+                // actuator, jerk, speed or pitch limit, and its unbounded torques turned a hard
+                // tick into a lost drone (in the first 150 scenarios of the seed-1 sweep, 52 of
+                // the 53 that failed had fallen back before they first broke a barrier).
+                let fallback = self.paper(input);
+                let (tau_beta, tau_gamma, accel) =
+                    problem.clamp((fallback.tau_beta, fallback.tau_gamma, fallback.accel));
+                FilterOutput {
+                    tau_beta,
+                    tau_gamma,
+                    accel,
+                    status: FilterStatus::SolverFallback,
+                    slack: 0.0,
+                    iterations,
+                }
+            }
         }
     }
 }
@@ -629,6 +646,88 @@ mod tests {
             compared >= 9_000,
             "only {compared} compared ({degenerate} degenerate)"
         );
+    }
+
+    /// Sweep scenario 10458884226405059478 (`gecko sweep --config configs/paper.toml --filter
+    /// joint --only 10458884226405059478`) at t = 1.674 s: turning at -0.69 rad/s with the pitch
+    /// near its limit, the nominal a (2.84 m/s^2) far outside the jerk window around the last
+    /// tick's (0.26-0.30). Frozen at the nominal a, the slip row showed tau_beta~ no effect
+    /// (m (g cos b - 2 a) against alpha4 m V) and the QP relaxed it by 11 N/s^2; frozen at a
+    /// reachable a, tau_beta~ can stop the turn and every row holds.
+    fn sweep_tick_10458884226405059478() -> (SafetyFilter, WallState, (f64, f64, f64)) {
+        let mut params = crate::ControllerParams::paper_corrected();
+        params.filter.mu = 0.6584871275567972;
+        let obstacles = [
+            (
+                [0.34726292777887463, 1.4799240463693546],
+                0.4219265140729308,
+            ),
+            (
+                [0.41806065178119217, 1.7816414074749658],
+                0.5080433622766881,
+            ),
+            (
+                [-0.1589667409034612, -0.43945011264394174],
+                0.3215309742291307,
+            ),
+            (
+                [-0.10622052653783647, 0.8755124489859636],
+                0.34437642919725364,
+            ),
+        ]
+        .map(|(centre, radius_m)| Obstacle { centre, radius_m });
+        let mut f = SafetyFilter::new(params.filter, params.model, params.limits, &obstacles)
+            .expect("the joint QP builds");
+        f.last_thrust = Some(12.770501967800989);
+        let x = WallState {
+            y: 0.005378573341670717,
+            z: 0.05938440936099205,
+            y_dot: 0.04127981238292494,
+            z_dot: 0.1917380135640663,
+            beta: -0.21205599939586475,
+            gamma: 0.7595772716972783,
+            beta_dot: -0.688977213563206,
+            gamma_dot: 0.7479761215254316,
+        };
+        (
+            f,
+            x,
+            (3.944363622042226, -5.331314033051447, 2.8417182761339657),
+        )
+    }
+
+    #[test]
+    fn joint_grip_rows_are_frozen_at_a_reachable_acceleration() {
+        let (mut f, x, nominal) = sweep_tick_10458884226405059478();
+        let out = f.filter(&FilterInput {
+            state: &x,
+            nominal,
+            brake_accel: 0.0,
+            dt: 0.001,
+        });
+        assert!(
+            !matches!(
+                out.status,
+                FilterStatus::SlackUsed | FilterStatus::SolverFallback
+            ),
+            "{out:?}"
+        );
+        // The answer keeps the slip ECBF with the products evaluated at its own a and thrust
+        // (nothing frozen), to first order in what freezing leaves out.
+        let m = ModelParams::PAPER;
+        let mu = 0.6584871275567972 * 0.9;
+        let exact = Frozen {
+            accel: out.accel,
+            thrust: thrust_for_accel(&m, x.beta, x.gamma, out.accel),
+        };
+        for side in [1.0, -1.0] {
+            let c = slip_constraint(&m, &x, mu, side, [20.0, 10.0], &exact);
+            let v = c.eval(out.tau_beta, out.tau_gamma, out.accel);
+            assert!(v >= -1e-6, "side {side}: {v}");
+        }
+        // And a stays inside the jerk window around the last tick's.
+        let a_held = crate::model::accel_for_thrust(&m, x.beta, x.gamma, 12.770501967800989);
+        assert!((out.accel - a_held).abs() <= 20.0 * 0.001 + 1e-9, "{out:?}");
     }
 
     #[test]

@@ -5,7 +5,11 @@
 //! row. Cost: w_b (tau_beta~ - tau_beta0)^2 + w_g (tau_gamma~ - tau_gamma0)^2 + w_a (a - a0)^2
 //! + sum_i (rho s_i^2 + rho1 s_i). Constraints, all `A x <= b`:
 //! * the soft rows, each `k0 + k . u + s_i >= 0` with its own slack (a shared slack would let
-//!   one infeasible row relax all the others for free): the barrier conditions;
+//!   one infeasible row relax all the others for free): the barrier conditions. Each is divided
+//!   by its largest input coefficient (when above 1) before it is handed to Clarabel: the
+//!   obstacle rows carry the step of a over one tick, 2 (e . d) / dt, about 10^3 times the
+//!   grip rows' coefficients, and unscaled they left Clarabel at `AlmostSolved` 10^-2 off its
+//!   own rows or at `MaxIterations`;
 //! * hard bounds: on a (thrust limits, jerk limit, speed limit), on tau_gamma~ (the pitch
 //!   range) and the body-torque box per axis;
 //! * s_i >= 0.
@@ -27,6 +31,20 @@ const N_BOX_ROWS: usize = 10;
 
 /// Tolerance of our own check of Clarabel's answer (constraint units).
 pub const ACCEPT_TOL: f64 = 1e-6;
+
+/// A soft row left short by more than this (in its scaled units) counts as relaxed.
+pub const SLACK_TOL: f64 = 1e-6;
+
+/// What a soft row is divided by before Clarabel sees it: its largest input coefficient, or 1
+/// when that is smaller (rows are never scaled up).
+pub fn soft_row_scale(c: &Constraint) -> f64 {
+    let k = c.k_tb.abs().max(c.k_tg.abs()).max(c.k_a.abs());
+    if k.is_finite() && k > 1.0 {
+        k
+    } else {
+        1.0
+    }
+}
 
 /// Weights of the joint QP's cost.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,6 +79,49 @@ pub struct JointProblem<'a> {
     pub torque_max: [f64; 3],
 }
 
+impl JointProblem<'_> {
+    /// `u` = (tau_beta~, tau_gamma~, a) moved into the hard box, one variable at a time: a
+    /// into its bounds, tau_gamma~ into its bounds and the torque axes it alone drives, then
+    /// tau_beta~ into the torque axes at that tau_gamma~ (where they leave no interval, the
+    /// middle of the crossed bounds). For an answer that did not come from the QP (the
+    /// fallback), so that it still keeps the jerk, thrust, speed, pitch and torque limits.
+    pub fn clamp(&self, u: (f64, f64, f64)) -> (f64, f64, f64) {
+        let (tb, tg, a) = u;
+        let a = a.clamp(
+            self.accel_bounds.0,
+            self.accel_bounds.1.max(self.accel_bounds.0),
+        );
+        let [t0, kb, kg] = self.torque_affine;
+        // |t0 + c x + rest| <= max as an interval on x, intersected into (lo, hi).
+        let narrow = |(lo, hi): (f64, f64), c: f64, rest: f64, max: f64| {
+            if c.abs() <= 1e-12 {
+                return (lo, hi);
+            }
+            let (e1, e2) = ((-max - rest) / c, (max - rest) / c);
+            (lo.max(e1.min(e2)), hi.min(e1.max(e2)))
+        };
+        let pick = |x: f64, (lo, hi): (f64, f64)| {
+            if lo <= hi {
+                x.clamp(lo, hi)
+            } else {
+                0.5 * (lo + hi)
+            }
+        };
+        let mut g = self.tau_gamma_bounds;
+        for k in 0..3 {
+            if kb[k].abs() <= 1e-12 {
+                g = narrow(g, kg[k], t0[k], self.torque_max[k]);
+            }
+        }
+        let tg = pick(tg, g);
+        let mut b = (f64::NEG_INFINITY, f64::INFINITY);
+        for k in 0..3 {
+            b = narrow(b, kb[k], t0[k] + kg[k] * tg, self.torque_max[k]);
+        }
+        (pick(tb, b), tg, a)
+    }
+}
+
 /// What the joint QP returned.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum JointOutcome {
@@ -71,7 +132,8 @@ pub enum JointOutcome {
         /// The largest slack and the soft row it relaxed (0 and None when every barrier holds).
         slack: (f64, Option<usize>),
     },
-    /// Clarabel's status was not Solved/AlmostSolved, or its answer failed our own check.
+    /// Clarabel's status was not Solved/AlmostSolved/MaxIterations, or its answer broke a hard
+    /// row (the box on a, tau_gamma~ and the body torque) in our own check.
     Rejected(SolverStatus),
 }
 
@@ -91,6 +153,8 @@ pub struct JointQp {
     a_nz: Vec<f64>,
     b: Vec<f64>,
     q: Vec<f64>,
+    /// The factor each soft row was divided by this tick (>= 1).
+    row_scale: Vec<f64>,
     weights: JointWeights,
     max_iter: u32,
     iterations: u32,
@@ -169,6 +233,7 @@ impl JointQp {
             a_nz: nzval,
             b,
             q,
+            row_scale: vec![1.0; n_soft],
             weights,
             max_iter,
             iterations: 0,
@@ -217,25 +282,40 @@ impl JointQp {
         self.max_iter
     }
 
-    /// The largest excess of A x over b beyond the acceptance tolerance (<= 0: all rows hold),
-    /// for inputs `u` and slacks `s` (None: all slacks 0).
-    fn violation(&self, u: [f64; N_INPUTS], s: Option<&[f64]>) -> f64 {
+    /// The largest excess of A u over b beyond the acceptance tolerance over the rows in
+    /// `rows` (<= 0: all of them hold), at zero slack.
+    fn excess(&self, u: [f64; N_INPUTS], rows: std::ops::Range<usize>) -> f64 {
         let (_, m) = self.dims();
-        let slack = |i: usize| s.and_then(|s| s.get(i)).copied().unwrap_or(0.0);
         let mut worst = f64::NEG_INFINITY;
-        for i in 0..m {
+        for i in rows {
             let mut lhs = 0.0;
             for (j, uj) in u.iter().enumerate() {
                 lhs += self.a_nz[j * m + i] * uj;
             }
-            if i < self.n_soft {
-                lhs -= slack(i);
-            } else if i >= self.n_soft + N_BOX_ROWS {
-                lhs -= slack(i - self.n_soft - N_BOX_ROWS);
-            }
             worst = worst.max(lhs - self.b[i] - ACCEPT_TOL * (1.0 + self.b[i].abs()));
         }
         worst
+    }
+
+    /// Whether `u` satisfies every row (soft rows at zero slack).
+    fn satisfies_all(&self, u: [f64; N_INPUTS]) -> bool {
+        self.excess(u, 0..self.n_soft + N_BOX_ROWS) <= 0.0
+    }
+
+    /// Whether `u` satisfies the hard rows (the box on a, tau_gamma~ and the body torque).
+    fn satisfies_hard(&self, u: [f64; N_INPUTS]) -> bool {
+        self.excess(u, self.n_soft..self.n_soft + N_BOX_ROWS) <= 0.0
+    }
+
+    /// The slack soft row `i` needs at `u`, in the row's own (unscaled) units: how far
+    /// `k0 + k . u >= 0` is from holding (0 when it holds).
+    fn needed_slack(&self, u: [f64; N_INPUTS], i: usize) -> f64 {
+        let (_, m) = self.dims();
+        let mut lhs = 0.0;
+        for (j, uj) in u.iter().enumerate() {
+            lhs += self.a_nz[j * m + i] * uj;
+        }
+        (lhs - self.b[i]).max(0.0) * self.row_scale[i]
     }
 
     fn dims(&self) -> (usize, usize) {
@@ -258,13 +338,19 @@ impl JointQp {
         self.q[0] = -2.0 * w.tau_beta * tb0;
         self.q[1] = -2.0 * w.tau_gamma * tg0;
         self.q[2] = -2.0 * w.accel * a0;
-        // k0 + k.u + s >= 0  <=>  -k.u - s <= k0.
+        // k0 + k.u + s >= 0  <=>  -k.u - s <= k0, divided by the largest |k| when above 1.
         for i in 0..self.n_soft {
             let c = p.soft.get(i).copied().unwrap_or(Constraint {
                 k0: 1.0,
                 ..Constraint::default()
             });
-            self.set_row(i, [-c.k_tb, -c.k_tg, -c.k_a], c.k0);
+            let scale = soft_row_scale(&c);
+            self.row_scale[i] = scale;
+            self.set_row(
+                i,
+                [-c.k_tb / scale, -c.k_tg / scale, -c.k_a / scale],
+                c.k0 / scale,
+            );
         }
         let row = self.n_soft;
         let (a_lo, a_hi) = p.accel_bounds;
@@ -293,7 +379,7 @@ impl JointQp {
         self.load(p);
         self.iterations = 0;
         let (tb0, tg0, a0) = p.nominal;
-        if self.violation([tb0, tg0, a0], None) <= 0.0 {
+        if self.satisfies_all([tb0, tg0, a0]) {
             return JointOutcome::Solved {
                 inputs: p.nominal,
                 slack: (0.0, None),
@@ -312,7 +398,7 @@ impl JointQp {
         self.iterations = sol.iterations;
         if !matches!(
             sol.status,
-            SolverStatus::Solved | SolverStatus::AlmostSolved
+            SolverStatus::Solved | SolverStatus::AlmostSolved | SolverStatus::MaxIterations
         ) {
             return JointOutcome::Rejected(sol.status);
         }
@@ -321,15 +407,19 @@ impl JointQp {
         if x.len() != n || !x.iter().all(|v| v.is_finite()) {
             return JointOutcome::Rejected(sol.status);
         }
-        // Our own check: every row of A x <= b within tolerance.
-        let (inputs, slacks) = x.split_at(N_INPUTS);
-        if self.violation([inputs[0], inputs[1], inputs[2]], Some(slacks)) > 0.0 {
+        // Our own check: every hard row within tolerance (an answer at `MaxIterations` is used
+        // only when it passes it: on the paper's scenario 13 ticks stop there once the soft
+        // rows are scaled, and the cascade was a worse answer for them). The slack of each soft row is what the inputs leave it
+        // (not Clarabel's s_i, which an `AlmostSolved` answer can leave a little short): the
+        // answer is reported as relaxing exactly what it relaxes.
+        let u = [x[0], x[1], x[2]];
+        if !self.satisfies_hard(u) {
             return JointOutcome::Rejected(sol.status);
         }
         let mut slack = (0.0, None);
         for i in 0..self.n_soft {
-            let s = x[N_INPUTS + i];
-            if s > 1e-6 && s > slack.0 {
+            let s = self.needed_slack(u, i);
+            if s > SLACK_TOL * self.row_scale[i] && s > slack.0 {
                 slack = (s, Some(i));
             }
         }
@@ -337,5 +427,149 @@ impl JointQp {
             inputs: (x[0], x[1], x[2]),
             slack,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::barrier::tests::Lcg;
+
+    fn c(k0: f64, k_tb: f64, k_tg: f64, k_a: f64) -> Constraint {
+        Constraint {
+            k0,
+            k_tb,
+            k_tg,
+            k_a,
+        }
+    }
+
+    /// The joint QP of sweep scenario 10458884226405059478 at t = 1.674 s as it was built before
+    /// the grip rows were frozen at a reachable a: four obstacle rows whose coefficient on a is
+    /// the one-tick step 2 (e . d) / dt (about 3000), and a slip row (index 4) that no input in
+    /// the box satisfies. Unscaled, Clarabel returned `AlmostSolved` 4e-4 off its own rows and
+    /// the tick fell back to the paper cascade.
+    fn badly_scaled_infeasible() -> ([Constraint; 8], JointProblem<'static>) {
+        let soft = [
+            c(
+                849.0685887221514,
+                0.013825234580281176,
+                0.0,
+                -2935.7262034325886,
+            ),
+            c(
+                1033.1437363103903,
+                0.016064792392171512,
+                0.0,
+                -3558.7396329663397,
+            ),
+            c(
+                -296.0584066410397,
+                -0.021838897226871268,
+                0.0,
+                1051.3564271608952,
+            ),
+            c(
+                446.9656643419119,
+                -0.1101748041651831,
+                0.0,
+                -1554.9587583689877,
+            ),
+            c(
+                -17.07259518274222,
+                -0.014824296137078363,
+                6.910871652810705,
+                25.76578024696011,
+            ),
+            c(
+                272.1660926862661,
+                0.01482429613702152,
+                6.91087165281067,
+                0.8334503787714311,
+            ),
+            c(
+                3.250575876803973,
+                -0.00018397116398194413,
+                0.0,
+                0.5289660175346587,
+            ),
+            c(
+                6.882870198105009,
+                0.00018397116398194413,
+                0.0,
+                0.5276734962820138,
+            ),
+        ];
+        let problem = JointProblem {
+            nominal: (3.944363622042226, -5.331314033051447, 2.8417182761339657),
+            soft: &[],
+            accel_bounds: (0.26206344837171036, 0.3020634483717104),
+            tau_gamma_bounds: (-26.469193007686272, -0.28925422777133214),
+            torque_affine: [
+                [
+                    0.00031228543367529255,
+                    -0.0004669459212467957,
+                    -0.0018011662902424142,
+                ],
+                [0.0067654365199999004, 0.0, 0.00778134921601116],
+                [0.0, 0.00285, 0.0],
+            ],
+            torque_max: [0.5, 0.5, 0.5],
+        };
+        (soft, problem)
+    }
+
+    fn weights() -> JointWeights {
+        JointWeights {
+            tau_beta: 1.0,
+            tau_gamma: 0.1,
+            accel: 3e4,
+            slack_quadratic: 1e6,
+            slack_linear: 1e6,
+        }
+    }
+
+    #[test]
+    fn a_badly_scaled_infeasible_tick_is_solved_and_its_slack_is_the_rows_shortfall() {
+        let (soft, p) = badly_scaled_infeasible();
+        let p = JointProblem { soft: &soft, ..p };
+        let mut qp = JointQp::new(soft.len(), weights(), 50).expect("builds");
+        let JointOutcome::Solved { inputs, slack } = qp.solve(&p) else {
+            panic!("rejected: {:?}", qp.solve(&p));
+        };
+        let (tb, tg, a) = inputs;
+        // Inside the box.
+        assert!(
+            a >= p.accel_bounds.0 - 1e-6 && a <= p.accel_bounds.1 + 1e-6,
+            "a {a}"
+        );
+        assert!(tg <= p.tau_gamma_bounds.1 + 1e-6, "tau_gamma {tg}");
+        // Row 4 is the one relaxed, by what the inputs leave it short.
+        assert_eq!(slack.1, Some(4), "{slack:?}");
+        let short = -soft[4].eval(tb, tg, a);
+        assert!(
+            (slack.0 - short).abs() < 1e-9 && short > 10.0,
+            "{slack:?} {short}"
+        );
+    }
+
+    #[test]
+    fn clamp_puts_any_input_inside_the_hard_box() {
+        let (_, p) = badly_scaled_infeasible();
+        let mut r = Lcg(3);
+        for _ in 0..10_000 {
+            let u = (r.next(-1e3, 1e3), r.next(-1e3, 1e3), r.next(-50.0, 50.0));
+            let (tb, tg, a) = p.clamp(u);
+            assert!(a >= p.accel_bounds.0 && a <= p.accel_bounds.1);
+            assert!(tg >= p.tau_gamma_bounds.0 && tg <= p.tau_gamma_bounds.1);
+            let [t0, kb, kg] = p.torque_affine;
+            for k in 0..3 {
+                let t = t0[k] + kb[k] * tb + kg[k] * tg;
+                assert!(t.abs() <= p.torque_max[k] + 1e-9, "axis {k}: {t} at {u:?}");
+            }
+        }
+        // An input already inside is left alone.
+        let inside = (1.0, -1.0, 0.28);
+        assert_eq!(p.clamp(inside), inside);
     }
 }
