@@ -265,6 +265,33 @@ pub fn pitch_range_constraints(
     )
 }
 
+/// Keeps the heading inside [-beta_max, beta_max]: the second-order ECBFs of
+/// h = beta_max - beta and h = beta_max + beta with a double pole at -`rate`,
+/// h'' + 2 rate h' + rate^2 h >= 0, in tau_beta~ alone. Returns (upper, lower).
+///
+/// At rest the wheels grip only while g |sin b| <= mu (a + g cos b) tan g, and braking (a < 0)
+/// lowers the right side: past some heading the drone can neither stand nor brake at any pitch
+/// it may take, and heading downhill (cos b < 0) thrust >= 0 cannot brake it at all.
+pub fn heading_range_constraints(
+    x: &WallState,
+    beta_max: f64,
+    rate: f64,
+) -> (Constraint, Constraint) {
+    let (k1, k0) = (2.0 * rate, rate * rate);
+    (
+        Constraint {
+            k0: -k1 * x.beta_dot + k0 * (beta_max - x.beta),
+            k_tb: -1.0,
+            ..Constraint::default()
+        },
+        Constraint {
+            k0: k1 * x.beta_dot + k0 * (beta_max + x.beta),
+            k_tb: 1.0,
+            ..Constraint::default()
+        },
+    )
+}
+
 /// Keeps the speed along the heading below `v_max`: the first-order CBF of h = v_max - V,
 /// h' + rate h >= 0, i.e. -a + rate (v_max - V) >= 0. Without it the joint filter can meet the
 /// slip barrier by speeding up into a turn (m V beta' cancels the downhill pull), which feeds
@@ -469,6 +496,41 @@ pub(crate) mod tests {
             for side in [1.0, -1.0] {
                 let c = slip_constraint(&m, &x, 0.5, side, [20.0, 10.0], &frozen);
                 assert!((c.k_tg - 0.5 * x.gamma.cos() * f).abs() < 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn range_barriers_are_their_ecbfs_by_finite_differences() {
+        // Along the motion with tau_beta~ and tau_gamma~ held, h'' + 2 r h' + r^2 h of
+        // h = limit -+ angle, by central differences of h, equals each row at those inputs.
+        let m = ModelParams::PAPER;
+        let mut r = Lcg(11);
+        let (limit, rate, dt) = (0.9, 5.0, 1e-4);
+        for _ in 0..200 {
+            let s0 = random_state(&mut r);
+            let (f, tb, tg) = (r.next(5.0, 15.0), r.next(-3.0, 3.0), r.next(-3.0, 3.0));
+            let (sp, sm) = (rk4(&m, s0, f, tb, tg, dt), rk4(&m, s0, f, tb, tg, -dt));
+            let x = state(&s0);
+            // Each row with its h: the heading in [-limit, limit], the pitch in [0, limit].
+            let (b_hi, b_lo) = heading_range_constraints(&x, limit, rate);
+            let (g_hi, g_lo) = pitch_range_constraints(&x, limit, rate);
+            type Barrier<'a> = &'a dyn Fn(&[f64; 7]) -> f64;
+            let cases: [(Constraint, Barrier); 4] = [
+                (b_hi, &|s| limit - s[2]),
+                (b_lo, &|s| limit + s[2]),
+                (g_hi, &|s| limit - s[3]),
+                (g_lo, &|s| s[3]),
+            ];
+            for (row, h) in cases {
+                let (h0, h1) = (h(&s0), (h(&sp) - h(&sm)) / (2.0 * dt));
+                let h2 = (h(&sp) - 2.0 * h0 + h(&sm)) / (dt * dt);
+                let ecbf = h2 + 2.0 * rate * h1 + rate * rate * h0;
+                let v = row.eval(tb, tg, 0.0);
+                assert!(
+                    (v - ecbf).abs() < 1e-4 * (1.0 + v.abs()),
+                    "{row:?}: {v} vs {ecbf}"
+                );
             }
         }
     }

@@ -1,8 +1,8 @@
 //! The safety filters: `none`, the paper's cascade of one-variable ECBF-QPs, and the joint QP.
 
 use crate::barrier::{
-    obstacle_constraint, pitch_range_constraints, slip_constraint, slip_next_tick_constraint,
-    speed_limit_constraint, AccelModel, Constraint, Frozen, Obstacle,
+    heading_range_constraints, obstacle_constraint, pitch_range_constraints, slip_constraint,
+    slip_next_tick_constraint, speed_limit_constraint, AccelModel, Constraint, Frozen, Obstacle,
 };
 use crate::model::{
     accel_for_thrust, body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState,
@@ -112,7 +112,8 @@ pub struct FilterInput<'a> {
     pub state: &'a WallState,
     /// Nominal (tau_beta~, tau_gamma~, a).
     pub nominal: (f64, f64, f64),
-    /// The braking acceleration of the hold, for the degenerate case.
+    /// The braking acceleration of the hold: the paper cascade's degenerate case and the joint
+    /// filter's solver fallback brake with it.
     pub brake_accel: f64,
     /// Tick length [s].
     pub dt: f64,
@@ -141,11 +142,31 @@ const PITCH_RANGE_RATE: f64 = 5.0;
 /// The joint filter's grip rows: slip ECBF and next-tick condition for each side.
 const N_GRIP_ROWS: usize = 4;
 
+/// The joint filter's heading-range rows: upper and lower.
+const N_HEADING_ROWS: usize = 2;
+
+/// Double pole [1/s] of the joint filter's heading-range barrier.
+const HEADING_RANGE_RATE: f64 = 5.0;
+
+/// The joint filter keeps |tan beta| below this fraction of mu (1 - grip_margin) tan(max_pitch),
+/// the steepest heading at which the drone can stand at the highest pitch it may take. The rest
+/// is what braking needs: at the bound, the grip holds while braking at up to
+/// (1 - fraction) g cos(beta) (about 1.8 m/s^2 at 0.8).
+const HEADING_GRIP_FRACTION: f64 = 0.8;
+
 /// Rate [1/s] of the joint filter's speed-limit barrier.
 const SPEED_LIMIT_RATE: f64 = 2.0;
 
 /// Small coefficient below which a one-variable constraint has no grip on its input.
 const DEGENERATE_EPS: f64 = 1e-9;
+
+/// The joint filter's heading bound beta_max [rad]: tan(beta_max) = [`HEADING_GRIP_FRACTION`]
+/// mu (1 - grip_margin) tan(max_pitch), below 90 deg (e.g. 23.6 deg at mu = 0.35 and 48.2 deg
+/// at mu = 0.9 with the paper config's 10 % margin and 60 deg).
+pub fn max_heading(p: &FilterParams) -> f64 {
+    let mu = p.mu * (1.0 - p.joint_grip_margin);
+    (HEADING_GRIP_FRACTION * mu * p.max_pitch.tan()).atan()
+}
 
 /// Result of [`project_1d`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -198,6 +219,8 @@ pub struct SafetyFilter {
     obstacles: Vec<Obstacle>,
     inflated: Vec<Obstacle>,
     rows: Vec<Constraint>,
+    /// The joint filter's heading bound [rad] ([`max_heading`]).
+    max_heading: f64,
     /// The thrust chosen last tick [N]; the held thrust's V' at the current state is where a
     /// starts from this tick.
     last_thrust: Option<f64>,
@@ -221,7 +244,7 @@ impl SafetyFilter {
         obstacles: &[Obstacle],
     ) -> Result<Self, FilterError> {
         // Joint: one soft row per obstacle (its third-order ECBF), then the grip rows.
-        let n_rows = obstacles.len() + N_GRIP_ROWS;
+        let n_rows = obstacles.len() + N_GRIP_ROWS + N_HEADING_ROWS;
         let qp = match params.mode {
             FilterMode::Joint => Some(JointQp::new(
                 n_rows,
@@ -244,6 +267,7 @@ impl SafetyFilter {
             obstacles: obstacles.to_vec(),
             inflated,
             rows: vec![Constraint::default(); n_rows],
+            max_heading: max_heading(&params),
             last_thrust: None,
             qp,
         })
@@ -431,7 +455,11 @@ impl SafetyFilter {
         } else {
             [always; N_GRIP_ROWS]
         };
-        self.rows[row..].copy_from_slice(&grip);
+        self.rows[row..row + N_GRIP_ROWS].copy_from_slice(&grip);
+        row += N_GRIP_ROWS;
+        let (beta_hi, beta_lo) = heading_range_constraints(x, self.max_heading, HEADING_RANGE_RATE);
+        self.rows[row] = beta_hi;
+        self.rows[row + 1] = beta_lo;
         // The pitch range bounds tau_gamma~ (upper: k0 - tau >= 0, lower: k0 + tau >= 0).
         let (pitch_hi, pitch_lo) = pitch_range_constraints(x, p.max_pitch, PITCH_RANGE_RATE);
         let (g_lo, g_hi) = (-pitch_lo.k0, pitch_hi.k0);
@@ -441,8 +469,17 @@ impl SafetyFilter {
             (0.5 * (g_lo + g_hi), 0.5 * (g_lo + g_hi))
         };
         let [t0, tb, tg] = body_torque_affine(&model, x.gamma, x.beta_dot, x.gamma_dot);
+        // The QP projects the nominal moved into the bounds on a and tau_gamma~ (where any
+        // answer must lie anyway), not the nominal itself: a target far ahead asks for a = 16
+        // m/s^2 against a jerk window of +-0.02 around the last tick's a, and the cost's pull
+        // 2 w_a (a - a0) then outweighs the slack's exact penalty, so the QP drove into an
+        // obstacle a little more each tick (sweep seed 388827238194993751).
         let problem = JointProblem {
-            nominal: (tb0, tg0, a0),
+            nominal: (
+                tb0,
+                tg0.clamp(tau_gamma_bounds.0, tau_gamma_bounds.1),
+                a_frozen,
+            ),
             soft: &self.rows,
             accel_bounds,
             tau_gamma_bounds,
@@ -478,13 +515,22 @@ impl SafetyFilter {
                 }
             }
             JointOutcome::Rejected(_) => {
-                // The paper cascade, moved into the hard box: the cascade alone knows no
-                // actuator, jerk, speed or pitch limit, and its unbounded torques turned a hard
-                // tick into a lost drone (in the first 150 scenarios of the seed-1 sweep, 52 of
-                // the 53 that failed had fallen back before they first broke a barrier).
-                let fallback = self.paper(input);
+                // The paper cascade, braking: the hold's braking a moved into its bounds
+                // (thrust, jerk and speed limits), then the cascade's obstacle QP on tau_beta~
+                // and its slip QP on tau_gamma~ at that a, so that the slip QP sees the thrust
+                // that is sent. Not the cascade at the nominal a: it knows no bound on a, and
+                // in the first 150 scenarios of the seed-1 sweep 52 of the 53 that failed had
+                // fallen back before they first broke a barrier; clamped into the bounds it
+                // still drove into the paper's obstacle with `max_iter = 1` (tests/faults.rs).
+                // Its torques are left to the actuator clamp every mode has: clamping
+                // tau_gamma~ into the pitch range as well undid the slip QP and slid the drone.
+                let (lo, hi) = accel_bounds;
+                let fallback = self.paper(&FilterInput {
+                    nominal: (tb0, tg0, input.brake_accel.clamp(lo, hi.max(lo))),
+                    ..*input
+                });
                 let (tau_beta, tau_gamma, accel) =
-                    problem.clamp((fallback.tau_beta, fallback.tau_gamma, fallback.accel));
+                    (fallback.tau_beta, fallback.tau_gamma, fallback.accel);
                 FilterOutput {
                     tau_beta,
                     tau_gamma,

@@ -79,49 +79,6 @@ pub struct JointProblem<'a> {
     pub torque_max: [f64; 3],
 }
 
-impl JointProblem<'_> {
-    /// `u` = (tau_beta~, tau_gamma~, a) moved into the hard box, one variable at a time: a
-    /// into its bounds, tau_gamma~ into its bounds and the torque axes it alone drives, then
-    /// tau_beta~ into the torque axes at that tau_gamma~ (where they leave no interval, the
-    /// middle of the crossed bounds). For an answer that did not come from the QP (the
-    /// fallback), so that it still keeps the jerk, thrust, speed, pitch and torque limits.
-    pub fn clamp(&self, u: (f64, f64, f64)) -> (f64, f64, f64) {
-        let (tb, tg, a) = u;
-        let a = a.clamp(
-            self.accel_bounds.0,
-            self.accel_bounds.1.max(self.accel_bounds.0),
-        );
-        let [t0, kb, kg] = self.torque_affine;
-        // |t0 + c x + rest| <= max as an interval on x, intersected into (lo, hi).
-        let narrow = |(lo, hi): (f64, f64), c: f64, rest: f64, max: f64| {
-            if c.abs() <= 1e-12 {
-                return (lo, hi);
-            }
-            let (e1, e2) = ((-max - rest) / c, (max - rest) / c);
-            (lo.max(e1.min(e2)), hi.min(e1.max(e2)))
-        };
-        let pick = |x: f64, (lo, hi): (f64, f64)| {
-            if lo <= hi {
-                x.clamp(lo, hi)
-            } else {
-                0.5 * (lo + hi)
-            }
-        };
-        let mut g = self.tau_gamma_bounds;
-        for k in 0..3 {
-            if kb[k].abs() <= 1e-12 {
-                g = narrow(g, kg[k], t0[k], self.torque_max[k]);
-            }
-        }
-        let tg = pick(tg, g);
-        let mut b = (f64::NEG_INFINITY, f64::INFINITY);
-        for k in 0..3 {
-            b = narrow(b, kb[k], t0[k] + kg[k] * tg, self.torque_max[k]);
-        }
-        (pick(tb, b), tg, a)
-    }
-}
-
 /// What the joint QP returned.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum JointOutcome {
@@ -132,7 +89,7 @@ pub enum JointOutcome {
         /// The largest slack and the soft row it relaxed (0 and None when every barrier holds).
         slack: (f64, Option<usize>),
     },
-    /// Clarabel's status was not Solved/AlmostSolved/MaxIterations, or its answer broke a hard
+    /// Clarabel's status was not Solved/AlmostSolved, or its answer broke a hard
     /// row (the box on a, tau_gamma~ and the body torque) in our own check.
     Rejected(SolverStatus),
 }
@@ -398,7 +355,7 @@ impl JointQp {
         self.iterations = sol.iterations;
         if !matches!(
             sol.status,
-            SolverStatus::Solved | SolverStatus::AlmostSolved | SolverStatus::MaxIterations
+            SolverStatus::Solved | SolverStatus::AlmostSolved
         ) {
             return JointOutcome::Rejected(sol.status);
         }
@@ -407,11 +364,11 @@ impl JointQp {
         if x.len() != n || !x.iter().all(|v| v.is_finite()) {
             return JointOutcome::Rejected(sol.status);
         }
-        // Our own check: every hard row within tolerance (an answer at `MaxIterations` is used
-        // only when it passes it: on the paper's scenario 13 ticks stop there once the soft
-        // rows are scaled, and the cascade was a worse answer for them). The slack of each soft row is what the inputs leave it
-        // (not Clarabel's s_i, which an `AlmostSolved` answer can leave a little short): the
-        // answer is reported as relaxing exactly what it relaxes.
+        // Our own check: every hard row within tolerance. The slack of each soft row is what the
+        // inputs leave it (not Clarabel's s_i, which an `AlmostSolved` answer can leave a little
+        // short): the answer is reported as relaxing exactly what it relaxes. An answer at
+        // `MaxIterations` is not used: it is not a solution of the QP, and the documented
+        // fallback (the cascade, clamped into the box) is what the fault matrix tests.
         let u = [x[0], x[1], x[2]];
         if !self.satisfies_hard(u) {
             return JointOutcome::Rejected(sol.status);
@@ -433,7 +390,6 @@ impl JointQp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::barrier::tests::Lcg;
 
     fn c(k0: f64, k_tb: f64, k_tg: f64, k_a: f64) -> Constraint {
         Constraint {
@@ -551,25 +507,5 @@ mod tests {
             (slack.0 - short).abs() < 1e-9 && short > 10.0,
             "{slack:?} {short}"
         );
-    }
-
-    #[test]
-    fn clamp_puts_any_input_inside_the_hard_box() {
-        let (_, p) = badly_scaled_infeasible();
-        let mut r = Lcg(3);
-        for _ in 0..10_000 {
-            let u = (r.next(-1e3, 1e3), r.next(-1e3, 1e3), r.next(-50.0, 50.0));
-            let (tb, tg, a) = p.clamp(u);
-            assert!(a >= p.accel_bounds.0 && a <= p.accel_bounds.1);
-            assert!(tg >= p.tau_gamma_bounds.0 && tg <= p.tau_gamma_bounds.1);
-            let [t0, kb, kg] = p.torque_affine;
-            for k in 0..3 {
-                let t = t0[k] + kb[k] * tb + kg[k] * tg;
-                assert!(t.abs() <= p.torque_max[k] + 1e-9, "axis {k}: {t} at {u:?}");
-            }
-        }
-        // An input already inside is left alone.
-        let inside = (1.0, -1.0, 0.28);
-        assert_eq!(p.clamp(inside), inside);
     }
 }
