@@ -319,3 +319,56 @@ fn waypoint_targets_load_and_their_errors_name_the_key() {
         assert!(e.contains(expect) && e.contains("w.toml"), "{e}");
     }
 }
+
+#[test]
+fn seeds_that_broke_the_joint_filter_during_its_development_are_safe() {
+    // Each broke a barrier in the first 150 scenarios of the seed-1 sweep at some step of the
+    // joint filter's rework (filter.rs and lib.rs say which fix each one needed):
+    // 388827238194993751 the nominal a unclamped, 4375169801188451983 and 17078355582101366938
+    // the pitch held at the grip's edge, 4809600067565071618 the fallback at the nominal a.
+    let base = common::load("paper.toml");
+    let ranges = Ranges::defaults().unwrap();
+    for seed in [
+        388827238194993751,
+        4375169801188451983,
+        17078355582101366938,
+        4809600067565071618,
+    ] {
+        let r = gecko_sweep::run_one(&base, &ranges, seed, FilterMode::Joint).unwrap();
+        let o = &r.outcome;
+        assert!(!o.class.is_safety_failure(), "seed {seed}: {o:?}");
+    }
+}
+
+#[test]
+fn a_target_sideways_on_the_wall_is_followed_only_as_far_as_the_heading_range_allows() {
+    // A line at 90 deg (towards -y): at that heading the drone can neither stand nor brake at
+    // any pitch it may take. The joint filter keeps |beta| within its bound and the wheels grip.
+    let mut s = common::load("paper.toml");
+    s.controller.obstacles.clear();
+    s.controller.trajectory = gecko_control::Trajectory::Line {
+        start: [0.0, 0.0],
+        velocity: [-0.2, 0.0],
+    };
+    let bound = gecko_control::filter::max_heading(&s.controller.filter);
+    let (o, run) = gecko_sweep::evaluate(&s, 0.05).unwrap();
+    assert!(!o.class.is_safety_failure() && !o.slide, "{o:?}");
+    let widest = run
+        .trace
+        .iter()
+        .map(|r| r.state.beta.abs())
+        .fold(0.0, f64::max);
+    assert!(
+        widest <= bound + 0.01 && widest > 0.5 * bound,
+        "widest heading {widest} rad against the bound {bound} rad"
+    );
+    // Without the filter the heading goes where the target is, and the drone slides.
+    let none = gecko_sim::with_filter(s, FilterMode::None);
+    let (o, run) = gecko_sweep::evaluate(&none, 0.05).unwrap();
+    let widest = run
+        .trace
+        .iter()
+        .map(|r| r.state.beta.abs())
+        .fold(0.0, f64::max);
+    assert!(widest > bound + 0.1 && o.slide, "{widest} {o:?}");
+}

@@ -32,6 +32,11 @@ pub use trajectory::Trajectory;
 
 use filter::{FilterError, FilterInput, SafetyFilter};
 
+/// With the joint filter the nominal pitch is at least the one at which the drone grips at
+/// rest while braking at this rate [m/s^2] ([`nominal::grip_pitch`]): at the joint filter's
+/// heading bound it is reachable below 60 deg for every mu (filter.rs, `max_heading`).
+pub const JOINT_BRAKING_RESERVE_M_S2: f64 = 1.0;
+
 /// Everything the controller needs, validated by the config loader.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControllerParams {
@@ -203,12 +208,28 @@ impl Controller {
         let beta_hold = *self.beta_hold.get_or_insert(x.beta);
         let pressing = t < p.startup_press_s;
         let hold = nominal::hold(&p.gains, x, if pressing { beta_hold } else { x.beta });
-        let nom = if pressing {
+        let mut nom = if pressing {
             hold
         } else {
             let target = p.trajectory.sample(t - p.startup_press_s);
             nominal::track(&p.gains, x, &target)
         };
+        if p.filter.mode == FilterMode::Joint {
+            // The joint filter's nominal pitch: gamma_d, or more where the heading needs it to
+            // grip at rest while braking at JOINT_BRAKING_RESERVE_M_S2. With gamma_d alone the
+            // slip barrier held the pitch just at the grip's edge, where braking (less thrust,
+            // less normal force) is no longer possible, and an obstacle ahead could then only
+            // be met by relaxing a barrier (sweep seed 17078355582101366938).
+            let f = &p.filter;
+            let grip = nominal::grip_pitch(
+                x.beta,
+                f.mu * (1.0 - f.joint_grip_margin),
+                JOINT_BRAKING_RESERVE_M_S2,
+                p.model.gravity_m_s2,
+                f.max_pitch,
+            );
+            nom.tau_gamma = nominal::pitch_to(&p.gains, x, p.gains.gamma_d.max(grip));
+        }
         let out = self.filter.filter(&FilterInput {
             state: x,
             nominal: (nom.tau_beta, nom.tau_gamma, nom.accel),
@@ -241,7 +262,13 @@ impl Controller {
     pub fn hold_command(&self, x: &WallState) -> Command {
         let f = &self.params.filter;
         let mu = f.mu * (1.0 - f.joint_grip_margin);
-        let h = nominal::failsafe_hold(&self.params.gains, x, mu, f.max_pitch);
+        let h = nominal::failsafe_hold(
+            &self.params.gains,
+            x,
+            mu,
+            self.params.model.gravity_m_s2,
+            f.max_pitch,
+        );
         // Braking lowers the thrust and with it the wall's normal force lambda2 = f sin g:
         // brake no harder than mu lambda2 >= |lambda1| allows (with the grip margin), and
         // never speed up to grip (at worst the hold keeps its speed, V' = 0).

@@ -89,19 +89,47 @@ pub fn hold(gains: &TrackingGains, x: &WallState, beta_hold: f64) -> Nominal {
     }
 }
 
+/// The pitch at which the wheels grip at rest at heading `beta` while braking at
+/// `reserve_m_s2` along the heading, at most `max_pitch`.
+///
+/// At rest lambda1 = -m g sin b and lambda2 = f sin g with f cos g = m (a + g cos b), so
+/// |lambda1| <= mu lambda2 at a = -reserve is g |sin b| <= mu (g cos b - reserve) tan g:
+/// tan g = |sin b| / (mu (cos b - reserve / g)) (|tan b| / mu without reserve). Where no pitch
+/// is enough (cos b <= reserve / g) it is `max_pitch`.
+pub fn grip_pitch(beta: f64, mu: f64, reserve_m_s2: f64, gravity: f64, max_pitch: f64) -> f64 {
+    let normal = mu * (beta.cos() - reserve_m_s2 / gravity);
+    if normal <= 0.0 {
+        return max_pitch;
+    }
+    (beta.sin().abs() / normal).atan().min(max_pitch)
+}
+
+/// The pitch law of the tracking controller towards `target` instead of gamma_d:
+/// tau_gamma~ = -kp (gamma - target) - kd gamma'.
+pub fn pitch_to(gains: &TrackingGains, x: &WallState, target: f64) -> f64 {
+    -gains.kp_gamma * (x.gamma - target) - gains.kd_gamma * x.gamma_dot
+}
+
 /// The failsafe hold (gecko's, not the paper's): the drone brakes to a stop, V' = -k3 V (the
 /// velocity feedback's gain of 3.5; at rest the thrust balances gravity along the heading,
 /// f = m g cos b / cos g), damping on the heading rate (the heading is held where it is),
 /// pitch to gamma_d or, if the current heading needs more to grip, to the pitch at which
-/// |lambda1| <= mu lambda2 holds at this heading: tan g = |tan b| / mu, at most `max_pitch`.
-/// (Holding the speed instead, V' = 0, let a 1 s controller hang coast the drone into the
-/// obstacle in HIL: tests/hil.rs.)
-pub fn failsafe_hold(gains: &TrackingGains, x: &WallState, mu: f64, max_pitch: f64) -> Nominal {
-    let grip_pitch = (x.beta.tan().abs() / mu).atan().min(max_pitch);
-    let target = gains.gamma_d.max(grip_pitch);
+/// |lambda1| <= mu lambda2 holds at rest at this heading ([`grip_pitch`] without reserve), at
+/// most `max_pitch`. (Holding the speed instead, V' = 0, let a 1 s controller hang coast the
+/// drone into the obstacle in HIL: tests/hil.rs.)
+pub fn failsafe_hold(
+    gains: &TrackingGains,
+    x: &WallState,
+    mu: f64,
+    gravity: f64,
+    max_pitch: f64,
+) -> Nominal {
+    let target = gains
+        .gamma_d
+        .max(grip_pitch(x.beta, mu, 0.0, gravity, max_pitch));
     Nominal {
         tau_beta: roll(gains, x, x.beta, 0.0, 0.0),
-        tau_gamma: -gains.kp_gamma * (x.gamma - target) - gains.kd_gamma * x.gamma_dot,
+        tau_gamma: pitch_to(gains, x, target),
         accel: -gains.k3 * x.speed(),
         beta_d: x.beta,
         v3d: x.speed() * x.gamma.cos(),
@@ -167,7 +195,7 @@ fn roll(g: &TrackingGains, x: &WallState, beta_d: f64, beta_d_dot: f64, beta_d_d
 
 /// (9): tau_gamma~ = -k_p_gamma (gamma - gamma_d) - k_d_gamma (gamma' - gamma_d'), gamma_d' = 0.
 fn pitch(g: &TrackingGains, x: &WallState) -> f64 {
-    -g.kp_gamma * (x.gamma - g.gamma_d) - g.kd_gamma * x.gamma_dot
+    pitch_to(g, x, g.gamma_d)
 }
 
 #[cfg(test)]
@@ -205,7 +233,7 @@ mod tests {
             z_dot: 0.1,
             ..Default::default()
         };
-        let h = failsafe_hold(&g, &x, 0.5, 60f64.to_radians());
+        let h = failsafe_hold(&g, &x, 0.5, 9.81, 60f64.to_radians());
         // Brakes: V = d . p' = -sin(b) y' + cos(b) z' > 0 here, and V' = -k3 V.
         let v = -x.beta.sin() * x.y_dot + x.beta.cos() * x.z_dot;
         assert!(v > 0.0 && (h.accel + g.k3 * v).abs() < 1e-12, "{}", h.accel);
@@ -217,8 +245,35 @@ mod tests {
             gamma: 0.1,
             ..Default::default()
         };
-        let h = failsafe_hold(&g, &up, 0.5, 1.0);
+        let h = failsafe_hold(&g, &up, 0.5, 9.81, 1.0);
         assert!((h.tau_gamma - (-g.kp_gamma * (0.1 - g.gamma_d))).abs() < 1e-12);
+    }
+
+    #[test]
+    fn grip_pitch_is_where_the_grip_at_rest_while_braking_is_exactly_used() {
+        // At that pitch, with the thrust that brakes at `reserve` from rest (the model's own
+        // functions), |lambda1| = mu lambda2; a degree more pitch grips with room to spare.
+        let m = crate::model::ModelParams::PAPER;
+        let (mu, reserve) = (0.5, 1.0);
+        for deg in [-40.0_f64, -10.0, 5.0, 25.0, 40.0] {
+            let b = deg.to_radians();
+            let g = grip_pitch(b, mu, reserve, m.gravity_m_s2, 1.5);
+            let f = crate::model::thrust_for_accel(&m, b, g, -reserve);
+            let l1 = crate::model::grip_force(&m, 0.0, b, 0.0).abs();
+            let l2 = crate::model::normal_force(f, g);
+            assert!(
+                (l1 - mu * l2).abs() < 1e-9,
+                "{deg} deg: {l1} vs {}",
+                mu * l2
+            );
+            let g1 = g + 1f64.to_radians();
+            let f1 = crate::model::thrust_for_accel(&m, b, g1, -reserve);
+            assert!(mu * crate::model::normal_force(f1, g1) > l1 || deg.abs() < 1e-9);
+        }
+        // Without reserve it is atan(|tan b| / mu); capped; no pitch grips downhill.
+        assert!((grip_pitch(0.3, mu, 0.0, 9.81, 1.5) - (0.3f64.tan() / mu).atan()).abs() < 1e-12);
+        assert_eq!(grip_pitch(1.2, mu, 0.0, 9.81, 1.0), 1.0);
+        assert_eq!(grip_pitch(2.0, mu, 0.0, 9.81, 1.0), 1.0);
     }
 
     #[test]
