@@ -96,6 +96,21 @@ fn bad_configs_give_errors_that_name_the_key_and_the_file() {
             "limits.thrust_max_n",
         ),
         ("max_iter = 50", "max_iter = 0", "filter.joint.max_iter"),
+        (
+            "heading_fraction = 0.8",
+            "heading_fraction = 1.2",
+            "filter.joint.heading_fraction",
+        ),
+        (
+            "heading_fraction = 0.8",
+            "heading_fraction = 0.0",
+            "filter.joint.heading_fraction",
+        ),
+        (
+            "braking_reserve_m_s2 = 1.0",
+            "braking_reserve_m_s2 = -1.0",
+            "filter.joint.braking_reserve_m_s2",
+        ),
         ("duration_s = 20.0", "duration_s = -1.0", "sim.duration_s"),
         // Unknown keys, at the top and in a table: the parser names them.
         (

@@ -203,6 +203,8 @@ struct RawJoint {
     grip_margin: f64,
     max_speed_m_s: f64,
     max_jerk_m_s3: f64,
+    heading_fraction: f64,
+    braking_reserve_m_s2: f64,
     weight_tau_beta: f64,
     weight_tau_gamma: f64,
     weight_accel: f64,
@@ -219,6 +221,8 @@ impl Default for RawJoint {
             grip_margin: 0.1,
             max_speed_m_s: 0.5,
             max_jerk_m_s3: 20.0,
+            heading_fraction: 0.8,
+            braking_reserve_m_s2: 1.0,
             weight_tau_beta: 1.0,
             weight_tau_gamma: 0.1,
             weight_accel: 3e4,
@@ -508,6 +512,15 @@ impl Scenario {
                 .to_radians(),
             joint_weights,
             joint_max_iter: rj.max_iter,
+            joint_heading_fraction: {
+                let v = c.finite("filter.joint.heading_fraction", rj.heading_fraction)?;
+                if !(v > 0.0 && v <= 1.0) {
+                    return Err(c.fail("filter.joint.heading_fraction", v, "must be in (0, 1]"));
+                }
+                v
+            },
+            joint_braking_reserve_m_s2: c
+                .non_negative("filter.joint.braking_reserve_m_s2", rj.braking_reserve_m_s2)?,
         };
 
         let rl = &raw.limits;

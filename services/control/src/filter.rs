@@ -88,6 +88,12 @@ pub struct FilterParams {
     pub max_jerk_m_s3: f64,
     /// Joint: the pitch is kept below this [rad].
     pub max_pitch: f64,
+    /// Joint: |tan beta| is kept below this fraction of mu (1 - grip_margin) tan(max_pitch)
+    /// ([`max_heading`]); the rest is left for braking.
+    pub joint_heading_fraction: f64,
+    /// Joint: the nominal pitch is at least the one that grips at rest while braking at this
+    /// [m/s^2] ([`crate::nominal::grip_pitch`]).
+    pub joint_braking_reserve_m_s2: f64,
     /// Joint: cost weights.
     pub joint_weights: JointWeights,
     /// Joint: Clarabel's iteration bound.
@@ -148,24 +154,22 @@ const N_HEADING_ROWS: usize = 2;
 /// Double pole [1/s] of the joint filter's heading-range barrier.
 const HEADING_RANGE_RATE: f64 = 5.0;
 
-/// The joint filter keeps |tan beta| below this fraction of mu (1 - grip_margin) tan(max_pitch),
-/// the steepest heading at which the drone can stand at the highest pitch it may take. The rest
-/// is what braking needs: at the bound, the grip holds while braking at up to
-/// (1 - fraction) g cos(beta) (about 1.8 m/s^2 at 0.8).
-const HEADING_GRIP_FRACTION: f64 = 0.8;
-
 /// Rate [1/s] of the joint filter's speed-limit barrier.
 const SPEED_LIMIT_RATE: f64 = 2.0;
 
 /// Small coefficient below which a one-variable constraint has no grip on its input.
 const DEGENERATE_EPS: f64 = 1e-9;
 
-/// The joint filter's heading bound beta_max [rad]: tan(beta_max) = [`HEADING_GRIP_FRACTION`]
+/// The joint filter's heading bound beta_max [rad]: tan(beta_max) = heading_fraction
 /// mu (1 - grip_margin) tan(max_pitch), below 90 deg (e.g. 23.6 deg at mu = 0.35 and 48.2 deg
-/// at mu = 0.9 with the paper config's 10 % margin and 60 deg).
+/// at mu = 0.9 with the paper config's 0.8, 10 % and 60 deg).
+///
+/// At mu (1 - grip_margin) tan(max_pitch) the drone could just stand at the highest pitch it
+/// may take and could not brake; heading downhill it cannot brake at all. Below the bound, at
+/// the highest pitch, the grip holds while braking at up to (1 - fraction) g cos(beta).
 pub fn max_heading(p: &FilterParams) -> f64 {
     let mu = p.mu * (1.0 - p.joint_grip_margin);
-    (HEADING_GRIP_FRACTION * mu * p.max_pitch.tan()).atan()
+    (p.joint_heading_fraction * mu * p.max_pitch.tan()).atan()
 }
 
 /// Result of [`project_1d`].

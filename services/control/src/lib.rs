@@ -32,11 +32,6 @@ pub use trajectory::Trajectory;
 
 use filter::{FilterError, FilterInput, SafetyFilter};
 
-/// With the joint filter the nominal pitch is at least the one at which the drone grips at
-/// rest while braking at this rate [m/s^2] ([`nominal::grip_pitch`]): at the joint filter's
-/// heading bound it is reachable below 60 deg for every mu (filter.rs, `max_heading`).
-pub const JOINT_BRAKING_RESERVE_M_S2: f64 = 1.0;
-
 /// Everything the controller needs, validated by the config loader.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControllerParams {
@@ -86,6 +81,8 @@ impl ControllerParams {
                     slack_linear: 1e6,
                 },
                 joint_max_iter: 50,
+                joint_heading_fraction: 0.8,
+                joint_braking_reserve_m_s2: 1.0,
             },
             limits: ActuatorLimits {
                 thrust_min_n: 0.0,
@@ -216,7 +213,7 @@ impl Controller {
         };
         if p.filter.mode == FilterMode::Joint {
             // The joint filter's nominal pitch: gamma_d, or more where the heading needs it to
-            // grip at rest while braking at JOINT_BRAKING_RESERVE_M_S2. With gamma_d alone the
+            // grip at rest while braking at `joint_braking_reserve_m_s2`. With gamma_d alone the
             // slip barrier held the pitch just at the grip's edge, where braking (less thrust,
             // less normal force) is no longer possible, and an obstacle ahead could then only
             // be met by relaxing a barrier (sweep seed 17078355582101366938).
@@ -224,7 +221,7 @@ impl Controller {
             let grip = nominal::grip_pitch(
                 x.beta,
                 f.mu * (1.0 - f.joint_grip_margin),
-                JOINT_BRAKING_RESERVE_M_S2,
+                f.joint_braking_reserve_m_s2,
                 p.model.gravity_m_s2,
                 f.max_pitch,
             );
