@@ -8,7 +8,7 @@
 //!   controller is in tests/stack.rs), each followed by the stack's recovery;
 //! * latency added on the state stream (the plant's hidden `--fault-state-delay-us`), below
 //!   and above the controller's stale-state watchdog;
-//! * a joint QP that Clarabel does not solve (`filter.joint.max_iter = 1`): the paper-cascade
+//! * a joint QP that Clarabel does not solve (`filter.joint.max_iter = 1`): the braking paper-cascade
 //!   fallback, counted, in the process and through the stack;
 //! * a full /dev/shm and services of another user: a clear error at start-up, not a hang.
 
@@ -635,7 +635,7 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
     let mut s = common::load("paper.toml");
     s.controller.filter.joint_max_iter = 1;
     // In the process: every tick that calls Clarabel ends at max_iter (MaxIterations, not
-    // Solved) and gets the paper cascade's answer within the same tick.
+    // Solved) and gets the braking paper cascade's answer within the same tick.
     let mut ctl = Controller::new(s.controller.clone()).unwrap_or_else(|e| panic!("{e}"));
     let mut plant = gecko_plant::Plant::new(s.plant, s.initial);
     let mut fallbacks = 0u64;

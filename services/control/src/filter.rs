@@ -157,6 +157,12 @@ const HEADING_RANGE_RATE: f64 = 5.0;
 /// Rate [1/s] of the joint filter's speed-limit barrier.
 const SPEED_LIMIT_RATE: f64 = 2.0;
 
+/// The joint QP's nominal a is kept within this of its bounds [m/s^2]: the cost's pull on a,
+/// 2 w_a (a - a0), then stays at most 2 w_a (NOMINAL_ACCEL_REACH + jerk window), 6.2e4 with the
+/// paper config's w_a = 3e4, well below the slack's exact penalty (1e6 per unit of a scaled
+/// row, whose largest coefficient is 1).
+const NOMINAL_ACCEL_REACH: f64 = 1.0;
+
 /// Small coefficient below which a one-variable constraint has no grip on its input.
 const DEGENERATE_EPS: f64 = 1e-9;
 
@@ -473,16 +479,22 @@ impl SafetyFilter {
             (0.5 * (g_lo + g_hi), 0.5 * (g_lo + g_hi))
         };
         let [t0, tb, tg] = body_torque_affine(&model, x.gamma, x.beta_dot, x.gamma_dot);
-        // The QP projects the nominal moved into the bounds on a and tau_gamma~ (where any
-        // answer must lie anyway), not the nominal itself: a target far ahead asks for a = 16
-        // m/s^2 against a jerk window of +-0.02 around the last tick's a, and the cost's pull
-        // 2 w_a (a - a0) then outweighs the slack's exact penalty, so the QP drove into an
-        // obstacle a little more each tick (sweep seed 388827238194993751).
+        // The QP projects the nominal with a moved to within NOMINAL_ACCEL_REACH of its bounds
+        // and tau_gamma~ into its bounds, not the nominal itself: a target far ahead asks for
+        // a = 16 m/s^2 against a jerk window of +-0.02 around the last tick's a, and the cost's
+        // pull 2 w_a (a - a0) then outweighed the slack's exact penalty, so the QP drove into
+        // an obstacle a little more each tick (sweep seed 388827238194993751). Not into the
+        // bounds themselves: the pull is what makes steering cheaper than braking, and without
+        // it the drone stopped at the paper's obstacle instead of going round it.
+        let a_pull = a0.clamp(
+            accel_bounds.0 - NOMINAL_ACCEL_REACH,
+            accel_bounds.1 + NOMINAL_ACCEL_REACH,
+        );
         let problem = JointProblem {
             nominal: (
                 tb0,
                 tg0.clamp(tau_gamma_bounds.0, tau_gamma_bounds.1),
-                a_frozen,
+                a_pull,
             ),
             soft: &self.rows,
             accel_bounds,

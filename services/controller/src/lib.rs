@@ -20,7 +20,7 @@
 //! allocates (once per restart, not per tick) and is counted (`resets`).
 //!
 //! A joint-QP answer that Clarabel did not solve (its status not Solved/AlmostSolved, e.g.
-//! `MaxIterations`, or our own row check failed) is replaced by the paper cascade within the
+//! `MaxIterations`, or our own row check failed) is replaced by the paper cascade, braking, within the
 //! same tick (`FilterStatus::SolverFallback` on the command); the loop counts those ticks
 //! (`solver_fallbacks`) and logs the count. Before any port is opened, [`preflight::check`]
 //! refuses to start on a /dev/shm without room or on iceoryx2 directories of another user.
@@ -81,7 +81,7 @@ pub struct Counters {
     pub failsafe_ticks: u64,
     /// Input states rejected.
     pub rejected: u64,
-    /// Ticks whose joint-QP answer was rejected and replaced by the paper cascade.
+    /// Ticks whose joint-QP answer was rejected and replaced by the paper cascade, braking.
     pub solver_fallbacks: u64,
     /// Restarts of the control law (state time went back, or a new state publisher).
     pub resets: u64,
@@ -328,7 +328,7 @@ pub fn run_with_faults(
                 tracing::warn!(
                     new = c.solver_fallbacks - logged_fallbacks,
                     total = c.solver_fallbacks,
-                    "joint QP not solved: the paper cascade answered instead"
+                    "joint QP not solved: the paper cascade, braking, answered instead"
                 );
                 logged_fallbacks = c.solver_fallbacks;
             }
