@@ -325,7 +325,9 @@ fn seeds_that_broke_the_joint_filter_during_its_development_are_safe() {
     // Each broke a barrier in the first 150 scenarios of the seed-1 sweep at some step of the
     // joint filter's rework (filter.rs and lib.rs say which fix each one needed):
     // 388827238194993751 the nominal a unclamped, 4375169801188451983 and 17078355582101366938
-    // the pitch held at the grip's edge, 4809600067565071618 the fallback at the nominal a.
+    // the pitch held at the grip's edge, 4809600067565071618 the fallback at the nominal a;
+    // 9385570717127186241 and 12131264315488062630 (from the seed-2 sweep) the fallback's
+    // pitch torque outside the pitch range (5.97e4 rad/s^2 on one tick, pitch to 72 deg).
     let base = common::load("paper.toml");
     let ranges = Ranges::defaults().unwrap();
     for seed in [
@@ -333,6 +335,8 @@ fn seeds_that_broke_the_joint_filter_during_its_development_are_safe() {
         4375169801188451983,
         17078355582101366938,
         4809600067565071618,
+        9385570717127186241,
+        12131264315488062630,
     ] {
         let r = gecko_sweep::run_one(&base, &ranges, seed, FilterMode::Joint).unwrap();
         let o = &r.outcome;

@@ -538,15 +538,22 @@ impl SafetyFilter {
                 // in the first 150 scenarios of the seed-1 sweep 52 of the 53 that failed had
                 // fallen back before they first broke a barrier; clamped into the bounds it
                 // still drove into the paper's obstacle with `max_iter = 1` (tests/faults.rs).
-                // Its torques are left to the actuator clamp every mode has: clamping
-                // tau_gamma~ into the pitch range as well undid the slip QP and slid the drone.
+                // tau_gamma~ is moved into the pitch range (the cascade's slip QP once asked
+                // for 5.97e4 rad/s^2 and pitched the drone to 72 deg, past where the thrust can
+                // hold it: sweep seed 9385570717127186241); tau_beta~ is left to the actuator
+                // clamp every mode has.
                 let (lo, hi) = accel_bounds;
                 let fallback = self.paper(&FilterInput {
                     nominal: (tb0, tg0, input.brake_accel.clamp(lo, hi.max(lo))),
                     ..*input
                 });
-                let (tau_beta, tau_gamma, accel) =
-                    (fallback.tau_beta, fallback.tau_gamma, fallback.accel);
+                let (tau_beta, tau_gamma, accel) = (
+                    fallback.tau_beta,
+                    fallback
+                        .tau_gamma
+                        .clamp(tau_gamma_bounds.0, tau_gamma_bounds.1),
+                    fallback.accel,
+                );
                 FilterOutput {
                     tau_beta,
                     tau_gamma,
