@@ -493,15 +493,9 @@ fn a_hung_controller_makes_the_bridge_hold_and_it_is_followed_again_after() {
     let holds = b["hold_sent"].as_u64().unwrap();
     assert!((500..2500).contains(&holds), "{b}");
     assert_eq!(s["link"]["autopilot"]["offboard_loss_events"], 0, "{s}");
-    // The hold itself brakes without sliding (services/control's hold test); whether the
-    // joint filter then keeps the barriers from the state the hang left (1 s behind its
-    // target) is not asserted: it does not always (min h_obst -0.006 m^2 in one CI run), the
-    // same weakness the sweep shows (issue 7). `gecko hil` then exits 1 and says so.
-    assert!(
-        o.status.code() == Some(0) || o.status.code() == Some(1),
-        "{:?}",
-        o.status
-    );
+    // The hold brakes without sliding (services/control's hold test), and from the state the
+    // hang left (1 s behind its target) the joint filter keeps both barriers.
+    assert_safe(&s, &o);
 }
 
 /// SIGSTOP of the bridge for 1 s: the sim-autopilot's offboard-loss failsafe fires, and it
