@@ -406,8 +406,8 @@ impl SafetyFilter {
         let a_held = self
             .last_thrust
             .map(|f| accel_for_thrust(&model, x.beta, x.gamma, f));
-        // Soft rows: each obstacle's third-order ECBF (steering, with the nominal thrust and
-        // its rate), each obstacle's psi2 link (braking), then the grip rows.
+        // Soft rows: each obstacle's third-order ECBF (steering and braking: a is a decision
+        // variable), the grip rows, then the heading range.
         let mut row = 0;
         for o in self.inflated.iter() {
             self.rows[row] = obstacle_constraint(
