@@ -250,19 +250,27 @@ pub fn pitch_range_constraints(
     gamma_max: f64,
     rate: f64,
 ) -> (Constraint, Constraint) {
-    let (k1, k0) = (2.0 * rate, rate * rate);
+    let (upper, lower) = interval_ecbf(x.gamma, x.gamma_dot, 0.0, gamma_max, rate);
     (
         Constraint {
-            k0: -k1 * x.gamma_dot + k0 * (gamma_max - x.gamma),
+            k0: upper,
             k_tg: -1.0,
             ..Constraint::default()
         },
         Constraint {
-            k0: k1 * x.gamma_dot + k0 * x.gamma,
+            k0: lower,
             k_tg: 1.0,
             ..Constraint::default()
         },
     )
+}
+
+/// The constant parts of the second-order ECBFs that keep an angle `q` (rate `q_dot`) inside
+/// [lo, hi] with a double pole at -`rate`, h'' + 2 rate h' + rate^2 h >= 0 for h = hi - q
+/// (its row is k0 - q'' >= 0) and h = q - lo (k0 + q'' >= 0). Returns (upper k0, lower k0).
+fn interval_ecbf(q: f64, q_dot: f64, lo: f64, hi: f64, rate: f64) -> (f64, f64) {
+    let (k1, k0) = (2.0 * rate, rate * rate);
+    (-k1 * q_dot + k0 * (hi - q), k1 * q_dot + k0 * (q - lo))
 }
 
 /// Keeps the heading inside [-beta_max, beta_max]: the second-order ECBFs of
@@ -277,15 +285,15 @@ pub fn heading_range_constraints(
     beta_max: f64,
     rate: f64,
 ) -> (Constraint, Constraint) {
-    let (k1, k0) = (2.0 * rate, rate * rate);
+    let (upper, lower) = interval_ecbf(x.beta, x.beta_dot, -beta_max, beta_max, rate);
     (
         Constraint {
-            k0: -k1 * x.beta_dot + k0 * (beta_max - x.beta),
+            k0: upper,
             k_tb: -1.0,
             ..Constraint::default()
         },
         Constraint {
-            k0: k1 * x.beta_dot + k0 * (beta_max + x.beta),
+            k0: lower,
             k_tb: 1.0,
             ..Constraint::default()
         },
