@@ -345,6 +345,28 @@ fn seeds_that_broke_the_joint_filter_during_its_development_are_safe() {
 }
 
 #[test]
+fn the_speed_limit_keeps_the_held_out_sweeps_turns_from_sliding() {
+    // The two slides of the held-out seed-3 sweep at filter.joint.max_speed_m_s = 0.5: the drone
+    // ran at 0.46-0.48 m/s, turned past its heading bound with the pitch at 60 deg, and
+    // m V beta' needed more grip than the wall gave. At the shipped 0.35 both stay on the wall.
+    let shipped = common::load("paper.toml");
+    assert!(shipped.controller.filter.max_speed_m_s <= 0.35);
+    let mut fast = common::load("paper.toml");
+    fast.controller.filter.max_speed_m_s = 0.5;
+    let ranges = Ranges::defaults().unwrap();
+    for seed in [14018639855258606446, 15143773506365346502] {
+        let r = gecko_sweep::run_one(&shipped, &ranges, seed, FilterMode::Joint).unwrap();
+        assert!(
+            !r.outcome.class.is_safety_failure(),
+            "seed {seed}: {:?}",
+            r.outcome
+        );
+        let r = gecko_sweep::run_one(&fast, &ranges, seed, FilterMode::Joint).unwrap();
+        assert!(r.outcome.slide, "seed {seed} at 0.5 m/s: {:?}", r.outcome);
+    }
+}
+
+#[test]
 fn a_target_sideways_on_the_wall_is_followed_only_as_far_as_the_heading_range_allows() {
     // A line at 90 deg (towards -y): at that heading the drone can neither stand nor brake at
     // any pitch it may take. The joint filter keeps |beta| within its bound and the wheels grip.

@@ -219,7 +219,7 @@ impl Default for RawJoint {
             obstacle_margin_m: 0.02,
             max_pitch_deg: 60.0,
             grip_margin: 0.1,
-            max_speed_m_s: 0.5,
+            max_speed_m_s: 0.35,
             max_jerk_m_s3: 20.0,
             heading_fraction: 0.8,
             braking_reserve_m_s2: 1.0,

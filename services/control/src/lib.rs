@@ -70,7 +70,7 @@ impl ControllerParams {
                 brake_when_degenerate: true,
                 joint_margin_m: 0.02,
                 joint_grip_margin: 0.1,
-                max_speed_m_s: 0.5,
+                max_speed_m_s: 0.35,
                 max_jerk_m_s3: 20.0,
                 max_pitch: 60f64.to_radians(),
                 joint_weights: JointWeights {
