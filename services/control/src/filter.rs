@@ -542,9 +542,12 @@ impl SafetyFilter {
                 // for 5.97e4 rad/s^2 and pitched the drone to 72 deg, past where the thrust can
                 // hold it: sweep seed 9385570717127186241); tau_beta~ is left to the actuator
                 // clamp every mode has.
-                let (lo, hi) = accel_bounds;
                 let fallback = self.paper(&FilterInput {
-                    nominal: (tb0, tg0, input.brake_accel.clamp(lo, hi.max(lo))),
+                    nominal: (
+                        tb0,
+                        tg0,
+                        input.brake_accel.clamp(accel_bounds.0, accel_bounds.1),
+                    ),
                     ..*input
                 });
                 let (tau_beta, tau_gamma, accel) = (

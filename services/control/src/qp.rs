@@ -368,7 +368,7 @@ impl JointQp {
         // inputs leave it (not Clarabel's s_i, which an `AlmostSolved` answer can leave a little
         // short): the answer is reported as relaxing exactly what it relaxes. An answer at
         // `MaxIterations` is not used: it is not a solution of the QP, and the documented
-        // fallback (the cascade, clamped into the box) is what the fault matrix tests.
+        // fallback (the paper cascade, braking: filter.rs) is what the fault matrix tests.
         let u = [x[0], x[1], x[2]];
         if !self.satisfies_hard(u) {
             return JointOutcome::Rejected(sol.status);

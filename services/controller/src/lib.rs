@@ -20,9 +20,9 @@
 //! allocates (once per restart, not per tick) and is counted (`resets`).
 //!
 //! A joint-QP answer that Clarabel did not solve (its status not Solved/AlmostSolved, e.g.
-//! `MaxIterations`, or our own row check failed) is replaced by the paper cascade, braking, within the
-//! same tick (`FilterStatus::SolverFallback` on the command); the loop counts those ticks
-//! (`solver_fallbacks`) and logs the count. Before any port is opened, [`preflight::check`]
+//! `MaxIterations`, or our own row check failed) is replaced by the paper cascade, braking,
+//! within the same tick (`FilterStatus::SolverFallback` on the command); the loop counts those
+//! ticks (`solver_fallbacks`) and logs the count. Before any port is opened, [`preflight::check`]
 //! refuses to start on a /dev/shm without room or on iceoryx2 directories of another user.
 
 pub mod preflight;
