@@ -6,6 +6,8 @@
 //!   and comes back when valid state returns;
 //! * SIGSTOP of the controller (a hang), SIGSTOP and SIGKILL of the plant (SIGKILL of the
 //!   controller is in tests/stack.rs), each followed by the stack's recovery;
+//! * a new plant receiving commands that answer the old plant's states (the moment before the
+//!   controller sees the new plant): rejected, counted, never applied;
 //! * latency added on the state stream (the plant's hidden `--fault-state-delay-us`), below
 //!   and above the controller's stale-state watchdog;
 //! * a joint QP that Clarabel does not solve (`filter.joint.max_iter = 1`): the braking paper-cascade
@@ -161,12 +163,7 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
     );
 
     std::thread::sleep(Duration::from_millis(250));
-    let mut rejected = 0;
-    while let Ok(Some(h)) = health.receive() {
-        if h.payload().node == node_kind::CONTROLLER {
-            rejected = rejected.max(h.payload().rejected);
-        }
-    }
+    let rejected = rejected_by(&health, node_kind::CONTROLLER);
     // About 260 bad samples were sent, all of a kind the controller must reject on sight.
     assert!(
         rejected >= 150,
@@ -180,6 +177,17 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
         nix::sys::signal::Signal::SIGTERM,
     );
     let _ = controller.wait();
+}
+
+/// The highest `rejected` count that `node` reported in the health samples received so far.
+fn rejected_by(health: &Subscriber<HealthSample>, node: u8) -> u64 {
+    let mut rejected = 0;
+    while let Ok(Some(h)) = health.receive() {
+        if h.payload().node == node {
+            rejected = rejected.max(h.payload().rejected);
+        }
+    }
+    rejected
 }
 
 /// A fresh scratch directory of this file's tests.
@@ -505,6 +513,106 @@ fn sigstop_and_sigkill_of_the_plant_make_the_controller_hold_and_a_new_plant_is_
          a new plant followed"
     );
     stack.stop();
+}
+
+/// A plant process that a test stops on drop (also on a failed assertion).
+struct PlantOnly(Child);
+
+impl Drop for PlantOnly {
+    fn drop(&mut self) {
+        gecko_msgs::process::terminate(&mut self.0, Duration::from_secs(5));
+    }
+}
+
+#[test]
+fn a_new_plant_does_not_apply_commands_that_answer_another_plants_states() {
+    // In the moment between a plant's restart and the controller's first answer to it, the
+    // controller still answers the last state of the plant that died: a failsafe hold for a
+    // drone pitched into the wall, pitching it down. Applied to the new plant at pitch 0, the
+    // first step tips it off the wall. A test publisher takes the controller's place.
+    let dir = scratch("foreign-commands");
+    let config = common::paper_lasting(&dir, 60.0);
+    let prefix = format!("gecko-test-{}-foreign", std::process::id());
+    let mut o = Observer::new(&prefix);
+    let node = make_node("gecko-test-old-controller").unwrap_or_else(|e| panic!("{e}"));
+    let commands = publisher::<CommandSample>(&node, &prefix, Topic::Command)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let health = subscriber::<HealthSample>(&node, &prefix, Topic::Health, 256)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let mut seq = 0u64;
+    let mut send = |state_seq: u64, state_stamp_ns: u64, pitch_torque: f64| {
+        seq += 1;
+        let c = CommandSample {
+            seq,
+            state_seq,
+            state_stamp_ns,
+            publish_ns: now_ns(),
+            thrust_n: 9.0,
+            torque_nm: [0.0, pitch_torque, 0.0],
+            flags: command_flags::FAILSAFE,
+            ..Default::default()
+        };
+        if let Ok(l) = commands.loan_uninit() {
+            let _ = l.write_payload(c).send();
+        }
+        seq
+    };
+    // The state of a plant that is gone (stamped before the new one starts).
+    let old_stamp = now_ns();
+    std::thread::sleep(Duration::from_millis(5));
+    let _plant = PlantOnly(spawn("plant", &config, &prefix, &[]));
+    let mut last_old = 0;
+    let until = Instant::now() + Duration::from_millis(800);
+    while Instant::now() < until {
+        last_old = send(30_000, old_stamp, -0.5);
+        std::thread::sleep(Duration::from_millis(1));
+        o.drain();
+    }
+    assert!(
+        o.truths.iter().all(|t| t.detached == 0),
+        "a command for another plant's state tipped the new plant off the wall"
+    );
+    assert!(
+        o.truths.len() > 100,
+        "the plant did not step ({} truths)",
+        o.truths.len()
+    );
+    let followed_old = o.truths.iter().filter(|t| t.holding == 0).count();
+    assert_eq!(
+        followed_old, 0,
+        "the new plant applied {followed_old} commands answering another plant's state"
+    );
+    std::thread::sleep(Duration::from_millis(200));
+    let rejected = rejected_by(&health, node_kind::PLANT);
+    assert!(
+        rejected > 0,
+        "the plant did not count the commands it rejected"
+    );
+
+    // Commands that answer the new plant's own states are followed.
+    let first_own = last_old + 1;
+    let until = Instant::now() + Duration::from_millis(300);
+    while Instant::now() < until {
+        o.drain();
+        if let Some((s, _)) = o.states.last() {
+            send(s.seq, s.stamp_ns, 0.0);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    o.drain();
+    let followed_own = o
+        .truths
+        .iter()
+        .filter(|t| t.holding == 0 && t.command_seq >= first_own)
+        .count();
+    assert!(
+        followed_own > 50,
+        "the plant followed only {followed_own} commands answering its own states"
+    );
+    eprintln!(
+        "{rejected} commands for another plant's state rejected; {followed_own} steps then \
+         followed commands answering the plant's own states"
+    );
 }
 
 /// Runs the stack with the state stream delayed by `delay_us` from sim time 3 s; returns the

@@ -77,7 +77,8 @@ pub struct PlantReport {
     pub stale_events: u64,
     /// Steps under the plant's own hold.
     pub hold_steps: u64,
-    /// Commands rejected (not finite, or not newer than the newest one).
+    /// Commands rejected (not finite, not newer than the newest one, or answering a state
+    /// older than this pass through the scenario: another plant's).
     pub rejected: u64,
     /// The drone left the wall.
     pub detached: bool,
@@ -325,6 +326,11 @@ pub fn run_with(
         Ok(stamp)
     };
     let mut state_stamp = publish_state(&mut state_out, 0, 0.0, plant.state())?;
+    // A command is followed only if it answers a state of this pass through the scenario. One
+    // that answers an older state (a previous plant's, kept by a controller that has not seen
+    // this plant yet, or the previous pass's) was computed for another state: applied to this
+    // one it can tip the drone off the wall within two steps (a pitch-down torque at pitch 0).
+    let mut pass_start_ns = state_stamp;
     let mut waiting_since = state_stamp;
     let mut deadline = state_stamp + period_ns;
     let mut k = 0u64;
@@ -343,7 +349,10 @@ pub fn run_with(
                         let c = *sample.payload();
                         // Order by the sample's own publish time, not by seq: a restarted
                         // controller starts its seq again at 1 and must still be followed.
-                        if !valid(&c) || newest.is_some_and(|n| c.publish_ns <= n.publish_ns) {
+                        if !valid(&c)
+                            || c.state_stamp_ns < pass_start_ns
+                            || newest.is_some_and(|n| c.publish_ns <= n.publish_ns)
+                        {
                             report.rejected += 1;
                             continue;
                         }
@@ -453,7 +462,8 @@ pub fn run_with(
             );
             break;
         }
-        if options.looping && k - loop_start >= steps {
+        let new_pass = options.looping && k - loop_start >= steps;
+        if new_pass {
             plant = Plant::new(scenario.plant, scenario.initial);
             loop_start = k;
             report.loops += 1;
@@ -465,6 +475,11 @@ pub fn run_with(
         }
         let sim_time_s = (k - loop_start) as f64 * dt;
         state_stamp = publish_state(&mut state_out, k, sim_time_s, plant.state())?;
+        if new_pass {
+            // The last pass's command answered its last state, not this initial one.
+            pass_start_ns = state_stamp;
+            newest = None;
+        }
         waiting_since = state_stamp;
         if now >= next_health {
             next_health = now + rt.health_period_ns;

@@ -120,7 +120,8 @@ pub struct AutopilotReport {
     pub offboard_loss_detect_ms: Vec<f64>,
     /// Valid #139 received.
     pub commands: u64,
-    /// #139 refused: out of range, not finite, other group or target.
+    /// #139 refused: out of range, not finite, other group or target, or answering a step
+    /// this autopilot has not reached (another run's).
     pub commands_rejected: u64,
     /// State updates sent (pairs of #31 and #32).
     pub states_sent: u64,
@@ -311,6 +312,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
                         &limits,
                         dt_ms,
                         &sent_ns,
+                        k,
                         &mut newest,
                         &mut report,
                         &mut latency,
@@ -484,6 +486,7 @@ fn on_frame(
     limits: &gecko_control::ActuatorLimits,
     dt_ms: u64,
     sent_ns: &[(u64, u64)],
+    step: u64,
     newest: &mut Option<Applied>,
     report: &mut AutopilotReport,
     latency: &mut Histogram<u64>,
@@ -510,8 +513,15 @@ fn on_frame(
                 report.commands_rejected += 1;
                 return;
             };
-            report.commands += 1;
             let answers_step = c.time_usec / 1000 / dt_ms;
+            if answers_step > step {
+                // It answers a state this autopilot has not sent: another run's (the bridge
+                // forwarding, for a moment, what the controller said to the autopilot before
+                // a restart). Applied here, it would act on a state it was not computed for.
+                report.commands_rejected += 1;
+                return;
+            }
+            report.commands += 1;
             if c.time_usec > 0 {
                 let (step, sent) = sent_ns[(answers_step % SENT_RING as u64) as usize];
                 // Only the first command answering a state measures the round trip.
@@ -529,5 +539,85 @@ fn on_frame(
             });
         }
         _ => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    /// The receive path's state, and one #139 from the bridge answering `time_usec`.
+    struct Rx {
+        scenario: Scenario,
+        newest: Option<Applied>,
+        report: AutopilotReport,
+    }
+
+    impl Rx {
+        fn new() -> Self {
+            let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/hil-udp.toml");
+            Rx {
+                scenario: Scenario::from_file(path).unwrap(),
+                newest: None,
+                report: AutopilotReport::default(),
+            }
+        }
+
+        /// Offers a command answering `time_usec` while the autopilot is at `step`.
+        fn offer(&mut self, time_usec: u64, step: u64) {
+            let s = &self.scenario;
+            let m = s.mavlink.as_ref().unwrap();
+            let n = messages::normalise(9.0, [0.0, -0.5, 0.0], &s.controller.limits).unwrap();
+            let frame = Frame {
+                header: mavlink::MavHeader {
+                    system_id: u32::from(m.system_id),
+                    component_id: BRIDGE_COMPONENT_ID,
+                    sequence: 0,
+                },
+                signed: false,
+                message: messages::actuator_message(
+                    &n,
+                    time_usec,
+                    m.system_id,
+                    m.autopilot_component_id,
+                ),
+            };
+            let sent = vec![(u64::MAX, 0u64); SENT_RING];
+            let mut latency = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3).unwrap();
+            let dt_ms = (s.controller.dt_s * 1e3).round() as u64;
+            on_frame(
+                frame,
+                1,
+                m,
+                &s.controller.limits,
+                dt_ms,
+                &sent,
+                step,
+                &mut self.newest,
+                &mut self.report,
+                &mut latency,
+                &mut [None],
+            );
+        }
+    }
+
+    #[test]
+    fn a_command_answering_a_step_not_reached_is_another_runs_and_is_rejected() {
+        let mut rx = Rx::new();
+        // A restarted autopilot, waiting at step 0, gets the bridge's answer to step 30,000
+        // of the run before: rejected, counted, and the scenario does not start on it.
+        rx.offer(30_000_000, 0);
+        assert!(rx.newest.is_none());
+        assert_eq!((rx.report.commands, rx.report.commands_rejected), (0, 1));
+        // Its own states' answers are taken, also a step late, and so is an unknown one (0).
+        rx.offer(5_000, 5);
+        assert_eq!(rx.newest.map(|c| c.answers_step), Some(5));
+        rx.offer(5_000, 6);
+        rx.offer(0, 6);
+        assert_eq!(rx.newest.map(|c| c.answers_step), Some(0));
+        assert_eq!((rx.report.commands, rx.report.commands_rejected), (3, 1));
+        rx.offer(7_000, 6);
+        assert_eq!((rx.report.commands, rx.report.commands_rejected), (3, 2));
     }
 }
