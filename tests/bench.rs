@@ -14,8 +14,7 @@ fn gecko() -> Command {
 
 #[test]
 fn every_benchmark_runs_with_a_tiny_n() {
-    let out = std::env::temp_dir().join(format!("gecko-bench-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = common::scratch("bench");
     let o = gecko()
         .args([
             "bench",
@@ -76,5 +75,4 @@ fn every_benchmark_runs_with_a_tiny_n() {
     }
     assert!(std::fs::read_to_string(out.join("report.md"))
         .is_ok_and(|r| r.contains("gecko bench loop")));
-    let _ = std::fs::remove_dir_all(&out);
 }

@@ -1,7 +1,7 @@
 //! Helpers shared by the end-to-end tests.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use gecko_config::Scenario;
 use gecko_control::FilterMode;
@@ -25,12 +25,47 @@ pub fn run(name: &str, mode: FilterMode) -> gecko_sim::SimRun {
     gecko_sim::simulate(&s).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// A fresh scratch directory for this test process: `<tmp>/gecko-test-<pid>-<name>`.
-pub fn scratch(name: &str) -> PathBuf {
+/// A fresh, empty scratch directory of this test process, `<tmp>/gecko-test-<pid>-<name>`.
+/// Dropping it removes it, unless the test is failing: then it stays, for the logs in it, and
+/// its path is printed. Declare it before the processes that write into it, so that they
+/// are stopped (dropped) first.
+pub struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for Scratch {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept {} for inspection", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// See [`Scratch`].
+pub fn scratch(name: &str) -> Scratch {
     let d = std::env::temp_dir().join(format!("gecko-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
-    d
+    Scratch(d)
 }
 
 /// configs/paper.toml with another `sim.duration_s`, written into `dir`.

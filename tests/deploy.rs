@@ -17,11 +17,8 @@ fn repo(p: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gecko-deploy-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
-    d
+fn scratch(name: &str) -> common::Scratch {
+    common::scratch(&format!("deploy-{name}"))
 }
 
 #[test]
@@ -60,7 +57,6 @@ fn systemd_units_verify() {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn recv_within(sock: &UnixDatagram, t: Duration) -> Option<String> {
@@ -113,7 +109,6 @@ fn controller_speaks_sd_notify_and_its_pings_stop_when_the_loop_hangs() {
     );
     let _ = child.kill();
     let _ = child.wait();
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The scheduling policy of a process, from /proc/<pid>/stat (field 41).
@@ -174,5 +169,4 @@ fn controller_runs_with_the_scheduling_policy_its_config_asks_for() {
         stderr.contains("SCHED_FIFO") || stderr.contains("refused"),
         "{stderr}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

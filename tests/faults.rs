@@ -191,7 +191,7 @@ fn rejected_by(health: &Subscriber<HealthSample>, node: u8) -> u64 {
 }
 
 /// A fresh scratch directory of this file's tests.
-fn scratch(name: &str) -> PathBuf {
+fn scratch(name: &str) -> common::Scratch {
     common::scratch(&format!("faults-{name}"))
 }
 
@@ -312,7 +312,7 @@ fn ms(ns: u64) -> f64 {
 /// A controller and a plant (paper.toml lasting 60 s, so that the plant outlives every phase
 /// of a test) on their own prefix, with an observer.
 struct Stack {
-    dir: PathBuf,
+    dir: common::Scratch,
     config: PathBuf,
     prefix: String,
     o: Observer,
@@ -363,7 +363,7 @@ impl Drop for Stack {
             }
             gecko_msgs::process::terminate(c, Duration::from_secs(5));
         }
-        let _ = std::fs::remove_dir_all(&self.dir);
+        // Then the fields drop: the scratch directory goes unless the test failed.
     }
 }
 
@@ -823,7 +823,6 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
         quantile(&mut other_us, 0.5),
         quantile(&mut other_us, 0.99),
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
@@ -874,6 +873,7 @@ fn a_full_dev_shm_is_a_clear_error_at_start_up() {
     let exe = common::gecko_exe();
     let config = common::config_path("paper.toml");
     let p = format!("gecko-test-{}-shm", std::process::id());
+    let out = scratch("shm");
     for role in ["controller", "plant", "run", "soak"] {
         let mut cmd = Command::new("unshare");
         cmd.args([
@@ -888,10 +888,8 @@ fn a_full_dev_shm_is_a_clear_error_at_start_up() {
         .arg("--config")
         .arg(&config);
         match role {
-            "soak" => cmd
-                .args(["--minutes", "1", "--out"])
-                .arg(scratch("shm-soak")),
-            "run" => cmd.args(["--prefix", &p, "--out"]).arg(scratch("shm-run")),
+            "soak" => cmd.args(["--minutes", "1", "--out"]).arg(out.join("soak")),
+            "run" => cmd.args(["--prefix", &p, "--out"]).arg(out.join("run")),
             _ => cmd.args(["--prefix", &p]),
         };
         let (code, err, took) = exits_within(cmd, Duration::from_secs(10));
@@ -1012,5 +1010,4 @@ fn services_of_another_user_are_a_clear_error_at_start_up() {
         gecko_msgs::process::terminate(&mut first, Duration::from_secs(5));
         chmod(&dir, 0o755);
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }

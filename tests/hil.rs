@@ -24,11 +24,8 @@ fn exe(name: &str) -> PathBuf {
     common::gecko_exe().with_file_name(name)
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gecko-hil-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> common::Scratch {
+    common::scratch(&format!("hil-{name}"))
 }
 
 fn free_udp_port() -> u16 {

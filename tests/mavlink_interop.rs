@@ -101,11 +101,8 @@ fn crate_common_xml() -> PathBuf {
         .unwrap_or_else(|| panic!("no {rel} under {}", src.display()))
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gecko-interop-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> common::Scratch {
+    common::scratch(&format!("interop-{name}"))
 }
 
 fn prefix(name: &str) -> String {
@@ -152,7 +149,7 @@ fn key(seed: u8) -> [u8; 32] {
 /// One link test's setup.
 struct Setup {
     name: &'static str,
-    dir: PathBuf,
+    dir: common::Scratch,
     config: PathBuf,
     port: u16,
     prefix: String,

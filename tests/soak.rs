@@ -83,7 +83,6 @@ fn a_30_s_soak_loops_the_scenario_and_its_memory_does_not_grow() {
         "{stdout}"
     );
     eprintln!("{stdout}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The pid of the `gecko plant` whose command line names `prefix`.
@@ -129,5 +128,4 @@ fn a_soak_whose_plant_dies_fails() {
         stdout.contains("FAILED: plant exited during the soak"),
         "{stdout}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -16,11 +16,8 @@ fn gecko() -> Command {
     Command::new(common::gecko_exe())
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gecko-stack-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
-    d
+fn scratch(name: &str) -> common::Scratch {
+    common::scratch(&format!("stack-{name}"))
 }
 
 fn prefix(name: &str) -> String {
@@ -126,7 +123,6 @@ fn lockstep_run_gives_the_same_trajectory_as_sim() {
             e.path().display()
         );
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -160,7 +156,6 @@ fn real_time_run_passes_the_safety_checks_and_reports_latency() {
     assert!(l["tick_lateness_us"]["p50"]
         .as_f64()
         .is_some_and(|v| v >= 0.0));
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn spawn(role: &str, config: &Path, p: &str) -> Child {
@@ -265,7 +260,6 @@ fn sigkill_of_the_controller_makes_the_plant_hold_and_a_new_controller_takes_ove
     stop(second);
     stop(plant);
     eprintln!("stale commands detected {detection_ms:.2} ms after SIGKILL");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -324,7 +318,6 @@ fn two_stacks_with_different_prefixes_do_not_cross() {
             assert!((x - y).abs() <= 1e-9, "{filter} {key}: run {x} vs sim {y}");
         }
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -375,5 +368,4 @@ fn ctrl_c_stops_gecko_run_cleanly_and_keeps_what_it_recorded() {
             e.path().display()
         );
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }

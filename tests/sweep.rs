@@ -10,11 +10,8 @@ use gecko_control::{FilterMode, Obstacle};
 use gecko_sweep::output::{csv_row, CSV_HEADER};
 use gecko_sweep::{Class, Ranges};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gecko-sweep-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
-    d
+fn tmp(name: &str) -> common::Scratch {
+    common::scratch(&format!("sweep-{name}"))
 }
 
 fn gecko(args: &[&str]) -> std::process::Output {
@@ -141,7 +138,6 @@ fn a_small_sweep_in_process_and_through_the_cli_agree_and_reruns_reproduce_rows(
     // And in-process, with one thread instead of two.
     let single = gecko_sweep::run_one(&base, &ranges, seeds[3], FilterMode::Joint).unwrap();
     assert_eq!(csv_row(&single), csv_row(&records[3]));
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
@@ -276,7 +272,6 @@ fn bad_ranges_give_clear_errors_through_the_cli() {
     // The shipped file is the built-in default.
     let shipped = common::config_path("sweep-ranges.toml");
     assert_eq!(std::fs::read_to_string(shipped).unwrap(), defaults);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
