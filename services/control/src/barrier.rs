@@ -300,16 +300,15 @@ pub fn heading_range_constraints(
     )
 }
 
-/// Keeps the speed along the heading below `v_max`: the first-order CBF of h = v_max - V,
-/// h' + rate h >= 0, i.e. -a + rate (v_max - V) >= 0. Without it the joint filter can meet the
-/// slip barrier by speeding up into a turn (m V beta' cancels the downhill pull), which feeds
-/// on itself.
-pub fn speed_limit_constraint(x: &WallState, v_max: f64, rate: f64) -> Constraint {
-    Constraint {
-        k0: rate * (v_max - x.speed()),
-        k_a: -1.0,
-        ..Constraint::default()
-    }
+/// Keeps the speed along the heading within `v_max` both ways, |V| <= v_max: the first-order
+/// CBFs of h+ = v_max - V and h- = v_max + V, h' + rate h >= 0, are bounds on a = V':
+/// -rate (v_max + V) <= a <= rate (v_max - V), returned as (lower, upper). Without the upper
+/// bound the joint filter can meet the slip barrier by speeding up into a turn (m V beta'
+/// cancels the downhill pull), which feeds on itself; the lower bound is the same limit
+/// driving backwards (down the wall, where the heading range keeps the nose up).
+pub fn speed_limit_accel_bounds(x: &WallState, v_max: f64, rate: f64) -> (f64, f64) {
+    let v = x.speed();
+    (-rate * (v_max + v), rate * (v_max - v))
 }
 
 /// h_slip = mu lambda2 - |lambda1| [N] at thrust `thrust` (the paper's h_slip1/h_slip2 switch).
@@ -395,6 +394,31 @@ pub(crate) mod tests {
     }
 
     const H: f64 = 1e-4;
+
+    #[test]
+    fn the_speed_limit_bounds_hold_both_barriers_at_their_rate_along_the_motion() {
+        // At the thrust for each bound, the model's own motion (rk4 of the independent flow)
+        // must give h' = -rate h for that bound's barrier: h+ = v_max - V at the upper bound,
+        // h- = v_max + V at the lower one.
+        let m = ModelParams::PAPER;
+        let (v_max, rate) = (0.35, 2.0);
+        let mut r = Lcg(11);
+        for _ in 0..200 {
+            let s = random_state(&mut r);
+            let x = state(&s);
+            let (lo, hi) = speed_limit_accel_bounds(&x, v_max, rate);
+            assert!(lo <= hi);
+            // h = v_max + sign V: sign -1 is h+ (at the upper bound), +1 is h- (the lower).
+            for (a, sign) in [(hi, -1.0), (lo, 1.0)] {
+                let h = |v: f64| v_max + sign * v;
+                let f = thrust_for_accel(&m, x.beta, x.gamma, a);
+                let (sm, sp) = (rk4(&m, s, f, 0.0, 0.0, -H), rk4(&m, s, f, 0.0, 0.0, H));
+                let fd = (h(sp[4]) - h(sm[4])) / (2.0 * H);
+                let want = -rate * h(s[4]);
+                assert!((fd - want).abs() < 1e-6, "h' {fd} against -rate h {want}");
+            }
+        }
+    }
 
     #[test]
     fn obstacle_derivatives_match_finite_differences_along_the_motion() {

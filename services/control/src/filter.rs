@@ -2,7 +2,7 @@
 
 use crate::barrier::{
     heading_range_constraints, obstacle_constraint, pitch_range_constraints, slip_constraint,
-    slip_next_tick_constraint, speed_limit_constraint, AccelModel, Constraint, Frozen, Obstacle,
+    slip_next_tick_constraint, speed_limit_accel_bounds, AccelModel, Constraint, Frozen, Obstacle,
 };
 use crate::model::{
     accel_for_thrust, body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState,
@@ -81,7 +81,7 @@ pub struct FilterParams {
     /// Joint: grip margin, a fraction of mu: the joint filter keeps |lambda1| <= (1 - margin) mu lambda2,
     /// because at the edge of static friction any disturbance starts a slide.
     pub joint_grip_margin: f64,
-    /// Joint: the speed along the heading is kept below this [m/s].
+    /// Joint: the speed along the heading is kept within this both ways, |V| <= max [m/s].
     pub max_speed_m_s: f64,
     /// Joint: |da/dt| of the commanded acceleration along the heading is kept below this
     /// [m/s^3], so the thrust moves continuously and the obstacle ECBF sees each step of it.
@@ -437,9 +437,11 @@ impl SafetyFilter {
             }
             None => (a_lo, a_hi),
         };
-        // The speed limit is an upper bound on a; it gives way to the lower bound.
-        let speed = speed_limit_constraint(x, p.max_speed_m_s, SPEED_LIMIT_RATE);
-        let accel_bounds = (lo, hi.min(speed.k0).max(lo));
+        // The speed limit (|V| <= max_speed) bounds a both ways; it gives way to the thrust
+        // box and the jerk window (its lower bound is never above its upper one).
+        let (v_lo, v_hi) = speed_limit_accel_bounds(x, p.max_speed_m_s, SPEED_LIMIT_RATE);
+        let lo = lo.max(v_lo.min(hi));
+        let accel_bounds = (lo, hi.min(v_hi).max(lo));
         // The products a tau_beta~ and f tau_gamma~ in h_slip'' are frozen at the nominal a
         // moved into this tick's bounds on a: a is kept within max_jerk dt of the last tick's,
         // so the nominal itself can be far from any a the QP may choose (2.8 against at most

@@ -374,4 +374,30 @@ mod tests {
         let h = c.hold_command(&easy);
         assert!((h.accel + p.gains.k3 * 0.1).abs() < 1e-12, "{}", h.accel);
     }
+
+    #[test]
+    fn the_joint_filter_brakes_beyond_the_speed_limit_both_ways() {
+        // Driving up or backwards (down the wall) at 0.6 m/s, above the 0.35 m/s limit: the
+        // chosen a must be at the barrier's bound, -rate (|V| - v_max) towards a stop.
+        let p = ControllerParams::paper_corrected();
+        let v_max = p.filter.max_speed_m_s;
+        for v in [0.6, -0.6] {
+            let mut c = Controller::new(p.clone()).unwrap();
+            let x = WallState {
+                z: 0.2,
+                z_dot: v,
+                gamma: 0.6,
+                ..Default::default()
+            };
+            let cmd = c.step(p.startup_press_s + 1.0, &x);
+            let (lo, hi) = barrier::speed_limit_accel_bounds(&x, v_max, 2.0);
+            assert!(
+                cmd.accel >= lo - 1e-6 && cmd.accel <= hi + 1e-6,
+                "V {v}: a {} outside [{lo}, {hi}] ({:?})",
+                cmd.accel,
+                cmd.status
+            );
+            assert!(cmd.accel * v < 0.0, "V {v}: a {} does not brake", cmd.accel);
+        }
+    }
 }
