@@ -155,7 +155,7 @@ const N_HEADING_ROWS: usize = 2;
 const HEADING_RANGE_RATE: f64 = 5.0;
 
 /// Rate [1/s] of the joint filter's speed-limit barrier.
-const SPEED_LIMIT_RATE: f64 = 2.0;
+pub(crate) const SPEED_LIMIT_RATE: f64 = 2.0;
 
 /// The joint QP's nominal a is kept within this of its bounds [m/s^2]: the cost's pull on a,
 /// 2 w_a (a - a0), then stays at most 2 w_a (NOMINAL_ACCEL_REACH + jerk window), 6.2e4 with the

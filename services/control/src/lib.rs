@@ -390,7 +390,7 @@ mod tests {
                 ..Default::default()
             };
             let cmd = c.step(p.startup_press_s + 1.0, &x);
-            let (lo, hi) = barrier::speed_limit_accel_bounds(&x, v_max, 2.0);
+            let (lo, hi) = barrier::speed_limit_accel_bounds(&x, v_max, filter::SPEED_LIMIT_RATE);
             assert!(
                 cmd.accel >= lo - 1e-6 && cmd.accel <= hi + 1e-6,
                 "V {v}: a {} outside [{lo}, {hi}] ({:?})",

@@ -486,7 +486,7 @@ fn on_frame(
     limits: &gecko_control::ActuatorLimits,
     dt_ms: u64,
     sent_ns: &[(u64, u64)],
-    step: u64,
+    current_step: u64,
     newest: &mut Option<Applied>,
     report: &mut AutopilotReport,
     latency: &mut Histogram<u64>,
@@ -514,7 +514,7 @@ fn on_frame(
                 return;
             };
             let answers_step = c.time_usec / 1000 / dt_ms;
-            if answers_step > step {
+            if answers_step > current_step {
                 // It answers a state this autopilot has not sent: another run's (the bridge
                 // forwarding, for a moment, what the controller said to the autopilot before
                 // a restart). Applied here, it would act on a state it was not computed for.
