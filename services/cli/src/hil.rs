@@ -36,6 +36,8 @@ pub struct HilArgs {
     pub prefix: String,
     /// Filter override, passed to the controller.
     pub filter: Option<&'static str>,
+    /// `--planner` for the controller, if given.
+    pub planner: Option<&'static str>,
     /// Skip the plots.
     pub no_plots: bool,
     /// SIGKILL the controller at this simulated time [s].
@@ -161,6 +163,10 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     if let Some(f) = args.filter {
         controller_args.push("--filter".as_ref());
         controller_args.push(std::ffi::OsStr::new(f));
+    }
+    if let Some(p) = args.planner {
+        controller_args.push("--planner".as_ref());
+        controller_args.push(std::ffi::OsStr::new(p));
     }
     let mut controller = spawn(&gecko_exe, &controller_args)?;
 

@@ -44,6 +44,9 @@ enum Command {
         /// Override the config's safety filter.
         #[arg(long, value_enum)]
         filter: Option<Filter>,
+        /// Override the config's `[planner] enabled`.
+        #[arg(long, value_enum)]
+        planner: Option<OnOff>,
         /// Skip the PNG plots.
         #[arg(long)]
         no_plots: bool,
@@ -68,6 +71,9 @@ enum Command {
         /// Override the config's safety filter.
         #[arg(long, value_enum)]
         filter: Option<Filter>,
+        /// Override the config's `[planner] enabled`.
+        #[arg(long, value_enum)]
+        planner: Option<OnOff>,
         /// Skip the PNG plots.
         #[arg(long)]
         no_plots: bool,
@@ -88,6 +94,9 @@ enum Command {
         /// Override the config's safety filter.
         #[arg(long, value_enum)]
         filter: Option<Filter>,
+        /// Override the config's `[planner] enabled`.
+        #[arg(long, value_enum)]
+        planner: Option<OnOff>,
         /// Skip the PNG plots.
         #[arg(long)]
         no_plots: bool,
@@ -118,6 +127,9 @@ enum Command {
         /// Override the config's safety filter.
         #[arg(long, value_enum)]
         filter: Option<Filter>,
+        /// Override the config's `[planner] enabled`.
+        #[arg(long, value_enum)]
+        planner: Option<OnOff>,
         /// (test only) hang the loop after this many ticks.
         #[arg(long, hide = true)]
         fault_hang_after_ticks: Option<u64>,
@@ -233,8 +245,28 @@ enum BenchWhat {
     Loop,
     /// State-to-command latency through the running stack.
     E2e,
+    /// One plan (gecko-planner) over the paper's obstacle, 100 and 1000 (a facade); N plans
+    /// per row, at most 200.
+    Plan,
     /// Everything, and a markdown report.
     All,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum OnOff {
+    /// Enabled.
+    On,
+    /// Disabled.
+    Off,
+}
+
+impl OnOff {
+    fn name(self) -> &'static str {
+        match self {
+            OnOff::On => "on",
+            OnOff::Off => "off",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -300,13 +332,20 @@ fn load(path: &std::path::Path) -> Result<Scenario> {
     Ok(s)
 }
 
-/// Loads a config and applies the `--filter` override, if any.
-fn load_with_filter(path: &std::path::Path, filter: Option<Filter>) -> Result<Scenario> {
-    let s = load(path)?;
-    Ok(match filter {
-        Some(f) => gecko_sim::with_filter(s, f.into()),
-        None => s,
-    })
+/// Loads a config and applies the `--filter` and `--planner` overrides, if any.
+fn load_with_filter(
+    path: &std::path::Path,
+    filter: Option<Filter>,
+    planner: Option<OnOff>,
+) -> Result<Scenario> {
+    let mut s = load(path)?;
+    if let Some(f) = filter {
+        s = gecko_sim::with_filter(s, f.into());
+    }
+    if let Some(p) = planner {
+        s = gecko_sim::with_planner(s, p == OnOff::On);
+    }
+    Ok(s)
 }
 
 fn run(cli: Cli) -> Result<std::process::ExitCode> {
@@ -315,9 +354,10 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             config,
             out,
             filter,
+            planner,
             no_plots,
         } => {
-            let scenario = load_with_filter(&config, filter)?;
+            let scenario = load_with_filter(&config, filter, planner)?;
             std::fs::create_dir_all(&out)
                 .with_context(|| format!("cannot create {}", out.display()))?;
             let started = Instant::now();
@@ -347,9 +387,10 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             lockstep,
             prefix,
             filter,
+            planner,
             no_plots,
         } => {
-            let scenario = load_with_filter(&config, filter)?;
+            let scenario = load_with_filter(&config, filter, planner)?;
             gecko_controller::preflight::check()?;
             let args = run::RunArgs {
                 config: config.clone(),
@@ -357,6 +398,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 lockstep,
                 prefix: prefix.unwrap_or_else(|| format!("gecko-run-{}", std::process::id())),
                 filter: filter.map(Filter::name),
+                planner: planner.map(OnOff::name),
                 no_plots,
             };
             let started = Instant::now();
@@ -378,18 +420,20 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             out,
             prefix,
             filter,
+            planner,
             no_plots,
             kill_controller_at_s,
             kill_bridge_at_s,
             stop_controller_at_s,
             stop_bridge_at_s,
         } => {
-            let scenario = load_with_filter(&config, filter)?;
+            let scenario = load_with_filter(&config, filter, planner)?;
             let args = hil::HilArgs {
                 config: config.clone(),
                 out: out.clone(),
                 prefix: prefix.unwrap_or_else(|| format!("gecko-hil-{}", std::process::id())),
                 filter: filter.map(Filter::name),
+                planner: planner.map(OnOff::name),
                 no_plots,
                 kill_controller_at_s,
                 kill_bridge_at_s,
@@ -411,9 +455,10 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             prefix,
             lockstep,
             filter,
+            planner,
             fault_hang_after_ticks,
         } => {
-            let scenario = load_with_filter(&config, filter)?;
+            let scenario = load_with_filter(&config, filter, planner)?;
             let clocking = if lockstep {
                 gecko_controller::Clocking::Lockstep
             } else {
@@ -532,6 +577,9 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     &config,
                     seconds.unwrap_or(20.0),
                 )?);
+            }
+            if what == BenchWhat::Plan || all {
+                reports.push(gecko_bench::plan::run(n));
             }
             let mut md = String::new();
             for r in &reports {

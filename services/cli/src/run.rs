@@ -34,6 +34,8 @@ pub struct RunArgs {
     pub prefix: String,
     /// Filter override, passed to the controller.
     pub filter: Option<&'static str>,
+    /// `--planner` for the controller, if given.
+    pub planner: Option<&'static str>,
     /// Skip the plots.
     pub no_plots: bool,
 }
@@ -86,6 +88,9 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     let mut extra = Vec::new();
     if let Some(f) = args.filter {
         extra.extend(["--filter", f]);
+    }
+    if let Some(p) = args.planner {
+        extra.extend(["--planner", p]);
     }
     let mut controller = spawn(&exe, "controller", args, &extra)?;
     let mut plant = spawn(&exe, "plant", args, &[])?;
@@ -181,6 +186,7 @@ fn command_of(c: &CommandSample) -> Command {
         qp_iterations: 0,
         saturated: c.flags & command_flags::SATURATED != 0,
         pressing: c.flags & command_flags::PRESSING != 0,
+        reference: c.reference_m,
     }
 }
 
@@ -250,7 +256,7 @@ pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
             &state,
             &cmd,
             &truth,
-            gecko_sim::trace::target_at(p, time),
+            gecko_sim::trace::target_at(scenario, time),
             p,
         ));
     }

@@ -19,7 +19,7 @@ use serde::Deserialize;
 
 use gecko_control::{
     ActuatorLimits, ControllerParams, FilterMode, FilterParams, JointWeights, ModelParams,
-    Obstacle, TrackingGains, Trajectory,
+    Obstacle, PlannerParams, TrackingGains, Trajectory,
 };
 use gecko_msgs::rt::RealtimeParams;
 use gecko_plant::{PlantParams, PlantState};
@@ -81,7 +81,83 @@ struct RawFile {
     #[serde(default)]
     realtime: RawRealtime,
     #[serde(default)]
+    planner: RawPlanner,
+    #[serde(default)]
     mavlink: Option<mavlink::RawMavlink>,
+}
+
+/// `[planner]`: every key optional; the defaults are [`PlannerParams::DEFAULT`] (on).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawPlanner {
+    enabled: bool,
+    resolution_m: f64,
+    clearance_m: f64,
+    cone_fraction: f64,
+    speed_m_s: f64,
+    accel_m_s2: f64,
+    cusp_cost_m: f64,
+    cusp_dwell_s: f64,
+    stall_s: f64,
+    off_reference_m: f64,
+    adopt_after_ticks: u32,
+}
+
+impl Default for RawPlanner {
+    fn default() -> Self {
+        let d = PlannerParams::DEFAULT;
+        RawPlanner {
+            enabled: d.enabled,
+            resolution_m: d.resolution_m,
+            clearance_m: d.clearance_m,
+            cone_fraction: d.cone_fraction,
+            speed_m_s: d.speed_m_s,
+            accel_m_s2: d.accel_m_s2,
+            cusp_cost_m: d.cusp_cost_m,
+            cusp_dwell_s: d.cusp_dwell_s,
+            stall_s: d.stall_s,
+            off_reference_m: d.off_reference_m,
+            adopt_after_ticks: d.adopt_after_ticks,
+        }
+    }
+}
+
+fn planner(
+    c: &Checker<'_>,
+    r: &RawPlanner,
+    max_speed_m_s: f64,
+) -> Result<PlannerParams, ConfigError> {
+    let speed = c.positive("planner.speed_m_s", r.speed_m_s)?;
+    if speed > max_speed_m_s {
+        return Err(c.fail(
+            "planner.speed_m_s",
+            speed,
+            &format!(
+                "must be <= filter.joint.max_speed_m_s ({max_speed_m_s}): the filter would brake every leg"
+            ),
+        ));
+    }
+    let fraction = c.positive("planner.cone_fraction", r.cone_fraction)?;
+    if fraction > 1.0 {
+        return Err(c.fail(
+            "planner.cone_fraction",
+            fraction,
+            "must be in (0, 1]: beyond the joint filter's heading bound the filter turns the drone back",
+        ));
+    }
+    Ok(PlannerParams {
+        enabled: r.enabled,
+        resolution_m: c.within("planner.resolution_m", r.resolution_m, 0.005, 1.0)?,
+        clearance_m: c.non_negative("planner.clearance_m", r.clearance_m)?,
+        cone_fraction: fraction,
+        speed_m_s: speed,
+        accel_m_s2: c.positive("planner.accel_m_s2", r.accel_m_s2)?,
+        cusp_cost_m: c.non_negative("planner.cusp_cost_m", r.cusp_cost_m)?,
+        cusp_dwell_s: c.non_negative("planner.cusp_dwell_s", r.cusp_dwell_s)?,
+        stall_s: c.positive("planner.stall_s", r.stall_s)?,
+        off_reference_m: c.positive("planner.off_reference_m", r.off_reference_m)?,
+        adopt_after_ticks: r.adopt_after_ticks,
+    })
 }
 
 #[derive(Debug, Deserialize)]
@@ -290,6 +366,8 @@ enum RawTrajectory {
 #[serde(deny_unknown_fields, default)]
 struct RawSim {
     duration_s: f64,
+    goal_time_factor: f64,
+    goal_tolerance_m: f64,
     substeps: u32,
     max_speed_m_s: f64,
     max_rate_rad_s: f64,
@@ -300,6 +378,8 @@ impl Default for RawSim {
     fn default() -> Self {
         RawSim {
             duration_s: 20.0,
+            goal_time_factor: 2.0,
+            goal_tolerance_m: 0.05,
             substeps: 1,
             max_speed_m_s: 20.0,
             max_rate_rad_s: 100.0,
@@ -334,8 +414,13 @@ pub struct Scenario {
     pub plant: PlantParams,
     /// The initial state.
     pub initial: PlantState,
-    /// Simulated duration [s].
+    /// Simulated duration [s]: the target's end point at this time is the goal.
     pub duration_s: f64,
+    /// A run that has not reached the goal by `duration_s` goes on until it does, or until
+    /// this factor times `duration_s` (`sim.goal_time_factor`, >= 1).
+    pub goal_time_factor: f64,
+    /// Within this of the goal it counts as reached [m] (`sim.goal_tolerance_m`).
+    pub goal_tolerance_m: f64,
     /// Divergence detection.
     pub divergence: DivergenceLimits,
     /// Things that are allowed but wrong (e.g. barrier gains that are not Hurwitz).
@@ -344,6 +429,14 @@ pub struct Scenario {
     pub realtime: RealtimeParams,
     /// The MAVLink link (bridge and sim-autopilot), if the file has a `[mavlink]` table.
     pub mavlink: Option<MavlinkParams>,
+}
+
+impl Scenario {
+    /// The goal's time on the trajectory's clock [s]: `sim.duration_s` less the start-up
+    /// press (the target at this time is the goal).
+    pub fn goal_time_s(&self) -> f64 {
+        (self.duration_s - self.controller.startup_press_s).max(0.0)
+    }
 }
 
 struct Checker<'a> {
@@ -629,6 +722,7 @@ impl Scenario {
                 trajectory,
                 startup_press_s,
                 dt_s,
+                planner: planner(&c, &raw.planner, filter.max_speed_m_s)?,
             },
             plant: PlantParams {
                 model,
@@ -639,6 +733,8 @@ impl Scenario {
             },
             initial,
             duration_s: c.positive("sim.duration_s", rs.duration_s)?,
+            goal_time_factor: c.within("sim.goal_time_factor", rs.goal_time_factor, 1.0, 100.0)?,
+            goal_tolerance_m: c.positive("sim.goal_tolerance_m", rs.goal_tolerance_m)?,
             divergence: DivergenceLimits {
                 max_speed_m_s: c.positive("sim.max_speed_m_s", rs.max_speed_m_s)?,
                 max_rate_rad_s: c.positive("sim.max_rate_rad_s", rs.max_rate_rad_s)?,

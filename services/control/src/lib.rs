@@ -21,6 +21,7 @@ pub mod filter;
 pub mod model;
 pub mod nominal;
 pub mod qp;
+pub mod reference;
 pub mod trajectory;
 
 pub use barrier::Obstacle;
@@ -28,6 +29,7 @@ pub use filter::{ActuatorLimits, FilterMode, FilterParams, FilterStatus};
 pub use model::{ModelParams, WallState};
 pub use nominal::TrackingGains;
 pub use qp::JointWeights;
+pub use reference::{PlannerParams, Reference};
 pub use trajectory::Trajectory;
 
 use filter::{FilterError, FilterInput, SafetyFilter};
@@ -52,6 +54,9 @@ pub struct ControllerParams {
     pub startup_press_s: f64,
     /// Tick length [s] (1 ms at 1 kHz).
     pub dt_s: f64,
+    /// The planner (gecko-planner builds the [`Reference`] that [`Controller::set_reference`]
+    /// hands in; the controller only samples it).
+    pub planner: PlannerParams,
 }
 
 impl ControllerParams {
@@ -101,6 +106,10 @@ impl ControllerParams {
             },
             startup_press_s: 1.0,
             dt_s: 0.001,
+            planner: PlannerParams {
+                enabled: false,
+                ..PlannerParams::DEFAULT
+            },
         }
     }
 }
@@ -134,6 +143,9 @@ pub struct Command {
     pub saturated: bool,
     /// The start-up press is running.
     pub pressing: bool,
+    /// The point the tracking law followed this tick [y, z] [m] (the target, or the
+    /// planner's reference).
+    pub reference: [f64; 2],
 }
 
 /// Why a controller could not be built.
@@ -170,6 +182,8 @@ pub struct Controller {
     filter: SafetyFilter,
     beta_hold: Option<f64>,
     counters: ControllerCounters,
+    reference: Option<Reference>,
+    reverse: bool,
 }
 
 impl Controller {
@@ -186,6 +200,8 @@ impl Controller {
             filter,
             beta_hold: None,
             counters: ControllerCounters::default(),
+            reference: None,
+            reverse: false,
         })
     }
 
@@ -199,17 +215,38 @@ impl Controller {
         self.counters
     }
 
+    /// Follows `reference` from the next tick on instead of the target (`None`: the target
+    /// again). Returns the reference it replaces, so that the caller drops it off the tick.
+    pub fn set_reference(&mut self, reference: Option<Reference>) -> Option<Reference> {
+        std::mem::replace(&mut self.reference, reference)
+    }
+
+    /// The reference in use, if any.
+    pub fn reference(&self) -> Option<&Reference> {
+        self.reference.as_ref()
+    }
+
     /// One tick at time `t` [s] since the start of the run, from the measured state.
     pub fn step(&mut self, t: f64, x: &WallState) -> Command {
         let p = &self.params;
         let beta_hold = *self.beta_hold.get_or_insert(x.beta);
         let pressing = t < p.startup_press_s;
         let hold = nominal::hold(&p.gains, x, if pressing { beta_hold } else { x.beta });
+        let t_traj = t - p.startup_press_s;
+        let (target, reverse) = match &self.reference {
+            Some(r) => {
+                let s = r.sample(t_traj);
+                (s.target, s.reverse)
+            }
+            None => (p.trajectory.sample(t_traj), Some(false)),
+        };
+        if let Some(rev) = reverse {
+            self.reverse = rev;
+        }
         let mut nom = if pressing {
             hold
         } else {
-            let target = p.trajectory.sample(t - p.startup_press_s);
-            nominal::track(&p.gains, x, &target)
+            nominal::track_facing(&p.gains, x, &target, self.reverse)
         };
         if p.filter.mode == FilterMode::Joint {
             // The joint filter's nominal pitch: gamma_d, or more where the heading needs it to
@@ -239,6 +276,7 @@ impl Controller {
         cmd.slack = out.slack;
         cmd.qp_iterations = out.iterations;
         cmd.pressing = pressing;
+        cmd.reference = [target.p.x, target.p.y];
         let c = &mut self.counters;
         c.ticks += 1;
         c.filter_active += u64::from(out.status != FilterStatus::Nominal);

@@ -138,6 +138,19 @@ pub fn failsafe_hold(
 
 /// The tracking controller: (9), (10), (11), (13)-(14) and the velocity feedback of 3.5.
 pub fn track(gains: &TrackingGains, x: &WallState, target: &TargetSample) -> Nominal {
+    track_facing(gains, x, target, false)
+}
+
+/// [`track`], and with `reverse` the heading is that of -w (beta_d + pi): the nose stays up
+/// while w points down the wall, and (11) v3d = w . d is then negative, so the drone drives
+/// backwards (gecko's, not the paper's: downhill the joint filter keeps the nose up anyway,
+/// and a reference that says so turns the drone the short way). beta_d's rates are those of w.
+pub fn track_facing(
+    gains: &TrackingGains,
+    x: &WallState,
+    target: &TargetSample,
+    reverse: bool,
+) -> Nominal {
     let cg = x.gamma.cos();
     let cgd = gains.gamma_d.cos();
     let kp = Vector2::from(gains.kp);
@@ -165,7 +178,11 @@ pub fn track(gains: &TrackingGains, x: &WallState, target: &TargetSample) -> Nom
     let w_ddot = cgd * (-kp.component_mul(&(p_ddot - target.a)) + target.j);
 
     let (beta_d, beta_d_dot, beta_d_ddot) = if w.norm() > MIN_W {
-        heading_of(w, w_dot, w_ddot)
+        if reverse {
+            heading_of(-w, -w_dot, -w_ddot)
+        } else {
+            heading_of(w, w_dot, w_ddot)
+        }
     } else {
         (x.beta, 0.0, 0.0)
     };

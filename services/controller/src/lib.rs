@@ -30,7 +30,8 @@ pub mod preflight;
 use std::time::Duration;
 
 use gecko_config::Scenario;
-use gecko_control::{Command, Controller, FilterStatus, WallState};
+use gecko_control::{Command, FilterStatus, WallState};
+use gecko_planner::pilot::{PlanWait, Pilot};
 use gecko_msgs::{
     command_flags, make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample,
     HealthSample, StateSample, Topic, TopicError,
@@ -42,6 +43,9 @@ pub enum ControllerError {
     /// The control core could not be built.
     #[error(transparent)]
     Control(#[from] gecko_control::ControlError),
+    /// The controller with its planner could not be built.
+    #[error(transparent)]
+    Pilot(#[from] gecko_planner::pilot::PilotError),
     /// A node, service or port could not be opened.
     #[error(transparent)]
     Topic(#[from] TopicError),
@@ -173,7 +177,12 @@ pub fn run_with_faults(
     gecko_msgs::quiet_iceoryx2();
     preflight::check()?;
     let rt = scenario.realtime;
-    let mut controller = Controller::new(scenario.controller.clone())?;
+    let wait = match clocking {
+        Clocking::RealTime => PlanWait::Never,
+        Clocking::Lockstep => PlanWait::Deterministic,
+    };
+    let new_pilot = || Pilot::new(scenario.controller.clone(), scenario.goal_time_s(), wait);
+    let mut controller = new_pilot()?;
     let node = make_node("gecko-controller")?;
     let state_sub = subscriber::<StateSample>(&node, prefix, Topic::State, 1)?;
     let command_pub = publisher::<CommandSample>(&node, prefix, Topic::Command)?;
@@ -259,7 +268,7 @@ pub fn run_with_faults(
         }
         if restart {
             // Time went back or another plant took over: the scenario starts again.
-            controller = Controller::new(scenario.controller.clone())?;
+            controller = new_pilot()?;
             c.resets += 1;
             last_answered = None;
             tracing::info!(
@@ -394,6 +403,7 @@ fn command_sample(
         nominal: [cmd.nominal.0, cmd.nominal.1, cmd.nominal.2],
         h_obst: cmd.h_obst,
         h_slip: cmd.h_slip,
+        reference_m: cmd.reference,
         slack: cmd.slack,
         filter_status: cmd.status as u8,
         flags,

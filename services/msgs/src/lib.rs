@@ -104,6 +104,8 @@ pub struct CommandSample {
     pub h_slip: f64,
     /// Joint QP slack.
     pub slack: f64,
+    /// The point the tracking law followed [y, z] [m] (the target or the planner's reference).
+    pub reference_m: [f64; 2],
     /// `gecko_control::FilterStatus` as u8.
     pub filter_status: u8,
     /// [`command_flags`].

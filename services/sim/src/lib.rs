@@ -9,17 +9,19 @@ pub mod plot;
 pub mod trace;
 
 use gecko_config::Scenario;
-use gecko_control::{ControlError, Controller, FilterMode, FilterStatus};
+use gecko_control::{FilterMode, FilterStatus};
+use gecko_planner::pilot::{PilotError, PlanWait};
+use gecko_planner::Pilot;
 use gecko_plant::Plant;
 
-pub use trace::{Summary, TraceRow};
+pub use trace::{goal_of, Summary, TraceRow};
 
 /// Why a simulation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    /// The controller could not be built.
+    /// The controller (or its planner) could not be built.
     #[error("cannot build the controller: {0}")]
-    Control(#[from] ControlError),
+    Control(#[from] PilotError),
 }
 
 /// A finished run.
@@ -31,21 +33,28 @@ pub struct SimRun {
     pub summary: Summary,
 }
 
-/// Runs the scenario to its end, or until the drone leaves the wall or the run diverges.
+/// Runs the scenario to `sim.duration_s`, and on until the goal is reached or
+/// `sim.goal_time_factor` times the duration has passed; or until the drone leaves the wall
+/// or the run diverges.
 pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
-    let mut controller = Controller::new(scenario.controller.clone())?;
+    let (goal, goal_time_s) = goal_of(scenario);
+    let mut controller = Pilot::new(scenario.controller.clone(), goal_time_s, PlanWait::Deterministic)?;
     let mut plant = Plant::new(scenario.plant, scenario.initial);
     let dt = scenario.controller.dt_s;
     let ticks = (scenario.duration_s / dt).round() as usize;
+    let max_ticks = (scenario.duration_s * scenario.goal_time_factor / dt).round() as usize;
     let mut trace = Vec::with_capacity(ticks);
     let mut stop = Stop::None;
-    for k in 0..ticks {
+    for k in 0..max_ticks {
         let t = k as f64 * dt;
         let state = *plant.state();
         let x = state.measure();
+        // Past the duration the run ends on the first tick that starts at the goal (that
+        // tick is the trace's last row).
+        let at_goal = k >= ticks && (x.y - goal[0]).hypot(x.z - goal[1]) <= scenario.goal_tolerance_m;
         let cmd = controller.step(t, &x);
         let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
-        let target = trace::target_at(&scenario.controller, t);
+        let target = trace::target_at(scenario, t);
         trace.push(TraceRow::new(
             t,
             &state,
@@ -58,13 +67,16 @@ pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
             stop = Stop::Detached(t);
             break;
         }
+        if at_goal {
+            break;
+        }
         if let Some(reason) = divergence(scenario, plant.state(), truth.non_finite) {
             stop = Stop::Diverged(t + dt, reason);
             break;
         }
     }
     let counters = controller.counters();
-    let summary = Summary::from_trace(
+    let mut summary = Summary::from_trace(
         &trace,
         scenario,
         scenario.controller.filter.mode,
@@ -72,6 +84,7 @@ pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
         stop.detached(),
         counters.slack_used,
     );
+    summary.replans = controller.report().replans;
     if let Stop::Diverged(t, reason) = stop {
         tracing::error!(t_s = t, reason, "run diverged");
     }
@@ -137,6 +150,24 @@ pub fn describe(s: &Summary) -> String {
         s.filter_active_ticks,
         s.qp_slack_ticks,
     );
+    out.push_str(&match (s.goal_reached, &s.unreachable_reason) {
+        (true, _) => format!(
+            "\ngoal reached at {:.2} s (planner {}, longest stall {:.2} s)",
+            s.time_to_goal_s.unwrap_or(s.duration_s),
+            if s.planner { "on" } else { "off" },
+            s.longest_stall_s
+        ),
+        (false, Some(why)) => format!("\ngoal not reached: unreachable ({why})"),
+        (false, None) => format!(
+            "\nGOAL NOT REACHED although reachable: {:.3} m away at the end (planner {}, longest stall {:.2} s)",
+            s.final_goal_distance_m,
+            if s.planner { "on" } else { "off" },
+            s.longest_stall_s
+        ),
+    });
+    if !s.target_on_time {
+        out.push_str("\nthe target cannot be tracked in time (it leaves the grip cone or the speed limit); the planner drives to its goal instead");
+    }
     let mut broken = Vec::new();
     if s.min_h_obst < -1e-6 {
         broken.push(format!(
@@ -171,6 +202,12 @@ pub fn is_safe(s: &Summary) -> bool {
 /// Counts a status as "filter active" for the trace.
 pub fn filter_active(status: FilterStatus) -> bool {
     status != FilterStatus::Nominal
+}
+
+/// Overrides the scenario's `[planner] enabled` (the CLI's `--planner on|off`).
+pub fn with_planner(mut s: Scenario, on: bool) -> Scenario {
+    s.controller.planner.enabled = on;
+    s
 }
 
 /// Overrides the scenario's filter mode (the CLI's `--filter`).

@@ -26,11 +26,26 @@ pub struct TraceRow {
     pub h_obst: f64,
 }
 
-/// The target position at run time `t` (its clock starts after the start-up press).
-pub fn target_at(p: &ControllerParams, t: f64) -> [f64; 2] {
-    let s = p.trajectory.sample(t - p.startup_press_s);
+/// The target position at run time `t` (its clock starts after the start-up press; after
+/// `duration_s` it is held at the goal).
+pub fn target_at(scenario: &Scenario, t: f64) -> [f64; 2] {
+    let p = &scenario.controller;
+    let (_, goal_time) = goal_of(scenario);
+    let s = p.trajectory.sample((t - p.startup_press_s).min(goal_time));
     [s.p.x, s.p.y]
 }
+
+/// The goal (the target at `sim.duration_s`) and its time on the trajectory's clock [s].
+pub fn goal_of(scenario: &Scenario) -> ([f64; 2], f64) {
+    let t = scenario.goal_time_s();
+    let s = scenario.controller.trajectory.sample(t);
+    ([s.p.x, s.p.y], t)
+}
+
+/// At rest below this speed [m/s] (stalls).
+const AT_REST_M_S: f64 = 0.02;
+/// Within this of its reference the drone is where it was told to be [m].
+const ON_REFERENCE_M: f64 = 0.05;
 
 impl TraceRow {
     /// Builds the row; h_obst is computed from the true position.
@@ -160,6 +175,28 @@ pub struct Summary {
     pub filter_active_ticks: u64,
     /// Ticks where the joint QP used its slack.
     pub qp_slack_ticks: u64,
+    /// The planner made the reference (`[planner] enabled`).
+    pub planner: bool,
+    /// At the end of the run the drone is within `sim.goal_tolerance_m` of the goal (the
+    /// target at `sim.duration_s`).
+    pub goal_reached: bool,
+    /// From when on the drone stayed within the tolerance of the goal [s] (null: not reached).
+    pub time_to_goal_s: Option<f64>,
+    /// Distance to the goal at the end [m].
+    pub final_goal_distance_m: f64,
+    /// The planner found a collision-free, grip-feasible path from the start to the goal.
+    pub reachable: bool,
+    /// Why not (null when reachable).
+    pub unreachable_reason: Option<String>,
+    /// The planner's first plan follows the target at the target's own time after its
+    /// detours (false: the target leaves the grip cone or the speed limit, or a detour cannot
+    /// catch it up; the reference then drives to the goal as fast as it can).
+    pub target_on_time: bool,
+    /// Longest time at rest (below 2 cm/s), away from the goal and from the reference, after
+    /// the start-up press [s].
+    pub longest_stall_s: f64,
+    /// Re-plans after stalls (in-process runs; 0 for the processes, whose controller logs them).
+    pub replans: u64,
 }
 
 impl Summary {
@@ -173,6 +210,35 @@ impl Summary {
         qp_slack_ticks: u64,
     ) -> Summary {
         let mu = scenario.plant.mu_static;
+        let (goal, goal_time) = goal_of(scenario);
+        let first = gecko_planner::plan(
+            &scenario.controller,
+            gecko_planner::Start {
+                position: [scenario.initial.y, scenario.initial.z],
+                t: 0.0,
+            },
+            goal_time,
+        );
+        let to_goal = |r: &TraceRow| (r.state.y - goal[0]).hypot(r.state.z - goal[1]);
+        let tol = scenario.goal_tolerance_m;
+        let final_goal_distance_m = rows.last().map_or(f64::INFINITY, to_goal);
+        let goal_reached = final_goal_distance_m <= tol && !detached && diverged_at_s.is_none();
+        let time_to_goal_s = goal_reached.then(|| {
+            rows.iter()
+                .rposition(|r| to_goal(r) > tol)
+                .map_or(0.0, |k| rows.get(k + 1).map_or(rows[k].t, |r| r.t))
+        });
+        let (mut longest_stall_s, mut stall) = (0.0f64, 0.0f64);
+        for r in rows {
+            let x = &r.state;
+            let off = (x.y - r.cmd.reference[0]).hypot(x.z - r.cmd.reference[1]);
+            if !r.cmd.pressing && x.speed.abs() < AT_REST_M_S && to_goal(r) > tol && off > ON_REFERENCE_M {
+                stall += scenario.controller.dt_s;
+                longest_stall_s = longest_stall_s.max(stall);
+            } else {
+                stall = 0.0;
+            }
+        }
         let mut s = Summary {
             duration_s: rows
                 .last()
@@ -193,6 +259,15 @@ impl Summary {
             peak_torque_nm: 0.0,
             filter_active_ticks: 0,
             qp_slack_ticks,
+            planner: scenario.controller.planner.enabled,
+            goal_reached,
+            time_to_goal_s,
+            final_goal_distance_m,
+            reachable: first.reachable(),
+            unreachable_reason: first.unreachable.map(|u| u.reason().to_string()),
+            target_on_time: first.on_time,
+            longest_stall_s,
+            replans: 0,
         };
         let mut sq = 0.0;
         for r in rows {

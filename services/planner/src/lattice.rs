@@ -1,0 +1,292 @@
+//! The search: a grid over the wall whose moves all point inside the grip cone, up (driving
+//! forwards) or down (backwards, nose up), with a reversal between the two as an edge of its
+//! own cost. Dijkstra from the start gives the cost to every cell at once, so that the
+//! planner can pick where to meet a moving target.
+
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, VecDeque};
+
+use crate::index::ObstacleIndex;
+
+/// Costs are integers of 0.1 mm so that the heap orders them exactly.
+const COST_UNIT_M: f64 = 1e-4;
+/// Moves through the clearance band (closer than the wanted clearance, outside the margin)
+/// cost this many times their length.
+const SOFT_FACTOR: f64 = 3.0;
+/// The longest primitive, in cells along each axis.
+const MAX_STEP: i32 = 6;
+
+/// Which way the drone moves along a lattice path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sense {
+    /// Up the wall, driving forwards.
+    Up = 0,
+    /// Down the wall, driving backwards with the nose up.
+    Down = 1,
+}
+
+#[derive(Debug, Clone)]
+struct Primitive {
+    di: i32,
+    dj: i32,
+    cost: u32,
+    /// Cells it passes through after its start, as offsets.
+    cells: Vec<(i32, i32)>,
+}
+
+/// The grid, its clearances and the primitives of the cone.
+#[derive(Debug, Clone)]
+pub struct Lattice {
+    origin: [f64; 2],
+    h: f64,
+    cols: usize,
+    rows: usize,
+    /// Distance from each cell's centre to the nearest obstacle edge [m].
+    clear: Vec<f32>,
+    hard_m: f64,
+    soft_m: f64,
+    up: Vec<Primitive>,
+    cusp_cost: u32,
+    /// Around the start, cells closer than the margin may be crossed if they are no closer
+    /// than the start itself (a drone stalled on the margin can leave it).
+    start: [f64; 2],
+    start_clear: f64,
+}
+
+/// Costs from the start, and the tree that gives the paths.
+#[derive(Debug, Clone)]
+pub struct Field {
+    dist: Vec<u32>,
+    parent: Vec<u32>,
+}
+
+const NONE: u32 = u32::MAX;
+
+fn gcd(a: i32, b: i32) -> i32 {
+    if b == 0 {
+        a.abs()
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+impl Lattice {
+    /// A grid of cell `h` over the box [lo, hi], the cone of half-angle `cone` (tan), with
+    /// moves blocked closer than `hard_m` to an obstacle's edge and penalised closer than
+    /// `soft_m`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        index: &ObstacleIndex,
+        lo: [f64; 2],
+        hi: [f64; 2],
+        h: f64,
+        tan_cone: f64,
+        hard_m: f64,
+        soft_m: f64,
+        cusp_cost_m: f64,
+        start: [f64; 2],
+    ) -> Self {
+        let cols = (((hi[0] - lo[0]) / h).ceil() as usize).max(1) + 1;
+        let rows = (((hi[1] - lo[1]) / h).ceil() as usize).max(1) + 1;
+        let mut clear = Vec::with_capacity(cols * rows);
+        for r in 0..rows {
+            for c in 0..cols {
+                let p = [lo[0] + c as f64 * h, lo[1] + r as f64 * h];
+                clear.push(index.clearance(p) as f32);
+            }
+        }
+        let mut up = Vec::new();
+        for dj in 1..=MAX_STEP {
+            for di in -MAX_STEP..=MAX_STEP {
+                if gcd(di, dj) != 1 || f64::from(di.abs()) > tan_cone * f64::from(dj) + 1e-9 {
+                    continue;
+                }
+                let n = 2 * di.abs().max(dj);
+                let mut cells: Vec<(i32, i32)> = Vec::new();
+                for k in 1..=n {
+                    let u = f64::from(k) / f64::from(n);
+                    let cell = (
+                        (u * f64::from(di)).round() as i32,
+                        (u * f64::from(dj)).round() as i32,
+                    );
+                    if cells.last() != Some(&cell) && cell != (0, 0) {
+                        cells.push(cell);
+                    }
+                }
+                let len = h * f64::from(di).hypot(f64::from(dj));
+                up.push(Primitive {
+                    di,
+                    dj,
+                    cost: (len / COST_UNIT_M).round() as u32,
+                    cells,
+                });
+            }
+        }
+        let start_clear = index.clearance(start);
+        Lattice {
+            origin: lo,
+            h,
+            cols,
+            rows,
+            clear,
+            hard_m,
+            soft_m,
+            up,
+            cusp_cost: (cusp_cost_m / COST_UNIT_M).round() as u32,
+            start,
+            start_clear,
+        }
+    }
+
+    /// Number of cells.
+    pub fn cells(&self) -> usize {
+        self.cols * self.rows
+    }
+
+    /// The cell nearest `p`, if inside the grid.
+    pub fn cell_of(&self, p: [f64; 2]) -> Option<usize> {
+        let c = ((p[0] - self.origin[0]) / self.h).round();
+        let r = ((p[1] - self.origin[1]) / self.h).round();
+        if c < 0.0 || r < 0.0 || c >= self.cols as f64 || r >= self.rows as f64 {
+            return None;
+        }
+        Some(r as usize * self.cols + c as usize)
+    }
+
+    /// The centre of a cell.
+    pub fn centre(&self, cell: usize) -> [f64; 2] {
+        let (c, r) = (cell % self.cols, cell / self.cols);
+        [
+            self.origin[0] + c as f64 * self.h,
+            self.origin[1] + r as f64 * self.h,
+        ]
+    }
+
+    /// The clearance the search saw at a cell [m].
+    pub fn clearance_at(&self, cell: usize) -> f64 {
+        f64::from(self.clear[cell])
+    }
+
+    fn blocked(&self, cell: usize) -> bool {
+        let d = f64::from(self.clear[cell]);
+        if d >= self.hard_m {
+            return false;
+        }
+        let p = self.centre(cell);
+        let near_start = (p[0] - self.start[0]).hypot(p[1] - self.start[1]) < 0.25;
+        !(near_start && d >= self.start_clear - 1e-3)
+    }
+
+    /// Dijkstra from `start` over (cell, sense), both senses free at the start.
+    pub fn search(&self, start: usize) -> Field {
+        let n = self.cells() * 2;
+        let mut dist = vec![NONE; n];
+        let mut parent = vec![NONE; n];
+        let mut heap = BinaryHeap::new();
+        for s in 0..2 {
+            dist[start * 2 + s] = 0;
+            heap.push(Reverse((0u32, (start * 2 + s) as u32)));
+        }
+        let (cols, rows) = (self.cols as i32, self.rows as i32);
+        while let Some(Reverse((d, node))) = heap.pop() {
+            let node = node as usize;
+            if d > dist[node] {
+                continue;
+            }
+            let (cell, sense) = (node / 2, node % 2);
+            // A reversal: same cell, the other sense.
+            let other = cell * 2 + (1 - sense);
+            let nd = d.saturating_add(self.cusp_cost);
+            if nd < dist[other] {
+                dist[other] = nd;
+                parent[other] = node as u32;
+                heap.push(Reverse((nd, other as u32)));
+            }
+            let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
+            let flip = if sense == Sense::Up as usize { 1 } else { -1 };
+            'moves: for m in &self.up {
+                let (tc, tr) = (c + m.di, r + flip * m.dj);
+                if tc < 0 || tr < 0 || tc >= cols || tr >= rows {
+                    continue;
+                }
+                let mut soft = false;
+                for &(oc, or) in &m.cells {
+                    let k = ((r + flip * or) * cols + (c + oc)) as usize;
+                    if self.blocked(k) {
+                        continue 'moves;
+                    }
+                    soft |= f64::from(self.clear[k]) < self.soft_m;
+                }
+                let step = if soft {
+                    (f64::from(m.cost) * SOFT_FACTOR) as u32
+                } else {
+                    m.cost
+                };
+                let to = (tr * cols + tc) as usize * 2 + sense;
+                let nd = d.saturating_add(step);
+                if nd < dist[to] {
+                    dist[to] = nd;
+                    parent[to] = node as u32;
+                    heap.push(Reverse((nd, to as u32)));
+                }
+            }
+        }
+        Field { dist, parent }
+    }
+
+    /// Whether `to` can be reached from `from` at all, moving between free cells in any of the
+    /// eight directions (the grip cone ignored): tells "enclosed" from "no grip-feasible path".
+    pub fn connected(&self, from: usize, to: usize) -> bool {
+        let mut seen = vec![false; self.cells()];
+        let mut queue = VecDeque::from([from]);
+        seen[from] = true;
+        let (cols, rows) = (self.cols as i32, self.rows as i32);
+        while let Some(cell) = queue.pop_front() {
+            if cell == to {
+                return true;
+            }
+            let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
+            for (dc, dr) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+                let (nc, nr) = (c + dc, r + dr);
+                if nc < 0 || nr < 0 || nc >= cols || nr >= rows {
+                    continue;
+                }
+                let k = (nr * cols + nc) as usize;
+                if !seen[k] && !self.blocked(k) {
+                    seen[k] = true;
+                    queue.push_back(k);
+                }
+            }
+        }
+        false
+    }
+}
+
+impl Field {
+    /// The cost [m-equivalent] to reach `cell` in its better sense, if reachable.
+    pub fn cost_m(&self, cell: usize) -> Option<f64> {
+        let d = self.dist[cell * 2].min(self.dist[cell * 2 + 1]);
+        (d != NONE).then(|| f64::from(d) * COST_UNIT_M)
+    }
+
+    /// The path from the start to `cell` in its better sense: (cell, sense) per node.
+    pub fn path(&self, cell: usize) -> Option<Vec<(usize, Sense)>> {
+        let (a, b) = (cell * 2, cell * 2 + 1);
+        let mut node = if self.dist[a] <= self.dist[b] { a } else { b };
+        if self.dist[node] == NONE {
+            return None;
+        }
+        let mut out = Vec::new();
+        loop {
+            let sense = if node % 2 == 0 { Sense::Up } else { Sense::Down };
+            out.push((node / 2, sense));
+            let p = self.parent[node];
+            if p == NONE {
+                break;
+            }
+            node = p as usize;
+        }
+        out.reverse();
+        Some(out)
+    }
+}

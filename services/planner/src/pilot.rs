@@ -1,0 +1,289 @@
+//! The controller with a planner beside it: the plan is made on a worker thread and handed
+//! in between ticks; stalls are detected on the tick (time injected) and ask for a new plan.
+
+use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError};
+use std::thread::JoinHandle;
+
+use gecko_control::{Command, ControlError, Controller, ControllerCounters, ControllerParams, Reference, WallState};
+
+use crate::{plan, Plan, Start, Unreachable};
+
+/// How a pilot waits for a plan it asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlanWait {
+    /// The plan is adopted exactly `adopt_after_ticks` ticks after the request; the tick
+    /// waits for it if it is not ready (in-process simulation and lockstep, where ticks are
+    /// simulated time: the run stays deterministic).
+    Deterministic,
+    /// Adopted on the first tick from `adopt_after_ticks` on at which it is ready; a tick
+    /// never waits (real time).
+    Never,
+}
+
+/// What the planner said about the goal (the first plan, from the start of the run) and
+/// what the pilot did since.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PilotReport {
+    /// A plan was made (the planner is on).
+    pub planned: bool,
+    /// The first plan's verdict: `None` reachable.
+    pub unreachable: Option<Unreachable>,
+    /// The first plan follows the target at its own time after the join.
+    pub on_time: bool,
+    /// The first plan's legs and reversals.
+    pub legs: usize,
+    /// See `legs`.
+    pub cusps: usize,
+    /// Re-plans asked for (stalls and drifts off the reference).
+    pub replans: u64,
+    /// Plans adopted (the first included).
+    pub adopted: u64,
+    /// Plans adopted later than `adopt_after_ticks` (real time only).
+    pub late: u64,
+}
+
+enum Job {
+    Plan(Start),
+    /// What a tick replaced, dropped on the worker (its deallocations off the tick).
+    Drop(Option<Reference>, Vec<[f64; 2]>),
+}
+
+struct Worker {
+    jobs: SyncSender<Job>,
+    plans: Receiver<Plan>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Worker {
+    fn spawn(params: ControllerParams, goal_time_s: f64) -> std::io::Result<Worker> {
+        let (jobs, job_rx) = mpsc::sync_channel::<Job>(4);
+        let (plan_tx, plans) = mpsc::sync_channel::<Plan>(2);
+        let handle = std::thread::Builder::new()
+            .name("gecko-planner".into())
+            .spawn(move || {
+                for job in job_rx {
+                    match job {
+                        Job::Plan(start) => {
+                            if plan_tx.send(plan(&params, start, goal_time_s)).is_err() {
+                                break;
+                            }
+                        }
+                        Job::Drop(r, path) => drop((r, path)),
+                    }
+                }
+            })?;
+        Ok(Worker {
+            jobs,
+            plans,
+            handle: Some(handle),
+        })
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        // Closing the job channel ends the thread after the plan it may be making.
+        let (closed, _) = mpsc::sync_channel(0);
+        self.jobs = closed;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Why a pilot could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum PilotError {
+    /// The controller.
+    #[error(transparent)]
+    Control(#[from] ControlError),
+    /// The planner's thread could not start.
+    #[error("cannot start the planner thread: {0}")]
+    Thread(#[from] std::io::Error),
+}
+
+/// Speed below which the drone counts as at rest [m/s].
+const AT_REST_M_S: f64 = 0.02;
+/// Near the goal or the reference within this, the drone is where it should be [m].
+const NEAR_M: f64 = 0.05;
+
+/// The controller, following the planner's reference when `[planner] enabled`.
+pub struct Pilot {
+    controller: Controller,
+    worker: Option<Worker>,
+    wait: PlanWait,
+    goal_time_s: f64,
+    goal: [f64; 2],
+    tick: u64,
+    /// The tick at which the plan asked for is due.
+    due: Option<u64>,
+    rest_s: f64,
+    off_s: f64,
+    last_request_t: f64,
+    report: PilotReport,
+}
+
+impl std::fmt::Debug for Pilot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pilot")
+            .field("planner", &self.worker.is_some())
+            .field("report", &self.report)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Pilot {
+    /// The controller for `params`; the goal is the target at `goal_time_s` (trajectory
+    /// clock). With the planner on, a worker thread plans; the first plan is asked for on the
+    /// first tick (during the start-up press) from where the drone is.
+    pub fn new(params: ControllerParams, goal_time_s: f64, wait: PlanWait) -> Result<Pilot, PilotError> {
+        let on = params.planner.enabled;
+        let goal_p = Reference::follow(params.trajectory, goal_time_s).target(goal_time_s).p;
+        let worker = if on {
+            Some(Worker::spawn(params.clone(), goal_time_s)?)
+        } else {
+            None
+        };
+        let mut controller = Controller::new(params)?;
+        if !on {
+            // The target as it is, held at the goal after the goal time (a run may go on
+            // past it until the goal is reached).
+            let follow = Reference::follow(controller.params().trajectory, goal_time_s).forward_only();
+            controller.set_reference(Some(follow));
+        }
+        Ok(Pilot {
+            controller,
+            worker,
+            wait,
+            goal_time_s,
+            goal: [goal_p.x, goal_p.y],
+            tick: 0,
+            due: None,
+            rest_s: 0.0,
+            off_s: 0.0,
+            last_request_t: f64::NEG_INFINITY,
+            report: PilotReport {
+                planned: on,
+                on_time: true,
+                ..PilotReport::default()
+            },
+        })
+    }
+
+    /// The controller.
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+
+    /// The controller's counters.
+    pub fn counters(&self) -> ControllerCounters {
+        self.controller.counters()
+    }
+
+    /// What the planner said and the pilot did.
+    pub fn report(&self) -> PilotReport {
+        self.report
+    }
+
+    /// The goal [y, z].
+    pub fn goal(&self) -> [f64; 2] {
+        self.goal
+    }
+
+    /// The goal time (trajectory clock) [s].
+    pub fn goal_time_s(&self) -> f64 {
+        self.goal_time_s
+    }
+
+    /// The failsafe hold ([`Controller::hold_command`]).
+    pub fn hold_command(&self, x: &WallState) -> Command {
+        self.controller.hold_command(x)
+    }
+
+    /// One tick at run time `t` [s] from the measured state.
+    pub fn step(&mut self, t: f64, x: &WallState) -> Command {
+        self.tick += 1;
+        let dt = self.controller.params().dt_s;
+        if self.worker.is_some() {
+            if self.tick == 1 {
+                self.request(t, x);
+            }
+            self.adopt();
+        }
+        let cmd = self.controller.step(t, x);
+        if self.worker.is_some() && !cmd.pressing && self.due.is_none() {
+            let p = [x.y, x.z];
+            let dist = |q: [f64; 2]| (p[0] - q[0]).hypot(p[1] - q[1]);
+            let off = dist(cmd.reference);
+            let stalled = x.speed().abs() < AT_REST_M_S && dist(self.goal) > NEAR_M && off > NEAR_M;
+            self.rest_s = if stalled { self.rest_s + dt } else { 0.0 };
+            let params = &self.controller.params().planner;
+            self.off_s = if off > params.off_reference_m {
+                self.off_s + dt
+            } else {
+                0.0
+            };
+            let stall = params.stall_s;
+            if (self.rest_s >= stall || self.off_s >= stall) && t - self.last_request_t >= 2.0 * stall {
+                tracing::info!(t_s = t, rest_s = self.rest_s, off_m = off, "stalled or off the reference: re-plan");
+                self.report.replans += 1;
+                self.request(t, x);
+                self.rest_s = 0.0;
+                self.off_s = 0.0;
+            }
+        }
+        cmd
+    }
+
+    fn request(&mut self, t: f64, x: &WallState) {
+        let Some(w) = &self.worker else { return };
+        let start = Start {
+            position: [x.y, x.z],
+            t: (t - self.controller.params().startup_press_s).max(0.0),
+        };
+        if w.jobs.try_send(Job::Plan(start)).is_ok() {
+            self.due = Some(self.tick + u64::from(self.controller.params().planner.adopt_after_ticks));
+            self.last_request_t = t;
+        }
+    }
+
+    fn adopt(&mut self) {
+        let (Some(due), Some(w)) = (self.due, &self.worker) else {
+            return;
+        };
+        if self.tick < due {
+            return;
+        }
+        let got = match self.wait {
+            PlanWait::Deterministic => w.plans.recv().ok(),
+            PlanWait::Never => match w.plans.try_recv() {
+                Ok(p) => Some(p),
+                Err(TryRecvError::Empty) => return,
+                Err(TryRecvError::Disconnected) => None,
+            },
+        };
+        self.due = None;
+        let Some(plan) = got else {
+            tracing::error!("the planner thread is gone: following the target");
+            self.worker = None;
+            return;
+        };
+        if self.tick > due {
+            self.report.late += 1;
+        }
+        if self.report.adopted == 0 {
+            self.report.unreachable = plan.unreachable;
+            self.report.on_time = plan.on_time;
+            self.report.legs = plan.legs;
+            self.report.cusps = plan.cusps;
+        }
+        self.report.adopted += 1;
+        let mut plan = plan;
+        let path = std::mem::take(&mut plan.path);
+        let old = self.controller.set_reference(Some(plan.reference));
+        if let Some(w) = &self.worker {
+            // If the worker's queue is full they are dropped here.
+            let _ = w.jobs.try_send(Job::Drop(old, path));
+        }
+    }
+}
