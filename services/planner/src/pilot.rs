@@ -287,3 +287,83 @@ impl Pilot {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params() -> ControllerParams {
+        let mut p = ControllerParams::paper_corrected();
+        p.planner.enabled = true;
+        p
+    }
+
+    /// Steps the pilot from `t0` for `ticks` ticks with the state `x`; returns the tick
+    /// (counted from `t0`) of the first re-plan, if any.
+    fn first_replan(pilot: &mut Pilot, t0: f64, ticks: u32, x: &WallState) -> Option<u32> {
+        let dt = pilot.controller().params().dt_s;
+        let before = pilot.report().replans;
+        for k in 0..ticks {
+            pilot.step(t0 + f64::from(k) * dt, x);
+            if pilot.report().replans > before {
+                return Some(k);
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn the_first_plan_is_adopted_after_the_fixed_delay_during_the_press() {
+        let mut pilot = Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let x = WallState::default();
+        let delay = pilot.controller().params().planner.adopt_after_ticks;
+        for k in 0..delay {
+            pilot.step(f64::from(k) * 1e-3, &x);
+            assert_eq!(pilot.report().adopted, 0, "tick {k}");
+        }
+        pilot.step(f64::from(delay) * 1e-3, &x);
+        assert_eq!(pilot.report().adopted, 1);
+        assert!(pilot.report().unreachable.is_none() && pilot.report().legs >= 1);
+        assert!(pilot.controller().reference().is_some());
+    }
+
+    #[test]
+    fn a_drone_at_rest_off_its_reference_re_plans_after_stall_s_and_not_before() {
+        let mut pilot = Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let stall_ticks = (pilot.controller().params().planner.stall_s / 1e-3).round() as u32;
+        // Pressed and planned, at rest at the start (on the reference: no stall).
+        let at_start = WallState { gamma: 0.3, ..WallState::default() };
+        assert_eq!(first_replan(&mut pilot, 0.0, 1000, &at_start), None);
+        // Stuck 0.6 m to the side of where the reference goes, at rest: the filter holds it.
+        let stuck = WallState { y: 0.6, z: 0.6, gamma: 0.3, ..WallState::default() };
+        let k = first_replan(&mut pilot, 1.0, 3 * stall_ticks, &stuck);
+        let k = k.unwrap_or_else(|| panic!("no re-plan in {} ticks", 3 * stall_ticks));
+        assert!((stall_ticks - 1..=stall_ticks + 1).contains(&k), "re-planned at tick {k}, stall is {stall_ticks}");
+        // The new plan starts where the drone is.
+        let delay = pilot.controller().params().planner.adopt_after_ticks;
+        let t = 1.0 + f64::from(k + 1) * 1e-3;
+        for j in 0..=delay {
+            pilot.step(t + f64::from(j) * 1e-3, &stuck);
+        }
+        assert_eq!(pilot.report().adopted, 2);
+        let r = pilot.controller().reference().unwrap_or_else(|| panic!("no reference"));
+        let here = r.sample(t + f64::from(delay) * 1e-3 - 1.0).target.p;
+        assert!((here.x - 0.6).abs() < 0.06 && (here.y - 0.6).abs() < 0.06, "new reference starts at {here:?}");
+        // A moving drone does not stall.
+        let moving = WallState { y: 0.6, z: 0.6, z_dot: 0.2, gamma: 0.3, ..WallState::default() };
+        let rest = first_replan(&mut pilot, 10.0, 3 * stall_ticks / 2, &moving);
+        assert!(rest.is_none() || rest >= Some(stall_ticks - 1), "{rest:?}");
+    }
+
+    #[test]
+    fn without_the_planner_the_target_is_held_at_the_goal_after_the_goal_time() {
+        let mut p = params();
+        p.planner.enabled = false;
+        let mut pilot = Pilot::new(p, 5.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let x = WallState { gamma: 0.3, ..WallState::default() };
+        let a = pilot.step(1.0 + 5.0, &x).reference;
+        let b = pilot.step(1.0 + 9.0, &x).reference;
+        assert_eq!(a, b);
+        assert_eq!(pilot.report().adopted, 0);
+    }
+}
