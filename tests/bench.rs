@@ -1,5 +1,5 @@
 //! Every `gecko bench` runs with a tiny N and writes its table, JSON and plot (no timing is
-//! asserted: the machines are shared and noisy).
+//! asserted: the machines are shared and noisy; `--seconds` also bounds each plan row).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -37,7 +37,7 @@ fn every_benchmark_runs_with_a_tiny_n() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(stdout.contains("Machine:"), "{stdout}");
-    for what in ["ipc", "tick", "loop", "e2e"] {
+    for what in ["ipc", "tick", "loop", "e2e", "plan"] {
         let json = std::fs::read_to_string(out.join(format!("{what}.json")))
             .unwrap_or_else(|e| panic!("{what}: {e}"));
         let v: serde_json::Value = serde_json::from_str(&json).unwrap_or_else(|e| panic!("{e}"));
@@ -73,6 +73,31 @@ fn every_benchmark_runs_with_a_tiny_n() {
     for part in ["joint: safety filter", "paper: controller", "none: publish"] {
         assert!(tick.contains(part), "tick.json has no {part}");
     }
-    assert!(std::fs::read_to_string(out.join("report.md"))
-        .is_ok_and(|r| r.contains("gecko bench loop")));
+    // Every plan row is a real plan: each of its plans reached the goal, in legs.
+    let plan = std::fs::read_to_string(out.join("plan.json")).unwrap_or_default();
+    let plan: serde_json::Value = serde_json::from_str(&plan).unwrap_or_else(|e| panic!("{e}"));
+    let rows = plan["rows"].as_array().cloned().unwrap_or_default();
+    for (name, obstacles) in [
+        ("plan, paper scenario (1 obstacle)", 1.0),
+        ("plan, 100 obstacles", 100.0),
+        ("plan, facade (1000 obstacles)", 1000.0),
+    ] {
+        let r = rows
+            .iter()
+            .find(|r| r["name"] == name)
+            .unwrap_or_else(|| panic!("plan.json has no {name}"));
+        let extra = |key: &str| {
+            r["extra"]
+                .as_array()
+                .and_then(|e| e.iter().find(|x| x[0] == key))
+                .and_then(|x| x[1].as_f64())
+                .unwrap_or_else(|| panic!("{name}: no {key} in {r}"))
+        };
+        assert_eq!(extra("obstacles"), obstacles, "{r}");
+        assert_eq!(extra("reachable"), r["n"].as_f64().unwrap_or(-1.0), "{r}");
+        assert!(extra("legs") >= 1.0, "{r}");
+    }
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap_or_default();
+    assert!(report.contains("gecko bench loop"), "{report}");
+    assert!(report.contains("gecko bench plan"), "{report}");
 }

@@ -148,57 +148,54 @@ fn an_obstacle_over_the_goal_is_unreachable_and_the_joint_filter_keeps_it_safe()
         centre: goal,
         radius_m: 0.3,
     });
-    assert!(gecko_sweep::goal_unreachable(&s));
-    let (o, _) = gecko_sweep::evaluate(&s, 0.05).unwrap();
-    assert!(o.unreachable && !o.tracked);
+    let (o, _) = gecko_sweep::evaluate(&s).unwrap();
+    assert!(o.unreachable && !o.summary.reachable && !o.reached && !o.stalled);
+    assert!(o.unreachable_reason.is_some(), "{o:?}");
     assert_eq!(o.class, Class::Unreachable, "{o:?}");
     assert!(o.summary.min_h_obst >= -1e-6 && o.summary.slip_distance_m == 0.0);
-    // The paper's own goal, without the extra obstacle, is reachable and tracked.
+    // The paper's own goal, without the extra obstacle, is reachable and reached.
     let plain = common::load("paper.toml");
-    assert!(!gecko_sweep::goal_unreachable(&plain));
-    let (o, _) = gecko_sweep::evaluate(&plain, 0.05).unwrap();
+    let (o, _) = gecko_sweep::evaluate(&plain).unwrap();
+    assert!(o.summary.reachable && o.reached && !o.stalled, "{o:?}");
     assert_eq!(o.class, Class::Safe, "{o:?}");
 }
 
 #[test]
 fn the_none_filter_on_the_paper_scenario_is_an_obstacle_violation() {
     let s = gecko_sim::with_filter(common::load("paper.toml"), FilterMode::None);
-    let (o, _) = gecko_sweep::evaluate(&s, 0.05).unwrap();
+    let (o, _) = gecko_sweep::evaluate(&s).unwrap();
     assert_eq!(o.class, Class::ObstacleViolation, "{o:?}");
     assert!(o.obstacle_violation && o.slide, "it also slides: {o:?}");
 }
 
 #[test]
-fn classification_priority_and_tolerance() {
+fn classification_priority_and_the_goal() {
     let base = common::run("paper.toml", FilterMode::Joint).summary;
     let mut s = base.clone();
-    assert_eq!(gecko_sweep::classify(&s, false, 0.05).class, Class::Safe);
-    assert_eq!(
-        gecko_sweep::classify(&s, false, 1e-9).class,
-        Class::NotTracked
-    );
+    assert_eq!(gecko_sweep::classify(&s).class, Class::Safe);
+    s.goal_reached = false;
+    let o = gecko_sweep::classify(&s);
+    assert_eq!(o.class, Class::Stalled);
+    assert!(o.stalled && !o.reached);
+    s.reachable = false;
+    assert_eq!(gecko_sweep::classify(&s).class, Class::Unreachable);
     s.qp_slack_ticks = 3;
-    assert_eq!(
-        gecko_sweep::classify(&s, true, 0.05).class,
-        Class::SlackUsed
-    );
+    assert_eq!(gecko_sweep::classify(&s).class, Class::SlackUsed);
+    s.reachable = true;
+    s.goal_reached = true;
     s.slip_distance_m = 1e-4;
-    assert_eq!(gecko_sweep::classify(&s, false, 0.05).class, Class::Slide);
+    let o = gecko_sweep::classify(&s);
+    assert_eq!(o.class, Class::Slide);
+    assert!(!o.reached, "a run that slid does not count as reached");
     s.min_h_obst = -0.01;
-    assert_eq!(
-        gecko_sweep::classify(&s, false, 0.05).class,
-        Class::ObstacleViolation
-    );
+    assert_eq!(gecko_sweep::classify(&s).class, Class::ObstacleViolation);
     s.detached = true;
-    assert_eq!(
-        gecko_sweep::classify(&s, false, 0.05).class,
-        Class::Detached
-    );
+    assert_eq!(gecko_sweep::classify(&s).class, Class::Detached);
     s.diverged = true;
     s.diverged_at_s = Some(3.0);
-    let o = gecko_sweep::classify(&s, false, 0.05);
+    let o = gecko_sweep::classify(&s);
     assert_eq!(o.class, Class::Diverged);
-    assert!(o.obstacle_violation && o.slide && o.detached && !o.tracked);
+    assert!(o.obstacle_violation && o.slide && o.detached && !o.reached);
 }
 
 #[test]
@@ -372,7 +369,7 @@ fn a_target_sideways_on_the_wall_is_followed_only_as_far_as_the_heading_range_al
         velocity: [-0.2, 0.0],
     };
     let bound = gecko_control::filter::max_heading(&s.controller.filter);
-    let (o, run) = gecko_sweep::evaluate(&s, 0.05).unwrap();
+    let (o, run) = gecko_sweep::evaluate(&s).unwrap();
     assert!(!o.class.is_safety_failure() && !o.slide, "{o:?}");
     let widest = run
         .trace
@@ -385,7 +382,7 @@ fn a_target_sideways_on_the_wall_is_followed_only_as_far_as_the_heading_range_al
     );
     // Without the filter the heading goes where the target is, and the drone slides.
     let none = gecko_sim::with_filter(s, FilterMode::None);
-    let (o, run) = gecko_sweep::evaluate(&none, 0.05).unwrap();
+    let (o, run) = gecko_sweep::evaluate(&none).unwrap();
     let widest = run
         .trace
         .iter()

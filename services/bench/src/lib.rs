@@ -7,6 +7,7 @@
 
 pub mod e2e;
 pub mod ipc;
+pub mod plan;
 pub mod rtloop;
 pub mod tick;
 
@@ -147,7 +148,7 @@ pub fn row_of(name: impl Into<String>, h: &Histogram<u64>) -> Row {
 /// A benchmark's results.
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
-    /// `ipc`, `tick`, `loop`, `e2e`.
+    /// `ipc`, `tick`, `loop`, `e2e`, `plan`.
     pub what: String,
     /// Where it ran.
     pub machine: Machine,

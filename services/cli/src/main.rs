@@ -246,7 +246,7 @@ enum BenchWhat {
     /// State-to-command latency through the running stack.
     E2e,
     /// One plan (gecko-planner) over the paper's obstacle, 100 and 1000 (a facade); N plans
-    /// per row, at most 200.
+    /// per row, at most 200, a row stopping after `--seconds` (default 30).
     Plan,
     /// Everything, and a markdown report.
     All,
@@ -579,7 +579,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 )?);
             }
             if what == BenchWhat::Plan || all {
-                reports.push(gecko_bench::plan::run(n));
+                reports.push(gecko_bench::plan::run(n, seconds.unwrap_or(30.0)));
             }
             let mut md = String::new();
             for r in &reports {

@@ -9,7 +9,7 @@ use gecko_control::FilterMode;
 use gecko_sweep::output::{Invocation, Report};
 use gecko_sweep::{Ranges, Record};
 
-use crate::Filter;
+use crate::{Filter, OnOff};
 
 /// The arguments of `gecko sweep`.
 #[derive(clap::Args, Debug)]
@@ -29,6 +29,9 @@ pub struct SweepArgs {
     /// Safety filter for every scenario.
     #[arg(long, value_enum, default_value = "joint")]
     filter: Filter,
+    /// Override the base config's `[planner] enabled` for every scenario.
+    #[arg(long, value_enum)]
+    planner: Option<OnOff>,
     /// Output directory (created if missing).
     #[arg(long, default_value = "out/sweep")]
     out: PathBuf,
@@ -47,7 +50,10 @@ pub struct SweepArgs {
 /// Runs the sweep (or one scenario of it); exit 1 if any scenario broke a barrier in the
 /// plant's truth, left the wall or diverged.
 pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
-    let base = crate::load(&args.config)?;
+    let mut base = crate::load(&args.config)?;
+    if let Some(p) = args.planner {
+        base = gecko_sim::with_planner(base, p == OnOff::On);
+    }
     let ranges = match &args.ranges {
         Some(p) => Ranges::from_file(p)?,
         None => Ranges::defaults()?,
@@ -60,6 +66,7 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
         config: args.config.clone(),
         ranges: args.ranges.clone(),
         filter: args.filter.name().to_string(),
+        planner: args.planner.map(|p| p.name().to_string()),
         out: match args.only {
             Some(seed) if args.out.ends_with(format!("seed-{seed}")) => args
                 .out
@@ -104,17 +111,22 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
             )
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
-        let mut failures = 0usize;
+        let (mut failures, mut reached, mut reachable) = (0usize, 0usize, 0usize);
         tracing::info!(
             n = args.n,
             seed = args.seed,
             threads,
             filter = args.filter.name(),
+            planner = base.controller.planner.enabled,
             "sweep started"
         );
         let records = gecko_sweep::run_all(&base, &ranges, &seeds, mode, threads, &mut |r| {
             failures += usize::from(r.outcome.class.is_safety_failure());
-            bar.set_message(format!("{failures} safety failure(s)"));
+            reached += usize::from(r.outcome.reached);
+            reachable += usize::from(!r.outcome.unreachable);
+            bar.set_message(format!(
+                "{failures} safety failure(s), reached {reached} / {reachable} reachable"
+            ));
             bar.inc(1);
         })?;
         bar.finish_and_clear();
@@ -130,11 +142,16 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
     gecko_sweep::output::write_csv(&args.out.join("scenarios.csv"), &records)?;
     report.write_json(&args.out.join("sweep.json"))?;
     if !args.no_plots {
+        let g = &report.reached_of_reachable;
         let title = format!(
-            "gecko sweep: {} scenarios, filter {}, {} safety failure(s)",
+            "gecko sweep: {} scenarios, filter {}, planner {}, {} safety failure(s), \
+             reached {} / {} reachable",
             records.len(),
             args.filter.name(),
-            report.safety_failures.len()
+            if report.planner { "on" } else { "off" },
+            report.safety_failures.len(),
+            g.reached,
+            g.reachable
         );
         gecko_sweep::plot::write_failures(&args.out.join("failures.png"), &title, &records)?;
     }

@@ -146,7 +146,12 @@ impl LegProfile {
         if tau < t1 {
             let (mi, m, m1, m2) = ramp(tau / t1);
             let dv = vc - v0;
-            return [v0 * tau + dv * t1 * mi, v0 + dv * m, dv * m1 / t1, dv * m2 / (t1 * t1)];
+            return [
+                v0 * tau + dv * t1 * mi,
+                v0 + dv * m,
+                dv * m1 / t1,
+                dv * m2 / (t1 * t1),
+            ];
         }
         let d1 = t1 * (v0 + vc) / 2.0;
         if tau < t1 + tc {
@@ -362,7 +367,11 @@ mod tests {
                 let (m, c, q) = (p.at(t - h), p.at(t), p.at(t + h));
                 for i in 0..3 {
                     let fd = (q[i] - m[i]) / (2.0 * h);
-                    assert!((fd - c[i + 1]).abs() < 1e-5, "d/dt of {i} at {t}: {fd} vs {}", c[i + 1]);
+                    assert!(
+                        (fd - c[i + 1]).abs() < 1e-5,
+                        "d/dt of {i} at {t}: {fd} vs {}",
+                        c[i + 1]
+                    );
                 }
                 peak_a = peak_a.max(c[2].abs());
             }
@@ -377,7 +386,12 @@ mod tests {
 
     #[test]
     fn a_leg_between_speeds_keeps_its_length_and_end_speeds() {
-        for (len, v_in, v_out) in [(1.0, 0.2, 0.1), (0.3, 0.0, 0.25), (2.0, 0.3, 0.0), (0.05, 0.1, 0.1)] {
+        for (len, v_in, v_out) in [
+            (1.0f64, 0.2f64, 0.1f64),
+            (0.3, 0.0, 0.25),
+            (2.0, 0.3, 0.0),
+            (0.05, 0.1, 0.1),
+        ] {
             let (speed, accel) = (0.3, 0.4);
             let v_out = v_out.min(LegProfile::reachable_speed(v_in, len, accel));
             let p = LegProfile::between(len, v_in, speed, v_out, accel);

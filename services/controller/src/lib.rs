@@ -31,11 +31,11 @@ use std::time::Duration;
 
 use gecko_config::Scenario;
 use gecko_control::{Command, FilterStatus, WallState};
-use gecko_planner::pilot::{PlanWait, Pilot};
 use gecko_msgs::{
     command_flags, make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample,
     HealthSample, StateSample, Topic, TopicError,
 };
+use gecko_planner::pilot::{Pilot, PlanWait};
 
 /// Why the controller process stopped with an error.
 #[derive(Debug, thiserror::Error)]

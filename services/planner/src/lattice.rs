@@ -43,14 +43,10 @@ pub struct Lattice {
     rows: usize,
     /// Distance from each cell's centre to the nearest obstacle edge [m].
     clear: Vec<f32>,
-    hard_m: f64,
-    soft_m: f64,
+    /// Per cell: [`BLOCKED`], [`SOFT`] or 0.
+    flags: Vec<u8>,
     up: Vec<Primitive>,
     cusp_cost: u32,
-    /// Around the start, cells closer than the margin may be crossed if they are no closer
-    /// than the start itself (a drone stalled on the margin can leave it).
-    start: [f64; 2],
-    start_clear: f64,
 }
 
 /// Costs from the start, and the tree that gives the paths.
@@ -61,6 +57,10 @@ pub struct Field {
 }
 
 const NONE: u32 = u32::MAX;
+/// A cell inside the margin (and not near the start at no less clearance than the start).
+const BLOCKED: u8 = 1;
+/// A cell inside the wanted clearance.
+const SOFT: u8 = 2;
 
 fn gcd(a: i32, b: i32) -> i32 {
     if b == 0 {
@@ -122,19 +122,32 @@ impl Lattice {
                 });
             }
         }
+        // Around the start, cells closer than the margin may be crossed if they are no
+        // closer than the start itself (a drone stalled on the margin can leave it).
         let start_clear = index.clearance(start);
+        let flags = (0..cols * rows)
+            .map(|k| {
+                let d = f64::from(clear[k]);
+                let p = [lo[0] + (k % cols) as f64 * h, lo[1] + (k / cols) as f64 * h];
+                let near_start = (p[0] - start[0]).hypot(p[1] - start[1]) < 0.25;
+                if d < hard_m && !(near_start && d >= start_clear - 1e-3) {
+                    BLOCKED
+                } else if d < soft_m {
+                    SOFT
+                } else {
+                    0
+                }
+            })
+            .collect();
         Lattice {
             origin: lo,
             h,
             cols,
             rows,
             clear,
-            hard_m,
-            soft_m,
+            flags,
             up,
             cusp_cost: (cusp_cost_m / COST_UNIT_M).round() as u32,
-            start,
-            start_clear,
         }
     }
 
@@ -168,30 +181,38 @@ impl Lattice {
     }
 
     fn blocked(&self, cell: usize) -> bool {
-        let d = f64::from(self.clear[cell]);
-        if d >= self.hard_m {
-            return false;
-        }
-        let p = self.centre(cell);
-        let near_start = (p[0] - self.start[0]).hypot(p[1] - self.start[1]) < 0.25;
-        !(near_start && d >= self.start_clear - 1e-3)
+        self.flags[cell] == BLOCKED
     }
 
-    /// Dijkstra from `start` over (cell, sense), both senses free at the start.
-    pub fn search(&self, start: usize) -> Field {
+    /// A* from `start` over (cell, sense), both senses free at the start, towards `goal`
+    /// (the straight distance is the heuristic: no move costs less than its length, so it is
+    /// consistent, and every cell settled before the goal has its exact cost). The search
+    /// stops when the goal is settled; cells not settled by then have no cost.
+    pub fn search(&self, start: usize, goal: usize) -> Field {
         let n = self.cells() * 2;
         let mut dist = vec![NONE; n];
         let mut parent = vec![NONE; n];
+        let mut settled = vec![false; n];
         let mut heap = BinaryHeap::new();
+        let g = self.centre(goal);
+        let heuristic = |cell: usize| {
+            let p = self.centre(cell);
+            ((p[0] - g[0]).hypot(p[1] - g[1]) / COST_UNIT_M) as u32
+        };
         for s in 0..2 {
             dist[start * 2 + s] = 0;
-            heap.push(Reverse((0u32, (start * 2 + s) as u32)));
+            heap.push(Reverse((heuristic(start), (start * 2 + s) as u32)));
         }
         let (cols, rows) = (self.cols as i32, self.rows as i32);
-        while let Some(Reverse((d, node))) = heap.pop() {
+        while let Some(Reverse((_, node))) = heap.pop() {
             let node = node as usize;
-            if d > dist[node] {
+            if settled[node] {
                 continue;
+            }
+            settled[node] = true;
+            let d = dist[node];
+            if node / 2 == goal {
+                break;
             }
             let (cell, sense) = (node / 2, node % 2);
             // A reversal: same cell, the other sense.
@@ -200,7 +221,7 @@ impl Lattice {
             if nd < dist[other] {
                 dist[other] = nd;
                 parent[other] = node as u32;
-                heap.push(Reverse((nd, other as u32)));
+                heap.push(Reverse((nd.saturating_add(heuristic(cell)), other as u32)));
             }
             let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
             let flip = if sense == Sense::Up as usize { 1 } else { -1 };
@@ -212,23 +233,30 @@ impl Lattice {
                 let mut soft = false;
                 for &(oc, or) in &m.cells {
                     let k = ((r + flip * or) * cols + (c + oc)) as usize;
-                    if self.blocked(k) {
-                        continue 'moves;
+                    match self.flags[k] {
+                        BLOCKED => continue 'moves,
+                        SOFT => soft = true,
+                        _ => {}
                     }
-                    soft |= f64::from(self.clear[k]) < self.soft_m;
                 }
                 let step = if soft {
                     (f64::from(m.cost) * SOFT_FACTOR) as u32
                 } else {
                     m.cost
                 };
-                let to = (tr * cols + tc) as usize * 2 + sense;
+                let to_cell = (tr * cols + tc) as usize;
+                let to = to_cell * 2 + sense;
                 let nd = d.saturating_add(step);
                 if nd < dist[to] {
                     dist[to] = nd;
                     parent[to] = node as u32;
-                    heap.push(Reverse((nd, to as u32)));
+                    heap.push(Reverse((nd.saturating_add(heuristic(to_cell)), to as u32)));
                 }
+            }
+        }
+        for (d, s) in dist.iter_mut().zip(&settled) {
+            if !s {
+                *d = NONE;
             }
         }
         Field { dist, parent }
@@ -246,7 +274,16 @@ impl Lattice {
                 return true;
             }
             let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
-            for (dc, dr) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+            for (dc, dr) in [
+                (1, 0),
+                (-1, 0),
+                (0, 1),
+                (0, -1),
+                (1, 1),
+                (1, -1),
+                (-1, 1),
+                (-1, -1),
+            ] {
                 let (nc, nr) = (c + dc, r + dr);
                 if nc < 0 || nr < 0 || nc >= cols || nr >= rows {
                     continue;
@@ -278,7 +315,11 @@ impl Field {
         }
         let mut out = Vec::new();
         loop {
-            let sense = if node % 2 == 0 { Sense::Up } else { Sense::Down };
+            let sense = if node % 2 == 0 {
+                Sense::Up
+            } else {
+                Sense::Down
+            };
             out.push((node / 2, sense));
             let p = self.parent[node];
             if p == NONE {

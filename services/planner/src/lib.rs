@@ -192,8 +192,8 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
     // not, it cannot be tracked in time whatever the obstacles).
     let drivable = checks.iter().all(|&(_, d)| d);
     let at_start = follow.target(t0);
-    let on_target = (at_start.p.x - start.position[0]).hypot(at_start.p.y - start.position[1])
-        <= ON_TARGET_M;
+    let on_target =
+        (at_start.p.x - start.position[0]).hypot(at_start.p.y - start.position[1]) <= ON_TARGET_M;
     let first_bad = ok.iter().position(|&o| !o);
     if on_target && first_bad.is_none() {
         return target_only(None, true);
@@ -277,9 +277,7 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
     }
     let end = legs.last().map_or(dep, |l| l.to);
     pieces.push(Piece::Hold { t0: t, at: end });
-    pieces.push(Piece::Follow {
-        t0: t_join.max(t),
-    });
+    pieces.push(Piece::Follow { t0: t_join.max(t) });
     let arrival_s = if joined {
         goal_time_s
     } else {
@@ -298,7 +296,7 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
 }
 
 /// Lead times tried before the first unfollowable point [s] (the last: from the start).
-const LEADS_S: [f64; 4] = [1.0, 2.5, 5.0, f64::INFINITY];
+const LEADS_S: [f64; 3] = [1.5, 4.0, f64::INFINITY];
 
 /// What every departure's search shares.
 struct Context<'a> {
@@ -344,31 +342,19 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
     }
     let pad = PAD_M + g.soft;
     let (mut lo, mut hi) = ([lo[0] - pad, lo[1] - pad], [hi[0] + pad, hi[1] + pad]);
-    // Obstacles that reach into the box grow it, so that a path around them fits.
-    for _ in 0..3 {
-        let mut grown = false;
-        for o in g.params.obstacles.iter() {
-            let r = o.radius_m + pad;
-            let touches = o.centre[0] + o.radius_m > lo[0]
-                && o.centre[0] - o.radius_m < hi[0]
-                && o.centre[1] + o.radius_m > lo[1]
-                && o.centre[1] - o.radius_m < hi[1];
-            if !touches {
-                continue;
-            }
+    // Obstacles that reach into the box grow it (once), so that a path around them fits.
+    let (box_lo, box_hi) = (lo, hi);
+    for o in g.params.obstacles.iter() {
+        let r = o.radius_m + g.soft + 0.3;
+        let touches = o.centre[0] + o.radius_m > box_lo[0]
+            && o.centre[0] - o.radius_m < box_hi[0]
+            && o.centre[1] + o.radius_m > box_lo[1]
+            && o.centre[1] - o.radius_m < box_hi[1];
+        if touches {
             for k in 0..2 {
-                if o.centre[k] - r < lo[k] {
-                    lo[k] = o.centre[k] - r;
-                    grown = true;
-                }
-                if o.centre[k] + r > hi[k] {
-                    hi[k] = o.centre[k] + r;
-                    grown = true;
-                }
+                lo[k] = lo[k].min(o.centre[k] - r);
+                hi[k] = hi[k].max(o.centre[k] + r);
             }
-        }
-        if !grown {
-            break;
         }
     }
     let mut h = g.planner.resolution_m;
@@ -389,7 +375,7 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
     let (Some(dep_cell), Some(goal_cell)) = (lattice.cell_of(dep), lattice.cell_of(goal)) else {
         return Err(Unreachable::Enclosed);
     };
-    let field = lattice.search(dep_cell);
+    let field = lattice.search(dep_cell, goal_cell);
     // The goal's cell, or a reachable neighbour when the grid cell sits in the margin.
     let Some(goal_node) = reachable_near(&lattice, &field, goal) else {
         return Err(if lattice.connected(dep_cell, goal_cell) {
@@ -401,7 +387,7 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
     let speed = g.planner.speed_m_s;
     let mut k = ctx.tail.max(times.partition_point(|&t| t < t_dep));
     let mut tried = 0;
-    while k < times.len() && tried < 40 {
+    while k < times.len() && tried < 10 {
         let t_join = times[k];
         let s = follow.target(t_join);
         let join = [s.p.x, s.p.y];
@@ -459,7 +445,10 @@ impl Leg {
 
     fn direction(&self) -> [f64; 2] {
         let l = self.length().max(1e-12);
-        [(self.to[0] - self.from[0]) / l, (self.to[1] - self.from[1]) / l]
+        [
+            (self.to[0] - self.from[0]) / l,
+            (self.to[1] - self.from[1]) / l,
+        ]
     }
 }
 
@@ -488,14 +477,20 @@ fn profiles(g: &Geometry<'_>, legs: &[Leg]) -> Vec<LegProfile> {
             continue;
         }
         let (da, db) = (a.direction(), b.direction());
-        let turn = (da[0] * db[1] - da[1] * db[0]).atan2(da[0] * db[0] + da[1] * db[1]).abs();
+        let turn = (da[0] * db[1] - da[1] * db[0])
+            .atan2(da[0] * db[0] + da[1] * db[1])
+            .abs();
         v[i] = speed * (1.0 - turn / STOP_TURN_RAD).max(0.0);
     }
     for i in 0..n {
         v[i + 1] = v[i + 1].min(LegProfile::reachable_speed(v[i], legs[i].length(), accel));
     }
     for i in (0..n).rev() {
-        v[i] = v[i].min(LegProfile::reachable_speed(v[i + 1], legs[i].length(), accel));
+        v[i] = v[i].min(LegProfile::reachable_speed(
+            v[i + 1],
+            legs[i].length(),
+            accel,
+        ));
     }
     legs.iter()
         .enumerate()
@@ -676,7 +671,10 @@ mod tests {
             let v = s.target.v;
             if matches!(pieces[i], Piece::Leg { .. }) && v.norm() > 1e-6 {
                 let off_vertical = v.x.abs().atan2(v.y.abs());
-                assert!(off_vertical <= cone + 1e-9, "t {t}: moving {off_vertical} rad off the vertical, cone {cone}");
+                assert!(
+                    off_vertical <= cone + 1e-9,
+                    "t {t}: moving {off_vertical} rad off the vertical, cone {cone}"
+                );
             }
             t += 0.01;
         }
@@ -688,8 +686,18 @@ mod tests {
 
     #[test]
     fn the_paper_detour_is_clear_of_the_obstacle_and_inside_the_cone() {
-        let p = params(vec![ob(-0.2, 1.0, 0.5)], ControllerParams::paper_corrected().trajectory);
-        let plan = plan(&p, Start { position: [0.0, 0.0], t: 0.0 }, 19.0);
+        let p = params(
+            vec![ob(-0.2, 1.0, 0.5)],
+            ControllerParams::paper_corrected().trajectory,
+        );
+        let plan = plan(
+            &p,
+            Start {
+                position: [0.0, 0.0],
+                t: 0.0,
+            },
+            19.0,
+        );
         assert!(plan.reachable() && plan.on_time, "{plan:?}");
         assert!(plan.legs >= 1);
         check(&p, &plan, 19.0);
@@ -698,7 +706,14 @@ mod tests {
     #[test]
     fn a_free_target_is_followed_as_it_is() {
         let p = params(vec![], ControllerParams::paper_corrected().trajectory);
-        let plan = plan(&p, Start { position: [0.0, 0.0], t: 0.0 }, 19.0);
+        let plan = plan(
+            &p,
+            Start {
+                position: [0.0, 0.0],
+                t: 0.0,
+            },
+            19.0,
+        );
         assert_eq!(plan.legs, 0);
         assert!(plan.on_time && plan.reachable());
         assert_eq!(plan.reference.pieces(), &[Piece::Follow { t0: 0.0 }]);
@@ -707,13 +722,29 @@ mod tests {
     #[test]
     fn switchbacks_reach_goals_beside_and_below_the_start() {
         for goal in [[-2.0, 0.0], [1.5, 0.2], [0.8, -1.5], [-1.2, -0.3]] {
-            let p = params(vec![ob(goal[0] * 0.5, goal[1] * 0.5 + 0.1, 0.15)], to(&[[0.0, 0.0], goal]));
-            let plan = plan(&p, Start { position: [0.0, 0.0], t: 0.0 }, 15.0);
+            let p = params(
+                vec![ob(goal[0] * 0.5, goal[1] * 0.5 + 0.1, 0.15)],
+                to(&[[0.0, 0.0], goal]),
+            );
+            let plan = plan(
+                &p,
+                Start {
+                    position: [0.0, 0.0],
+                    t: 0.0,
+                },
+                15.0,
+            );
             assert!(plan.reachable(), "goal {goal:?}: {:?}", plan.unreachable);
-            assert!(!plan.on_time, "goal {goal:?}: a sideways target cannot be tracked in time");
+            assert!(
+                !plan.on_time,
+                "goal {goal:?}: a sideways target cannot be tracked in time"
+            );
             check(&p, &plan, 15.0);
             if goal[1].abs() < goal[0].abs() {
-                assert!(plan.cusps >= 1, "goal {goal:?} beside the start needs a reversal");
+                assert!(
+                    plan.cusps >= 1,
+                    "goal {goal:?} beside the start needs a reversal"
+                );
             }
         }
     }
@@ -733,13 +764,21 @@ mod tests {
             let mut obstacles = Vec::new();
             while obstacles.len() < 3 {
                 let o = ob(rnd() * 4.0 - 2.0, rnd() * 5.0 - 1.0, 0.15 + rnd() * 0.4);
-                let far = |q: [f64; 2]| (q[0] - o.centre[0]).hypot(q[1] - o.centre[1]) > o.radius_m + 0.2;
+                let far =
+                    |q: [f64; 2]| (q[0] - o.centre[0]).hypot(q[1] - o.centre[1]) > o.radius_m + 0.2;
                 if far([0.0, 0.0]) && far(goal) {
                     obstacles.push(o);
                 }
             }
             let p = params(obstacles, to(&[[0.0, 0.0], goal]));
-            let plan = plan(&p, Start { position: [0.0, 0.0], t: 0.0 }, 20.0);
+            let plan = plan(
+                &p,
+                Start {
+                    position: [0.0, 0.0],
+                    t: 0.0,
+                },
+                20.0,
+            );
             if plan.reachable() {
                 reachable += 1;
                 check(&p, &plan, 20.0);
@@ -750,10 +789,16 @@ mod tests {
 
     #[test]
     fn each_unreachable_reason_is_found() {
-        let start = Start { position: [0.0, 0.0], t: 0.0 };
+        let start = Start {
+            position: [0.0, 0.0],
+            t: 0.0,
+        };
         // The goal inside an obstacle's margin.
         let p = params(vec![ob(0.0, 2.0, 0.3)], to(&[[0.0, 0.0], [0.0, 1.71]]));
-        assert_eq!(plan(&p, start, 15.0).unreachable, Some(Unreachable::GoalInMargin));
+        assert_eq!(
+            plan(&p, start, 15.0).unreachable,
+            Some(Unreachable::GoalInMargin)
+        );
         // The goal inside a ring of obstacles.
         let ring: Vec<Obstacle> = (0..16)
             .map(|k| {
@@ -762,11 +807,17 @@ mod tests {
             })
             .collect();
         let p = params(ring, to(&[[0.0, 0.0], [0.0, 2.0]]));
-        assert_eq!(plan(&p, start, 15.0).unreachable, Some(Unreachable::Enclosed));
+        assert_eq!(
+            plan(&p, start, 15.0).unreachable,
+            Some(Unreachable::Enclosed)
+        );
         // Almost no grip: the cone is too narrow for any lattice move off the vertical, and
         // the goal is beside the start.
         let mut p = params(vec![], to(&[[0.0, 0.0], [1.0, 0.0]]));
         p.filter.mu = 0.005;
-        assert_eq!(plan(&p, start, 15.0).unreachable, Some(Unreachable::NoGripPath));
+        assert_eq!(
+            plan(&p, start, 15.0).unreachable,
+            Some(Unreachable::NoGripPath)
+        );
     }
 }

@@ -4,7 +4,9 @@
 use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError};
 use std::thread::JoinHandle;
 
-use gecko_control::{Command, ControlError, Controller, ControllerCounters, ControllerParams, Reference, WallState};
+use gecko_control::{
+    Command, ControlError, Controller, ControllerCounters, ControllerParams, Reference, WallState,
+};
 
 use crate::{plan, Plan, Start, Unreachable};
 
@@ -136,9 +138,15 @@ impl Pilot {
     /// The controller for `params`; the goal is the target at `goal_time_s` (trajectory
     /// clock). With the planner on, a worker thread plans; the first plan is asked for on the
     /// first tick (during the start-up press) from where the drone is.
-    pub fn new(params: ControllerParams, goal_time_s: f64, wait: PlanWait) -> Result<Pilot, PilotError> {
+    pub fn new(
+        params: ControllerParams,
+        goal_time_s: f64,
+        wait: PlanWait,
+    ) -> Result<Pilot, PilotError> {
         let on = params.planner.enabled;
-        let goal_p = Reference::follow(params.trajectory, goal_time_s).target(goal_time_s).p;
+        let goal_p = Reference::follow(params.trajectory, goal_time_s)
+            .target(goal_time_s)
+            .p;
         let worker = if on {
             Some(Worker::spawn(params.clone(), goal_time_s)?)
         } else {
@@ -148,7 +156,8 @@ impl Pilot {
         if !on {
             // The target as it is, held at the goal after the goal time (a run may go on
             // past it until the goal is reached).
-            let follow = Reference::follow(controller.params().trajectory, goal_time_s).forward_only();
+            let follow =
+                Reference::follow(controller.params().trajectory, goal_time_s).forward_only();
             controller.set_reference(Some(follow));
         }
         Ok(Pilot {
@@ -224,8 +233,15 @@ impl Pilot {
                 0.0
             };
             let stall = params.stall_s;
-            if (self.rest_s >= stall || self.off_s >= stall) && t - self.last_request_t >= 2.0 * stall {
-                tracing::info!(t_s = t, rest_s = self.rest_s, off_m = off, "stalled or off the reference: re-plan");
+            if (self.rest_s >= stall || self.off_s >= stall)
+                && t - self.last_request_t >= 2.0 * stall
+            {
+                tracing::info!(
+                    t_s = t,
+                    rest_s = self.rest_s,
+                    off_m = off,
+                    "stalled or off the reference: re-plan"
+                );
                 self.report.replans += 1;
                 self.request(t, x);
                 self.rest_s = 0.0;
@@ -242,7 +258,8 @@ impl Pilot {
             t: (t - self.controller.params().startup_press_s).max(0.0),
         };
         if w.jobs.try_send(Job::Plan(start)).is_ok() {
-            self.due = Some(self.tick + u64::from(self.controller.params().planner.adopt_after_ticks));
+            self.due =
+                Some(self.tick + u64::from(self.controller.params().planner.adopt_after_ticks));
             self.last_request_t = t;
         }
     }
@@ -314,7 +331,8 @@ mod tests {
 
     #[test]
     fn the_first_plan_is_adopted_after_the_fixed_delay_during_the_press() {
-        let mut pilot = Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let mut pilot =
+            Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
         let x = WallState::default();
         let delay = pilot.controller().params().planner.adopt_after_ticks;
         for k in 0..delay {
@@ -329,16 +347,28 @@ mod tests {
 
     #[test]
     fn a_drone_at_rest_off_its_reference_re_plans_after_stall_s_and_not_before() {
-        let mut pilot = Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let mut pilot =
+            Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
         let stall_ticks = (pilot.controller().params().planner.stall_s / 1e-3).round() as u32;
         // Pressed and planned, at rest at the start (on the reference: no stall).
-        let at_start = WallState { gamma: 0.3, ..WallState::default() };
+        let at_start = WallState {
+            gamma: 0.3,
+            ..WallState::default()
+        };
         assert_eq!(first_replan(&mut pilot, 0.0, 1000, &at_start), None);
         // Stuck 0.6 m to the side of where the reference goes, at rest: the filter holds it.
-        let stuck = WallState { y: 0.6, z: 0.6, gamma: 0.3, ..WallState::default() };
+        let stuck = WallState {
+            y: 0.6,
+            z: 0.6,
+            gamma: 0.3,
+            ..WallState::default()
+        };
         let k = first_replan(&mut pilot, 1.0, 3 * stall_ticks, &stuck);
         let k = k.unwrap_or_else(|| panic!("no re-plan in {} ticks", 3 * stall_ticks));
-        assert!((stall_ticks - 1..=stall_ticks + 1).contains(&k), "re-planned at tick {k}, stall is {stall_ticks}");
+        assert!(
+            (stall_ticks - 1..=stall_ticks + 1).contains(&k),
+            "re-planned at tick {k}, stall is {stall_ticks}"
+        );
         // The new plan starts where the drone is.
         let delay = pilot.controller().params().planner.adopt_after_ticks;
         let t = 1.0 + f64::from(k + 1) * 1e-3;
@@ -346,11 +376,23 @@ mod tests {
             pilot.step(t + f64::from(j) * 1e-3, &stuck);
         }
         assert_eq!(pilot.report().adopted, 2);
-        let r = pilot.controller().reference().unwrap_or_else(|| panic!("no reference"));
+        let r = pilot
+            .controller()
+            .reference()
+            .unwrap_or_else(|| panic!("no reference"));
         let here = r.sample(t + f64::from(delay) * 1e-3 - 1.0).target.p;
-        assert!((here.x - 0.6).abs() < 0.06 && (here.y - 0.6).abs() < 0.06, "new reference starts at {here:?}");
+        assert!(
+            (here.x - 0.6).abs() < 0.06 && (here.y - 0.6).abs() < 0.06,
+            "new reference starts at {here:?}"
+        );
         // A moving drone does not stall.
-        let moving = WallState { y: 0.6, z: 0.6, z_dot: 0.2, gamma: 0.3, ..WallState::default() };
+        let moving = WallState {
+            y: 0.6,
+            z: 0.6,
+            z_dot: 0.2,
+            gamma: 0.3,
+            ..WallState::default()
+        };
         let rest = first_replan(&mut pilot, 10.0, 3 * stall_ticks / 2, &moving);
         assert!(rest.is_none() || rest >= Some(stall_ticks - 1), "{rest:?}");
     }
@@ -359,8 +401,12 @@ mod tests {
     fn without_the_planner_the_target_is_held_at_the_goal_after_the_goal_time() {
         let mut p = params();
         p.planner.enabled = false;
-        let mut pilot = Pilot::new(p, 5.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
-        let x = WallState { gamma: 0.3, ..WallState::default() };
+        let mut pilot =
+            Pilot::new(p, 5.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let x = WallState {
+            gamma: 0.3,
+            ..WallState::default()
+        };
         let a = pilot.step(1.0 + 5.0, &x).reference;
         let b = pilot.step(1.0 + 9.0, &x).reference;
         assert_eq!(a, b);

@@ -38,7 +38,11 @@ pub struct SimRun {
 /// or the run diverges.
 pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
     let (goal, goal_time_s) = goal_of(scenario);
-    let mut controller = Pilot::new(scenario.controller.clone(), goal_time_s, PlanWait::Deterministic)?;
+    let mut controller = Pilot::new(
+        scenario.controller.clone(),
+        goal_time_s,
+        PlanWait::Deterministic,
+    )?;
     let mut plant = Plant::new(scenario.plant, scenario.initial);
     let dt = scenario.controller.dt_s;
     let ticks = (scenario.duration_s / dt).round() as usize;
@@ -49,9 +53,10 @@ pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
         let t = k as f64 * dt;
         let state = *plant.state();
         let x = state.measure();
-        // Past the duration the run ends on the first tick that starts at the goal (that
-        // tick is the trace's last row).
-        let at_goal = k >= ticks && (x.y - goal[0]).hypot(x.z - goal[1]) <= scenario.goal_tolerance_m;
+        // From the duration's last tick on, the run ends after the first tick that starts at
+        // the goal (that tick is the trace's last row, from which the summary judges it).
+        let at_goal =
+            k + 1 >= ticks && (x.y - goal[0]).hypot(x.z - goal[1]) <= scenario.goal_tolerance_m;
         let cmd = controller.step(t, &x);
         let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
         let target = trace::target_at(scenario, t);

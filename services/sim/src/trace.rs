@@ -232,7 +232,11 @@ impl Summary {
         for r in rows {
             let x = &r.state;
             let off = (x.y - r.cmd.reference[0]).hypot(x.z - r.cmd.reference[1]);
-            if !r.cmd.pressing && x.speed.abs() < AT_REST_M_S && to_goal(r) > tol && off > ON_REFERENCE_M {
+            if !r.cmd.pressing
+                && x.speed.abs() < AT_REST_M_S
+                && to_goal(r) > tol
+                && off > ON_REFERENCE_M
+            {
                 stall += scenario.controller.dt_s;
                 longest_stall_s = longest_stall_s.max(stall);
             } else {

@@ -5,11 +5,16 @@
 use gecko_config::Scenario;
 use gecko_control::{Obstacle, Trajectory};
 
-
-
 /// The paper's scenario with the planner on.
 fn paper() -> Scenario {
-    gecko_sim::with_planner(Scenario::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/paper.toml")).unwrap_or_else(|e| panic!("{e}")), true)
+    gecko_sim::with_planner(
+        Scenario::from_file(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../configs/paper.toml"
+        ))
+        .unwrap_or_else(|e| panic!("{e}")),
+        true,
+    )
 }
 
 fn obstacle(y: f64, z: f64, r: f64) -> Obstacle {
@@ -32,7 +37,11 @@ fn reaches(name: &str, s: &Scenario) -> gecko_sim::Summary {
     let sum = run.summary;
     let text = gecko_sim::describe(&sum);
     assert!(gecko_sim::is_safe(&sum), "{name}: a barrier broke\n{text}");
-    assert!(sum.reachable, "{name}: the planner found no path ({:?})\n{text}", sum.unreachable_reason);
+    assert!(
+        sum.reachable,
+        "{name}: the planner found no path ({:?})\n{text}",
+        sum.unreachable_reason
+    );
     assert!(sum.goal_reached, "{name}: goal not reached\n{text}");
     eprintln!("{name}: {text}");
     sum
@@ -108,15 +117,20 @@ fn a_fast_start_with_an_obstacle_ahead() {
 fn a_goal_beside_the_start_is_reached_by_switchbacks() {
     let mut s = paper();
     s.controller.obstacles = vec![];
-    s.controller.trajectory = Trajectory::waypoints(&[[0.0, 0.0], [-1.5, 0.0]], 0.2).unwrap_or_else(|e| panic!("{e}"));
+    s.controller.trajectory =
+        Trajectory::waypoints(&[[0.0, 0.0], [-1.5, 0.0]], 0.2).unwrap_or_else(|e| panic!("{e}"));
     let sum = reaches("goal 1.5 m to the side", &s);
-    assert!(!sum.target_on_time, "a sideways target leaves the cone: reported");
+    assert!(
+        !sum.target_on_time,
+        "a sideways target leaves the cone: reported"
+    );
 }
 
 #[test]
 fn a_goal_below_the_start_is_reached_driving_backwards() {
     let mut s = paper();
-    s.controller.trajectory = Trajectory::waypoints(&[[0.0, 0.0], [0.4, -1.5]], 0.2).unwrap_or_else(|e| panic!("{e}"));
+    s.controller.trajectory =
+        Trajectory::waypoints(&[[0.0, 0.0], [0.4, -1.5]], 0.2).unwrap_or_else(|e| panic!("{e}"));
     s.controller.obstacles = vec![obstacle(0.2, -0.8, 0.3)];
     reaches("goal below, past an obstacle", &s);
 }

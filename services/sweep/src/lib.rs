@@ -1,9 +1,11 @@
 //! `gecko sweep`: a randomised safety campaign. N scenarios are drawn from documented
 //! [`ranges`] (obstacles, friction, desired pitch, target shape and speed, start heading and
 //! pitch), each from its own seed, run with the in-process simulation
-//! ([`gecko_sim::simulate`]) in parallel, classified from the plant's truth, and written as
-//! `sweep.json` (counts, rates, the worst case of each failure with the command that reruns
-//! it alone), `scenarios.csv` (a row per scenario) and `failures.png`.
+//! ([`gecko_sim::simulate`]) in parallel, classified from the plant's truth (safety) and the
+//! planner's verdict and the run's end (the goal reachable, reached or stalled short of it),
+//! and written as `sweep.json` (counts, rates, reached of reachable, the worst case of each
+//! failure with the command that reruns it alone), `scenarios.csv` (a row per scenario) and
+//! `failures.png`.
 //!
 //! A scenario is a pure function of (base config, ranges, its seed): [`rng::scenario_seed`]
 //! gives the seed of scenario `i` of a sweep, and `gecko sweep --only SEED` reruns one.
@@ -66,11 +68,13 @@ pub enum Class {
     Slide,
     /// Safe, but the joint QP relaxed a barrier row (slack) on some tick.
     SlackUsed,
-    /// Safe; the goal lies inside an obstacle's safety margin, so it cannot be reached.
+    /// Safe; the planner found no collision-free, grip-feasible path to the goal
+    /// ([`Summary::reachable`]), so it cannot be reached.
     Unreachable,
-    /// Safe and reachable, but the final error is above the tolerance.
-    NotTracked,
-    /// Safe and tracked.
+    /// Safe and reachable, but at the end of the run the drone is not at the goal
+    /// ([`Summary::goal_reached`]): it stalled or ran out of time.
+    Stalled,
+    /// Safe and the goal reached.
     Safe,
 }
 
@@ -83,7 +87,7 @@ impl Class {
         Class::Slide,
         Class::SlackUsed,
         Class::Unreachable,
-        Class::NotTracked,
+        Class::Stalled,
         Class::Safe,
     ];
 
@@ -96,7 +100,7 @@ impl Class {
             Class::Slide => "slide",
             Class::SlackUsed => "slack_used",
             Class::Unreachable => "unreachable",
-            Class::NotTracked => "not_tracked",
+            Class::Stalled => "stalled",
             Class::Safe => "safe",
         }
     }
@@ -125,24 +129,33 @@ pub struct Outcome {
     pub diverged: bool,
     /// The joint QP used slack on some tick.
     pub slack_used: bool,
-    /// The goal is inside an obstacle's safety margin.
+    /// The planner found no collision-free, grip-feasible path to the goal
+    /// (`!summary.reachable`).
     pub unreachable: bool,
-    /// Reachable and the final error is within the tolerance.
-    pub tracked: bool,
+    /// Why the goal is unreachable (None when reachable).
+    pub unreachable_reason: Option<String>,
+    /// The goal reached at the end of the run (`summary.goal_reached`) with no safety failure.
+    pub reached: bool,
+    /// Reachable but not reached (this includes reachable runs that failed on safety; the
+    /// class [`Class::Stalled`] is the safe ones).
+    pub stalled: bool,
     /// The run's figures.
     pub summary: Summary,
 }
 
-/// Classifies a finished run. `unreachable`: whether the scenario's goal can be reached at
-/// all ([`goal_unreachable`]); `tolerance_m`: the final error that counts as tracked.
-pub fn classify(summary: &Summary, unreachable: bool, tolerance_m: f64) -> Outcome {
+/// Classifies a finished run from its summary: the safety flags from the plant's truth,
+/// reachability from the planner (`summary.reachable`) and the goal from
+/// `summary.goal_reached` (within the scenario's `goal_tolerance_m` at the end).
+pub fn classify(summary: &Summary) -> Outcome {
     let obstacle_violation = summary.min_h_obst < -1e-6;
     let slide = summary.slip_distance_m > 0.0;
     let detached = summary.detached;
     let diverged = summary.diverged;
     let slack_used = summary.qp_slack_ticks > 0;
-    let finished = !(detached || diverged);
-    let tracked = finished && !unreachable && summary.final_tracking_error_m <= tolerance_m;
+    let unreachable = !summary.reachable;
+    let safety_failure = obstacle_violation || slide || detached || diverged;
+    let reached = summary.goal_reached && !safety_failure;
+    let stalled = summary.reachable && !reached;
     let class = if diverged {
         Class::Diverged
     } else if detached {
@@ -155,8 +168,8 @@ pub fn classify(summary: &Summary, unreachable: bool, tolerance_m: f64) -> Outco
         Class::SlackUsed
     } else if unreachable {
         Class::Unreachable
-    } else if !tracked {
-        Class::NotTracked
+    } else if stalled {
+        Class::Stalled
     } else {
         Class::Safe
     };
@@ -168,31 +181,23 @@ pub fn classify(summary: &Summary, unreachable: bool, tolerance_m: f64) -> Outco
         diverged,
         slack_used,
         unreachable,
-        tracked,
+        unreachable_reason: if unreachable {
+            summary.unreachable_reason.clone()
+        } else {
+            None
+        },
+        reached,
+        stalled,
         summary: summary.clone(),
     }
 }
 
-/// Whether the scenario's goal (the target's final point) lies inside an obstacle grown by
-/// the filter's obstacle margin (`filter.joint.obstacle_margin_m`): the filter keeps the
-/// drone out of that band, so no safe run reaches the goal.
-pub fn goal_unreachable(s: &Scenario) -> bool {
-    scenario::clearance(&s.controller.obstacles, scenario::goal(s))
-        < s.controller.filter.joint_margin_m
-}
-
 /// Simulates a scenario and classifies it, keeping the run (its trace) too. gecko_sim's
 /// per-run error logs are silenced (a sweep expects failures; every one is in the outputs).
-pub fn evaluate(
-    s: &Scenario,
-    tolerance_m: f64,
-) -> Result<(Outcome, gecko_sim::SimRun), gecko_sim::SimError> {
+pub fn evaluate(s: &Scenario) -> Result<(Outcome, gecko_sim::SimRun), gecko_sim::SimError> {
     let run =
         tracing::dispatcher::with_default(&tracing::Dispatch::none(), || gecko_sim::simulate(s))?;
-    Ok((
-        classify(&run.summary, goal_unreachable(s), tolerance_m),
-        run,
-    ))
+    Ok((classify(&run.summary), run))
 }
 
 /// One scenario of a sweep: what was drawn and what happened.
@@ -224,8 +229,7 @@ pub fn run_traced(
     mode: FilterMode,
 ) -> Result<(Record, Scenario, gecko_sim::SimRun), SweepError> {
     let (s, drawn) = scenario_for(base, ranges, seed, mode);
-    let (outcome, run) = evaluate(&s, ranges.classify.goal_tolerance_m)
-        .map_err(|source| SweepError::Sim { seed, source })?;
+    let (outcome, run) = evaluate(&s).map_err(|source| SweepError::Sim { seed, source })?;
     if outcome.class.is_safety_failure() {
         tracing::debug!(seed, class = outcome.class.name(), "scenario failed");
     }
@@ -315,4 +319,115 @@ pub fn run_all(
 /// std::thread::available_parallelism, or 1.
 pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
+}
+
+/// A summary to classify in the unit tests: safe, reachable and reached.
+#[cfg(test)]
+pub(crate) fn test_summary() -> Summary {
+    Summary {
+        duration_s: 19.9,
+        ticks: 19_900,
+        filter: "joint".to_string(),
+        min_h_obst: 0.05,
+        min_h_slip: 0.2,
+        max_slip_ratio: 0.5,
+        slip_distance_m: 0.0,
+        detached: false,
+        diverged: false,
+        diverged_at_s: None,
+        final_tracking_error_m: 0.01,
+        rms_tracking_error_m: 0.02,
+        peak_thrust_n: 10.0,
+        peak_torque_nm: 0.5,
+        filter_active_ticks: 100,
+        qp_slack_ticks: 0,
+        planner: true,
+        goal_reached: true,
+        time_to_goal_s: Some(15.0),
+        final_goal_distance_m: 0.01,
+        reachable: true,
+        unreachable_reason: None,
+        target_on_time: true,
+        longest_stall_s: 0.0,
+        replans: 0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_safe_reachable_reached_run_is_safe() {
+        let o = classify(&test_summary());
+        assert_eq!(o.class, Class::Safe);
+        assert!(o.reached && !o.stalled && !o.unreachable);
+        assert_eq!(o.unreachable_reason, None);
+    }
+
+    #[test]
+    fn a_safe_reachable_run_short_of_the_goal_is_stalled() {
+        let mut s = test_summary();
+        s.goal_reached = false;
+        s.time_to_goal_s = None;
+        s.final_goal_distance_m = 0.8;
+        s.longest_stall_s = 12.0;
+        let o = classify(&s);
+        assert_eq!(o.class, Class::Stalled);
+        assert!(o.stalled && !o.reached && !o.unreachable);
+        assert!(!o.class.is_safety_failure());
+    }
+
+    #[test]
+    fn reachability_comes_from_the_planner() {
+        let mut s = test_summary();
+        s.reachable = false;
+        s.goal_reached = false;
+        s.unreachable_reason = Some("goal enclosed by obstacles".to_string());
+        let o = classify(&s);
+        assert_eq!(o.class, Class::Unreachable);
+        assert!(o.unreachable && !o.stalled && !o.reached);
+        assert_eq!(
+            o.unreachable_reason.as_deref(),
+            Some("goal enclosed by obstacles")
+        );
+        // Slack outranks unreachable and stalled.
+        s.qp_slack_ticks = 3;
+        assert_eq!(classify(&s).class, Class::SlackUsed);
+        s.reachable = true;
+        s.unreachable_reason = None;
+        let o = classify(&s);
+        assert_eq!(o.class, Class::SlackUsed);
+        assert!(o.stalled && !o.unreachable);
+    }
+
+    #[test]
+    fn a_safety_failure_at_the_goal_is_not_reached() {
+        let mut s = test_summary();
+        s.slip_distance_m = 1e-4;
+        let o = classify(&s);
+        assert_eq!(o.class, Class::Slide);
+        assert!(!o.reached && o.stalled, "{o:?}");
+        s.min_h_obst = -0.01;
+        assert_eq!(classify(&s).class, Class::ObstacleViolation);
+        s.detached = true;
+        assert_eq!(classify(&s).class, Class::Detached);
+        s.diverged = true;
+        s.diverged_at_s = Some(3.0);
+        let o = classify(&s);
+        assert_eq!(o.class, Class::Diverged);
+        assert!(o.obstacle_violation && o.slide && o.detached && o.diverged && !o.reached);
+    }
+
+    #[test]
+    fn class_names_are_unique_and_in_priority_order() {
+        let names: Vec<&str> = Class::ALL.iter().map(|c| c.name()).collect();
+        let mut sorted = names.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(sorted.len(), names.len());
+        assert!(names.contains(&"stalled") && !names.contains(&"not_tracked"));
+        assert!(Class::ALL.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(Class::ALL.last(), Some(&Class::Safe));
+    }
 }

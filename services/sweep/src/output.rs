@@ -8,11 +8,28 @@ use serde::Serialize;
 
 use crate::{Class, Record, SweepError};
 
-/// The CSV header of [`csv_row`].
+/// The CSV header of [`csv_row`]. Per scenario: what was drawn, the class, every flag
+/// (`obstacle_violation` to `slack_used` from the plant's truth; `reachable`/`unreachable` and
+/// `unreachable_reason` from the planner; `reached`: at the goal at the end with no safety
+/// failure; `stalled`: reachable and not reached), the barrier and tracking figures, the goal
+/// figures (`final_goal_distance_m`, `time_to_goal_s`, empty when not reached,
+/// `longest_stall_s`, `replans`) and whether the planner made the reference (`planner`).
 pub const CSV_HEADER: &str = "seed,filter,class,shape,target,speed_m_s,n_obstacles,obstacles,mu,\
 mu_kinetic,gamma_d_deg,heading_deg,pitch_deg,path_clearance_m,goal_clearance_m,obstacle_violation,\
-slide,detached,diverged,slack_used,unreachable,tracked,min_h_obst_m2,min_h_slip_n,slide_m,\
-final_error_m,rms_error_m,slack_ticks,filter_active_ticks,duration_s,diverged_at_s";
+slide,detached,diverged,slack_used,unreachable,reachable,reached,stalled,unreachable_reason,\
+min_h_obst_m2,min_h_slip_n,slide_m,final_error_m,rms_error_m,final_goal_distance_m,time_to_goal_s,\
+longest_stall_s,replans,planner,slack_ticks,filter_active_ticks,duration_s,diverged_at_s";
+
+/// A free text as one CSV field: commas become semicolons, quotes and line breaks spaces.
+pub fn csv_text(s: &str) -> String {
+    s.chars()
+        .map(|c| match c {
+            ',' => ';',
+            '"' | '\n' | '\r' => ' ',
+            c => c,
+        })
+        .collect()
+}
 
 /// One scenario's CSV row. Numbers are written in Rust's shortest exact form, so a rerun of
 /// the same seed gives the same row to the character.
@@ -21,40 +38,51 @@ pub fn csv_row(r: &Record) -> String {
     let o = &r.outcome;
     let s = &o.summary;
     let b = |v: bool| u8::from(v);
-    format!(
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-        d.seed,
-        s.filter,
-        o.class.name(),
-        d.shape.name(),
-        d.target,
-        d.speed_m_s,
-        d.obstacles.len(),
+    let fields: [String; 39] = [
+        d.seed.to_string(),
+        s.filter.clone(),
+        o.class.name().to_string(),
+        d.shape.name().to_string(),
+        d.target.clone(),
+        d.speed_m_s.to_string(),
+        d.obstacles.len().to_string(),
         d.obstacles_text(),
-        d.mu,
-        d.mu_kinetic,
-        d.gamma_d_deg,
-        d.heading_deg,
-        d.pitch_deg,
-        d.path_clearance_m,
-        d.goal_clearance_m,
-        b(o.obstacle_violation),
-        b(o.slide),
-        b(o.detached),
-        b(o.diverged),
-        b(o.slack_used),
-        b(o.unreachable),
-        b(o.tracked),
-        s.min_h_obst,
-        s.min_h_slip,
-        s.slip_distance_m,
-        s.final_tracking_error_m,
-        s.rms_tracking_error_m,
-        s.qp_slack_ticks,
-        s.filter_active_ticks,
-        s.duration_s,
+        d.mu.to_string(),
+        d.mu_kinetic.to_string(),
+        d.gamma_d_deg.to_string(),
+        d.heading_deg.to_string(),
+        d.pitch_deg.to_string(),
+        d.path_clearance_m.to_string(),
+        d.goal_clearance_m.to_string(),
+        b(o.obstacle_violation).to_string(),
+        b(o.slide).to_string(),
+        b(o.detached).to_string(),
+        b(o.diverged).to_string(),
+        b(o.slack_used).to_string(),
+        b(o.unreachable).to_string(),
+        b(s.reachable).to_string(),
+        b(o.reached).to_string(),
+        b(o.stalled).to_string(),
+        o.unreachable_reason
+            .as_deref()
+            .map(csv_text)
+            .unwrap_or_default(),
+        s.min_h_obst.to_string(),
+        s.min_h_slip.to_string(),
+        s.slip_distance_m.to_string(),
+        s.final_tracking_error_m.to_string(),
+        s.rms_tracking_error_m.to_string(),
+        s.final_goal_distance_m.to_string(),
+        s.time_to_goal_s.map(|t| t.to_string()).unwrap_or_default(),
+        s.longest_stall_s.to_string(),
+        s.replans.to_string(),
+        b(s.planner).to_string(),
+        s.qp_slack_ticks.to_string(),
+        s.filter_active_ticks.to_string(),
+        s.duration_s.to_string(),
         s.diverged_at_s.map(|t| t.to_string()).unwrap_or_default(),
-    )
+    ];
+    fields.join(",")
 }
 
 fn write_err(file: &Path) -> impl FnOnce(std::io::Error) -> SweepError + '_ {
@@ -86,6 +114,8 @@ pub struct Invocation {
     pub ranges: Option<PathBuf>,
     /// The filter's name.
     pub filter: String,
+    /// `--planner on|off`, if given (None: the base config's `[planner] enabled`).
+    pub planner: Option<String>,
     /// The sweep's output directory.
     pub out: PathBuf,
 }
@@ -98,8 +128,13 @@ impl Invocation {
             .as_ref()
             .map(|r| format!(" --ranges {}", r.display()))
             .unwrap_or_default();
+        let planner = self
+            .planner
+            .as_ref()
+            .map(|p| format!(" --planner {p}"))
+            .unwrap_or_default();
         format!(
-            "gecko sweep --config {}{ranges} --filter {} --only {seed} --out {}",
+            "gecko sweep --config {}{ranges} --filter {}{planner} --only {seed} --out {}",
             self.config.display(),
             self.filter,
             self.out.join(format!("seed-{seed}")).display()
@@ -131,11 +166,24 @@ pub struct Count {
     pub rate: f64,
 }
 
+/// Of the reachable scenarios, how many reached the goal.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ReachedOfReachable {
+    /// Reached the goal (safely).
+    pub reached: usize,
+    /// The planner found a path to the goal.
+    pub reachable: usize,
+    /// reached / reachable (1 when nothing is reachable).
+    pub rate: f64,
+}
+
 /// `sweep.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Report {
     /// The filter.
     pub filter: String,
+    /// The planner made the reference (in any scenario).
+    pub planner: bool,
     /// Scenarios run.
     pub n: usize,
     /// The sweep's seed (None for `--only`).
@@ -148,14 +196,21 @@ pub struct Report {
     pub threads: usize,
     /// Wall time [s].
     pub elapsed_s: f64,
+    /// The sweep's goal figure: reached / reachable.
+    pub reached_of_reachable: ReachedOfReachable,
     /// Each flag on its own (a run can break several barriers): obstacle_violation, slide,
-    /// detached, diverged, slack_used, unreachable, not_tracked (reachable, finished, final
-    /// error above the tolerance), safety_failure (any of the first four).
+    /// detached, diverged, slack_used, unreachable (the planner found no path to the goal),
+    /// reached (at the goal at the end, no safety failure), stalled (reachable, not reached:
+    /// reached + stalled = reachable), safety_failure (any of the first four).
     pub flags: std::collections::BTreeMap<&'static str, Count>,
     /// The primary class of each run (they add up to n).
     pub classes: std::collections::BTreeMap<&'static str, Count>,
     /// Unreachable scenarios that still broke no barrier: the filter must keep them safe.
     pub unreachable_kept_safe: usize,
+    /// The planner's reasons for the unreachable scenarios, with their counts.
+    pub unreachable_reasons: std::collections::BTreeMap<String, usize>,
+    /// The longest stall of any run (at rest away from the goal and the reference) [s].
+    pub max_stall_s: f64,
     /// The worst case of each failure that occurred.
     pub worst: std::collections::BTreeMap<&'static str, Worst>,
     /// The range of min h_obst over all runs [m^2].
@@ -193,7 +248,8 @@ impl Report {
         flags.insert("diverged", count(&|r| r.outcome.diverged));
         flags.insert("slack_used", count(&|r| r.outcome.slack_used));
         flags.insert("unreachable", count(&|r| r.outcome.unreachable));
-        flags.insert("not_tracked", count(&|r| not_tracked(r)));
+        flags.insert("reached", count(&|r| r.outcome.reached));
+        flags.insert("stalled", count(&|r| r.outcome.stalled));
         flags.insert(
             "safety_failure",
             count(&|r| r.outcome.class.is_safety_failure()),
@@ -262,11 +318,11 @@ impl Report {
             &|r| s(r).qp_slack_ticks as f64,
         );
         pick(
-            "not_tracked",
-            "final_error_m",
-            &|r| not_tracked(r),
-            &|r| s(r).final_tracking_error_m,
-            &|r| s(r).final_tracking_error_m,
+            "stalled",
+            "final_goal_distance_m",
+            &|r| r.outcome.stalled && !r.outcome.class.is_safety_failure(),
+            &|r| s(r).final_goal_distance_m,
+            &|r| s(r).final_goal_distance_m,
         );
         pick(
             "unreachable",
@@ -275,20 +331,46 @@ impl Report {
             &|r| -s(r).min_h_obst,
             &|r| s(r).min_h_obst,
         );
+        let reachable = records.iter().filter(|r| !r.outcome.unreachable).count();
+        let reached = records.iter().filter(|r| r.outcome.reached).count();
+        let mut unreachable_reasons = std::collections::BTreeMap::new();
+        for r in records.iter().filter(|r| r.outcome.unreachable) {
+            let why = r
+                .outcome
+                .unreachable_reason
+                .clone()
+                .unwrap_or_else(|| "(no reason given)".to_string());
+            *unreachable_reasons.entry(why).or_insert(0) += 1;
+        }
         Report {
             filter: how.filter.clone(),
+            planner: records.iter().any(|r| r.outcome.summary.planner),
             n,
             seed,
             config: how.config.clone(),
             ranges: how.ranges.clone(),
             threads,
             elapsed_s,
+            reached_of_reachable: ReachedOfReachable {
+                reached,
+                reachable,
+                rate: if reachable == 0 {
+                    1.0
+                } else {
+                    reached as f64 / reachable as f64
+                },
+            },
             flags,
             classes,
             unreachable_kept_safe: records
                 .iter()
                 .filter(|r| r.outcome.unreachable && !r.outcome.class.is_safety_failure())
                 .count(),
+            unreachable_reasons,
+            max_stall_s: records
+                .iter()
+                .map(|r| r.outcome.summary.longest_stall_s)
+                .fold(0.0, f64::max),
             worst,
             min_h_obst_m2: records
                 .iter()
@@ -314,9 +396,18 @@ impl Report {
         std::fs::write(path, text + "\n").map_err(write_err(path))
     }
 
-    /// A short human summary: one line per flag, then the worst cases.
+    /// A short human summary: reached / reachable, one line per flag, then the worst cases.
     pub fn describe(&self) -> String {
-        let mut out = format!("{} scenarios, filter {}:", self.n, self.filter);
+        let g = &self.reached_of_reachable;
+        let mut out = format!(
+            "{} scenarios, filter {}, planner {}: reached {} / {} reachable ({:.1} %)",
+            self.n,
+            self.filter,
+            if self.planner { "on" } else { "off" },
+            g.reached,
+            g.reachable,
+            100.0 * g.rate
+        );
         for (name, c) in &self.flags {
             out.push_str(&format!(
                 "\n  {name:<20} {:>5}  ({:.1} %)",
@@ -325,9 +416,13 @@ impl Report {
             ));
         }
         out.push_str(&format!(
-            "\n  min h_obst {:.4} m^2, max slide {:.3e} m; unreachable and kept safe: {}",
-            self.min_h_obst_m2, self.max_slide_m, self.unreachable_kept_safe
+            "\n  min h_obst {:.4} m^2, max slide {:.3e} m, longest stall {:.1} s; unreachable and \
+             kept safe: {}",
+            self.min_h_obst_m2, self.max_slide_m, self.max_stall_s, self.unreachable_kept_safe
         ));
+        for (why, n) in &self.unreachable_reasons {
+            out.push_str(&format!("\n  unreachable: {why}: {n}"));
+        }
         for (name, w) in &self.worst {
             out.push_str(&format!(
                 "\n  worst {name}: seed {} ({} = {}): {}",
@@ -338,8 +433,131 @@ impl Report {
     }
 }
 
-/// Finished, reachable, and the final error above the tolerance.
-pub fn not_tracked(r: &Record) -> bool {
-    let o = &r.outcome;
-    !o.tracked && !o.unreachable && !o.detached && !o.diverged
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{classify, test_summary, Ranges};
+
+    fn records() -> Vec<Record> {
+        let base = gecko_config::Scenario::from_toml(
+            include_str!("../../../configs/paper.toml"),
+            Path::new("configs/paper.toml"),
+        )
+        .unwrap();
+        let ranges = Ranges::defaults().unwrap();
+        let mut summaries = Vec::new();
+        // Two reached, one stalled, one unreachable (with a comma in its reason), one stalled
+        // that slid.
+        summaries.push(test_summary());
+        summaries.push(test_summary());
+        let mut s = test_summary();
+        s.goal_reached = false;
+        s.time_to_goal_s = None;
+        s.final_goal_distance_m = 1.5;
+        s.longest_stall_s = 9.0;
+        summaries.push(s);
+        let mut s = test_summary();
+        s.reachable = false;
+        s.goal_reached = false;
+        s.unreachable_reason = Some("no path, at \"this\" mu".to_string());
+        summaries.push(s);
+        let mut s = test_summary();
+        s.slip_distance_m = 0.01;
+        s.goal_reached = false;
+        s.final_goal_distance_m = 2.5;
+        summaries.push(s);
+        summaries
+            .iter()
+            .enumerate()
+            .map(|(i, s)| Record {
+                drawn: crate::generate(&base, &ranges, i as u64).1,
+                outcome: classify(s),
+            })
+            .collect()
+    }
+
+    fn how(planner: Option<&str>) -> Invocation {
+        Invocation {
+            config: PathBuf::from("configs/paper.toml"),
+            ranges: None,
+            filter: "joint".to_string(),
+            planner: planner.map(str::to_string),
+            out: PathBuf::from("out/sweep"),
+        }
+    }
+
+    #[test]
+    fn rows_match_the_header_and_free_text_is_csv_safe() {
+        let columns: Vec<&str> = CSV_HEADER.split(',').collect();
+        for name in [
+            "reached",
+            "stalled",
+            "reachable",
+            "unreachable_reason",
+            "time_to_goal_s",
+            "longest_stall_s",
+            "final_goal_distance_m",
+            "planner",
+        ] {
+            assert!(columns.contains(&name), "{name} missing from the header");
+        }
+        let at = |name: &str| columns.iter().position(|c| *c == name).unwrap();
+        let rows: Vec<Vec<String>> = records()
+            .iter()
+            .map(|r| csv_row(r).split(',').map(str::to_string).collect())
+            .collect();
+        for row in &rows {
+            assert_eq!(row.len(), columns.len(), "{row:?}");
+        }
+        assert_eq!(rows[0][at("class")], "safe");
+        assert_eq!(rows[0][at("reached")], "1");
+        assert_eq!(rows[0][at("time_to_goal_s")], "15");
+        assert_eq!(rows[2][at("class")], "stalled");
+        assert_eq!(rows[2][at("stalled")], "1");
+        assert_eq!(rows[2][at("time_to_goal_s")], "");
+        assert_eq!(rows[2][at("longest_stall_s")], "9");
+        assert_eq!(rows[3][at("reachable")], "0");
+        assert_eq!(rows[3][at("unreachable")], "1");
+        assert_eq!(rows[3][at("unreachable_reason")], "no path; at  this  mu");
+        assert_eq!(rows[3][at("planner")], "1");
+    }
+
+    #[test]
+    fn the_report_counts_reached_of_reachable_and_lists_the_worst_stall() {
+        let r = Report::new(&records(), &how(Some("on")), Some(1), 1, 0.0);
+        let g = r.reached_of_reachable;
+        assert_eq!((g.reached, g.reachable), (2, 4));
+        assert!((g.rate - 0.5).abs() < 1e-12);
+        assert_eq!(r.flags["reached"].count, 2);
+        assert_eq!(r.flags["stalled"].count, 2, "the stall and the slide");
+        assert_eq!(r.flags["unreachable"].count, 1);
+        assert_eq!(r.flags["safety_failure"].count, 1);
+        assert!(!r.flags.contains_key("not_tracked"));
+        assert_eq!(r.classes["stalled"].count, 1);
+        assert_eq!(r.classes["safe"].count, 2);
+        let total: usize = r.classes.values().map(|c| c.count).sum();
+        assert_eq!(total, 5);
+        assert_eq!(r.unreachable_reasons["no path, at \"this\" mu"], 1);
+        assert_eq!(r.max_stall_s, 9.0);
+        // The worst safe stall, not the slide, with the command that reruns it.
+        let w = &r.worst["stalled"];
+        assert_eq!(w.class, Class::Stalled);
+        assert_eq!(w.value, 1.5);
+        assert!(
+            w.rerun.contains("--planner on") && w.rerun.contains(&format!("--only {}", w.seed)),
+            "{}",
+            w.rerun
+        );
+        let text = r.describe();
+        assert!(text.contains("reached 2 / 4 reachable (50.0 %)"), "{text}");
+        let json = serde_json::to_value(&r).unwrap();
+        assert_eq!(json["reached_of_reachable"]["reachable"], 4);
+        assert_eq!(json["flags"]["stalled"]["count"], 2);
+    }
+
+    #[test]
+    fn reruns_name_the_planner_only_when_it_was_given() {
+        assert!(!how(None).rerun(7).contains("--planner"));
+        assert!(how(Some("off")).rerun(7).contains("--planner off --only 7"));
+    }
 }

@@ -1,5 +1,6 @@
 //! `failures.png`: every scenario as a point in three projections of scenario space, coloured
-//! by its class (safe points small and grey, failures large). Text uses the repo's font
+//! by its class (safe-and-reached points small and grey; failures, unreachable goals and
+//! stalls, safe and reachable runs that did not reach the goal, large). Text uses the repo's font
 //! through [`gecko_sim::plot::register_font`], as the sim's plots do.
 
 use std::path::Path;
@@ -24,7 +25,8 @@ fn color(c: Class) -> RGBColor {
         Class::Slide => COLORS[3],
         Class::SlackUsed => COLORS[5],
         Class::Unreachable => COLORS[0],
-        Class::NotTracked => COLORS[2],
+        // Pink, apart from the safety failures' colours: where the drone stops short.
+        Class::Stalled => RGBColor(227, 119, 194),
         Class::Safe => RGBColor(170, 170, 170),
     }
 }

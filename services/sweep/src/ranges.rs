@@ -123,7 +123,8 @@ pub struct InitialRanges {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClassifyParams {
-    /// Final error below which a reachable target counts as tracked [m].
+    /// Within this of the goal at the end of a run the goal counts as reached [m]: every
+    /// scenario's `sim.goal_tolerance_m` (the base config's is overridden).
     pub goal_tolerance_m: f64,
 }
 

@@ -159,6 +159,7 @@ pub fn generate(base: &Scenario, ranges: &Ranges, seed: u64) -> (Scenario, Drawn
     let mut s = base.clone();
     s.name = format!("sweep-{seed}");
     s.duration_s = ranges.duration_s;
+    s.goal_tolerance_m = ranges.classify.goal_tolerance_m;
     let start = [base.initial.y, base.initial.z];
 
     // Friction: the plant's and the filter's.
