@@ -9,7 +9,7 @@
 //! (the iceoryx2 loan, filling a socket buffer or a loaned slice) happens before the stamp;
 //! the measured window is: write the stamp, send, transport, wake-up or poll, receive.
 //!
-//! # Transports (command-sized payload, `size_of::<CommandSample>()` = 152 bytes)
+//! # Transports (command-sized payload, `size_of::<CommandSample>()` = 168 bytes)
 //! 1. `iceoryx2 (polling)`: two processes; the subscriber busy-polls `receive()`.
 //! 2. `iceoryx2 (event, WaitSet)`: two processes; after each send the publisher also notifies
 //!    an iceoryx2 event; the subscriber sleeps in a WaitSet attached to the listener.
@@ -26,7 +26,7 @@
 //!    floor under every transport. Its payload is the 8-byte stamp.
 //!
 //! The iceoryx2 transports send a real [`CommandSample`] (stamp in `publish_ns`, sequence
-//! number in `seq`); the sockets send 152 bytes with the stamp in bytes 0..8 and the sequence
+//! number in `seq`); the sockets send 168 bytes with the stamp in bytes 0..8 and the sequence
 //! number in bytes 8..16 (little endian); the channel sends a `CommandSample` by value.
 //!
 //! # Size sweep ([`IpcOptions::sizes`])
@@ -1670,7 +1670,7 @@ mod tests {
                 "Unix stream 70000 B",
             ]
         );
-        assert_eq!(samples[0].payload_bytes, 152);
+        assert_eq!(samples[0].payload_bytes, 168);
         assert_eq!(samples[5].payload_bytes, 8);
         assert_eq!(samples[11].payload_bytes, 70_000);
         for s in &samples {

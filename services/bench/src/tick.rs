@@ -104,7 +104,7 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
     }
     report.notes.push(
         "controller = tracking law (9)-(14), 3.5; safety filter = filter + feedback linearisation to (f, tau^b); \
-         publish = iceoryx2 loan + write + send of the 152-byte command. The joint filter skips Clarabel \
+         publish = iceoryx2 loan + write + send of the 168-byte command. The joint filter skips Clarabel \
          when the nominal input already satisfies every barrier, so its distribution is bimodal."
             .into(),
     );

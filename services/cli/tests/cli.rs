@@ -94,6 +94,15 @@ fn sim_writes_trace_summary_and_plots() {
         "peak_torque_nm",
         "filter_active_ticks",
         "qp_slack_ticks",
+        "planner",
+        "goal_reached",
+        "time_to_goal_s",
+        "final_goal_distance_m",
+        "reachable",
+        "unreachable_reason",
+        "target_on_time",
+        "longest_stall_s",
+        "replans",
     ];
     expected.sort_unstable();
     assert_eq!(keys, expected);

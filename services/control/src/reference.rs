@@ -360,7 +360,9 @@ mod tests {
             assert_eq!(p.at(-1.0), [0.0; 4]);
             let end = p.at(total);
             assert!((end[0] - len).abs() < 1e-12 && end[1] == 0.0);
-            let h = 1e-6;
+            // Small: between the ramps the jerk's slope jumps (a = +-c (t - t1)^2 either
+            // side), which a central difference of step h sees as an error of about 2 c h.
+            let h = 1e-7;
             let mut peak_a: f64 = 0.0;
             for k in 1..200 {
                 let t = total * f64::from(k) / 200.0;

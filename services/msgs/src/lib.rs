@@ -275,7 +275,7 @@ mod tests {
     fn payloads_have_fixed_sizes_without_implicit_padding() {
         // The sizes are the wire contract: a change here is a protocol change.
         assert_eq!(std::mem::size_of::<StateSample>(), 11 * 8);
-        assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 13 * 8 + 8);
+        assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 15 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
         assert_eq!(std::mem::size_of::<LinkSample>(), 16 * 8 + 8);

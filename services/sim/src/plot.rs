@@ -324,6 +324,18 @@ pub fn write_plots(
             .collect(),
         dashed: true,
     };
+    let planned = rows
+        .iter()
+        .any(|r| (r.cmd.reference[0] - r.target[0]).hypot(r.cmd.reference[1] - r.target[1]) > 1e-9);
+    let reference = Series {
+        label: "planner's reference",
+        points: rows
+            .iter()
+            .step_by(step)
+            .map(|r| (r.cmd.reference[0], r.cmd.reference[1]))
+            .collect(),
+        dashed: true,
+    };
     let frame = Frame {
         title: "Path on the wall (paper Fig. 10)",
         x_label: "y [m]",
@@ -331,7 +343,12 @@ pub fn write_plots(
         zero_line: false,
         equal_aspect: true,
     };
-    line_plot(&f, &frame, &[path, target], obstacles)?;
+    let lines = if planned {
+        vec![path, target, reference]
+    } else {
+        vec![path, target]
+    };
+    line_plot(&f, &frame, &lines, obstacles)?;
     files.push(f);
     Ok(files)
 }

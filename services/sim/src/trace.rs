@@ -78,11 +78,12 @@ impl TraceRow {
     }
 }
 
-/// The CSV header of [`write_csv`].
+/// The CSV header of [`write_csv`] (yr_m, zr_m: the point the tracking law followed, the
+/// target or the planner's reference).
 pub const CSV_HEADER: &str = "t_s,y_m,z_m,yd_m,zd_m,y_dot_m_s,z_dot_m_s,beta_rad,gamma_rad,beta_dot_rad_s,\
 gamma_dot_rad_s,V_m_s,slide_speed_m_s,f_n,tau_beta_rad_s2,tau_gamma_rad_s2,tau_b1_nm,tau_b2_nm,tau_b3_nm,\
 tau_beta_nominal_rad_s2,tau_gamma_nominal_rad_s2,h_obst_m2,h_slip_n,lambda1_n,lambda2_n,slipping,\
-slide_distance_m,filter_active,filter_status";
+slide_distance_m,filter_active,filter_status,yr_m,zr_m";
 
 /// Writes `trace.csv`: one row per tick, columns named in the header.
 pub fn write_csv(path: &Path, rows: &[TraceRow]) -> std::io::Result<()> {
@@ -93,7 +94,7 @@ pub fn write_csv(path: &Path, rows: &[TraceRow]) -> std::io::Result<()> {
         let c = &r.cmd;
         writeln!(
             w,
-            "{:.4},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{:.4},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.t,
             x.y,
             x.z,
@@ -123,6 +124,8 @@ pub fn write_csv(path: &Path, rows: &[TraceRow]) -> std::io::Result<()> {
             r.truth.slide_distance_m,
             u8::from(c.status != FilterStatus::Nominal),
             status_name(c.status),
+            c.reference[0],
+            c.reference[1],
         )?;
     }
     w.flush()
