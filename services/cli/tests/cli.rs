@@ -101,6 +101,8 @@ fn sim_writes_trace_summary_and_plots() {
         "reachable",
         "unreachable_reason",
         "target_on_time",
+        "planned_arrival_s",
+        "reachable_in_time",
         "longest_stall_s",
         "replans",
     ];

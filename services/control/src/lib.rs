@@ -114,6 +114,10 @@ impl ControllerParams {
     }
 }
 
+/// A reference at rest above (below) the drone by more than this fraction of its distance
+/// is driven to forwards (backwards).
+const REVERSE_HYSTERESIS: f64 = 0.3;
+
 /// One tick's output: what gets published, and what was decided on the way.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Command {
@@ -240,8 +244,18 @@ impl Controller {
             }
             None => (p.trajectory.sample(t_traj), Some(false)),
         };
-        if let Some(rev) = reverse {
-            self.reverse = rev;
+        match reverse {
+            Some(rev) => self.reverse = rev,
+            None => {
+                // At rest on the reference: face the way to it, nose up (forwards if it is
+                // above, backwards if below); beside the drone, keep the last choice.
+                let e = target.p - x.position();
+                if e.y > REVERSE_HYSTERESIS * e.norm() {
+                    self.reverse = false;
+                } else if e.y < -REVERSE_HYSTERESIS * e.norm() {
+                    self.reverse = true;
+                }
+            }
         }
         let mut nom = if pressing {
             hold

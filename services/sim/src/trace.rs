@@ -195,6 +195,13 @@ pub struct Summary {
     /// detours (false: the target leaves the grip cone or the speed limit, or a detour cannot
     /// catch it up; the reference then drives to the goal as fast as it can).
     pub target_on_time: bool,
+    /// When the first plan's reference is at the goal and stays, run time [s]: legs at the
+    /// planner's speed with its corners and reversals (the drone cannot be faster than the
+    /// plan by much).
+    pub planned_arrival_s: f64,
+    /// The planned arrival is within `sim.goal_time_factor` times the duration, the run's
+    /// limit (false: reachable, but not in the time the run has).
+    pub reachable_in_time: bool,
     /// Longest time at rest (below 2 cm/s), away from the goal and from the reference, after
     /// the start-up press [s].
     pub longest_stall_s: f64,
@@ -273,6 +280,10 @@ impl Summary {
             reachable: first.reachable(),
             unreachable_reason: first.unreachable.map(|u| u.reason().to_string()),
             target_on_time: first.on_time,
+            planned_arrival_s: first.arrival_s + scenario.controller.startup_press_s,
+            reachable_in_time: first.reachable()
+                && first.arrival_s + scenario.controller.startup_press_s
+                    <= scenario.duration_s * scenario.goal_time_factor,
             longest_stall_s,
             replans: 0,
         };

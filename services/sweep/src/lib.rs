@@ -348,6 +348,8 @@ pub(crate) fn test_summary() -> Summary {
         reachable: true,
         unreachable_reason: None,
         target_on_time: true,
+        planned_arrival_s: 20.0,
+        reachable_in_time: true,
         longest_stall_s: 0.0,
         replans: 0,
     }

@@ -177,6 +177,20 @@ pub struct ReachedOfReachable {
     pub rate: f64,
 }
 
+impl ReachedOfReachable {
+    fn new(reached: usize, reachable: usize) -> Self {
+        ReachedOfReachable {
+            reached,
+            reachable,
+            rate: if reachable == 0 {
+                1.0
+            } else {
+                reached as f64 / reachable as f64
+            },
+        }
+    }
+}
+
 /// `sweep.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Report {
@@ -198,6 +212,9 @@ pub struct Report {
     pub elapsed_s: f64,
     /// The sweep's goal figure: reached / reachable.
     pub reached_of_reachable: ReachedOfReachable,
+    /// The same over the reachable goals whose first plan arrives within the run's time
+    /// (`sim.goal_time_factor` x the duration): the others are reachable, but not in time.
+    pub reached_of_reachable_in_time: ReachedOfReachable,
     /// Each flag on its own (a run can break several barriers): obstacle_violation, slide,
     /// detached, diverged, slack_used, unreachable (the planner found no path to the goal),
     /// reached (at the goal at the end, no safety failure), stalled (reachable, not reached:
@@ -351,14 +368,13 @@ impl Report {
             ranges: how.ranges.clone(),
             threads,
             elapsed_s,
-            reached_of_reachable: ReachedOfReachable {
-                reached,
-                reachable,
-                rate: if reachable == 0 {
-                    1.0
-                } else {
-                    reached as f64 / reachable as f64
-                },
+            reached_of_reachable: ReachedOfReachable::new(reached, reachable),
+            reached_of_reachable_in_time: {
+                let in_time = records
+                    .iter()
+                    .filter(|r| r.outcome.summary.reachable_in_time);
+                let reached = in_time.clone().filter(|r| r.outcome.reached).count();
+                ReachedOfReachable::new(reached, in_time.count())
             },
             flags,
             classes,
@@ -399,14 +415,19 @@ impl Report {
     /// A short human summary: reached / reachable, one line per flag, then the worst cases.
     pub fn describe(&self) -> String {
         let g = &self.reached_of_reachable;
+        let t = &self.reached_of_reachable_in_time;
         let mut out = format!(
-            "{} scenarios, filter {}, planner {}: reached {} / {} reachable ({:.1} %)",
+            "{} scenarios, filter {}, planner {}: reached {} / {} reachable ({:.1} %); {} / {} \
+             reachable in the run's time ({:.1} %)",
             self.n,
             self.filter,
             if self.planner { "on" } else { "off" },
             g.reached,
             g.reachable,
-            100.0 * g.rate
+            100.0 * g.rate,
+            t.reached,
+            t.reachable,
+            100.0 * t.rate
         );
         for (name, c) in &self.flags {
             out.push_str(&format!(
