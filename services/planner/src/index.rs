@@ -80,6 +80,14 @@ impl ObstacleIndex {
     /// Calls `f` with every obstacle whose bucketed disc may touch the box [lo, hi]
     /// (an obstacle can come more than once).
     fn near(&self, lo: [f64; 2], hi: [f64; 2], mut f: impl FnMut(&Obstacle)) {
+        self.near_while(lo, hi, |o| {
+            f(o);
+            true
+        });
+    }
+
+    /// [`ObstacleIndex::near`], stopping as soon as `f` returns false.
+    fn near_while(&self, lo: [f64; 2], hi: [f64; 2], mut f: impl FnMut(&Obstacle) -> bool) {
         if self.obstacles.is_empty() {
             return;
         }
@@ -99,7 +107,9 @@ impl ObstacleIndex {
                 let b = r * self.cols + c;
                 let (s, e) = (self.starts[b] as usize, self.starts[b + 1] as usize);
                 for &i in &self.members[s..e] {
-                    f(&self.obstacles[i as usize]);
+                    if !f(&self.obstacles[i as usize]) {
+                        return;
+                    }
                 }
             }
         }
@@ -109,6 +119,19 @@ impl ObstacleIndex {
     /// index's reach; `reach` when no obstacle is that near.
     pub fn clearance(&self, p: [f64; 2]) -> f64 {
         self.segment_clearance(p, p)
+    }
+
+    /// Whether the segment a-b keeps at least `need` from every obstacle's edge (`need` at
+    /// most the reach); stops at the first obstacle that is nearer.
+    pub fn segment_keeps(&self, a: [f64; 2], b: [f64; 2], need: f64) -> bool {
+        let lo = [a[0].min(b[0]), a[1].min(b[1])];
+        let hi = [a[0].max(b[0]), a[1].max(b[1])];
+        let mut ok = true;
+        self.near_while(lo, hi, |o| {
+            ok = point_segment_distance(o.centre, a, b) - o.radius_m >= need;
+            ok
+        });
+        ok
     }
 
     /// Least distance from the segment a-b to an obstacle's edge [m], exact up to the reach.
@@ -132,7 +155,10 @@ pub fn point_segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     } else {
         0.0
     };
-    (p[0] - a[0] - u * dx).hypot(p[1] - a[1] - u * dy)
+    let (ex, ey) = (p[0] - a[0] - u * dx, p[1] - a[1] - u * dy);
+    // sqrt of the sum, not hypot: hypot guards against overflow at a large cost, and wall
+    // coordinates are metres.
+    (ex * ex + ey * ey).sqrt()
 }
 
 #[cfg(test)]
@@ -165,6 +191,9 @@ mod tests {
                 .map(|o| point_segment_distance(o.centre, a, b) - o.radius_m)
                 .fold(reach, f64::min);
             assert!((index.segment_clearance(a, b) - scan).abs() < 1e-12);
+            for need in [0.0, 0.1, 0.5] {
+                assert_eq!(index.segment_keeps(a, b, need), scan >= need);
+            }
         }
     }
 }

@@ -14,7 +14,7 @@ const COST_UNIT_M: f64 = 1e-4;
 /// cost this many times their length.
 const SOFT_FACTOR: f64 = 3.0;
 /// The longest primitive, in cells along each axis.
-const MAX_STEP: i32 = 6;
+const MAX_STEP: i32 = 5;
 
 /// Which way the drone moves along a lattice path.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -47,6 +47,8 @@ pub struct Lattice {
     flags: Vec<u8>,
     up: Vec<Primitive>,
     cusp_cost: u32,
+    /// sin of the cone's half-angle (for the search's heuristic).
+    sin_cone: f64,
 }
 
 /// Costs from the start, and the tree that gives the paths.
@@ -61,6 +63,8 @@ const NONE: u32 = u32::MAX;
 const BLOCKED: u8 = 1;
 /// A cell inside the wanted clearance.
 const SOFT: u8 = 2;
+/// Around the start, margin cells no closer than the start may be crossed [m].
+const START_RELIEF_M: f64 = 0.25;
 
 fn gcd(a: i32, b: i32) -> i32 {
     if b == 0 {
@@ -84,7 +88,6 @@ impl Lattice {
         hard_m: f64,
         soft_m: f64,
         cusp_cost_m: f64,
-        start: [f64; 2],
     ) -> Self {
         let cols = (((hi[0] - lo[0]) / h).ceil() as usize).max(1) + 1;
         let rows = (((hi[1] - lo[1]) / h).ceil() as usize).max(1) + 1;
@@ -122,15 +125,11 @@ impl Lattice {
                 });
             }
         }
-        // Around the start, cells closer than the margin may be crossed if they are no
-        // closer than the start itself (a drone stalled on the margin can leave it).
-        let start_clear = index.clearance(start);
-        let flags = (0..cols * rows)
-            .map(|k| {
-                let d = f64::from(clear[k]);
-                let p = [lo[0] + (k % cols) as f64 * h, lo[1] + (k / cols) as f64 * h];
-                let near_start = (p[0] - start[0]).hypot(p[1] - start[1]) < 0.25;
-                if d < hard_m && !(near_start && d >= start_clear - 1e-3) {
+        let flags = clear
+            .iter()
+            .map(|&d| {
+                let d = f64::from(d);
+                if d < hard_m {
                     BLOCKED
                 } else if d < soft_m {
                     SOFT
@@ -148,6 +147,7 @@ impl Lattice {
             flags,
             up,
             cusp_cost: (cusp_cost_m / COST_UNIT_M).round() as u32,
+            sin_cone: (tan_cone / (1.0 + tan_cone * tan_cone).sqrt()).max(1e-6),
         }
     }
 
@@ -180,8 +180,18 @@ impl Lattice {
         f64::from(self.clear[cell])
     }
 
-    fn blocked(&self, cell: usize) -> bool {
-        self.flags[cell] == BLOCKED
+    /// Blocked for a search from `start`: inside the margin, except near the start at no
+    /// less clearance than the start's own (a drone stalled on the margin can leave it).
+    fn blocked(&self, cell: usize, start: usize) -> bool {
+        if self.flags[cell] != BLOCKED {
+            return false;
+        }
+        let (dc, dr) = (
+            (cell % self.cols).abs_diff(start % self.cols),
+            (cell / self.cols).abs_diff(start / self.cols),
+        );
+        let near = ((dc * dc + dr * dr) as f64).sqrt() * self.h < START_RELIEF_M;
+        !(near && self.clear[cell] >= self.clear[start] - 1e-3)
     }
 
     /// A* from `start` over (cell, sense), both senses free at the start, towards `goal`
@@ -195,9 +205,15 @@ impl Lattice {
         let mut settled = vec![false; n];
         let mut heap = BinaryHeap::new();
         let g = self.centre(goal);
+        // The cone's own distance: a path that moves dy sideways inside a cone of half-angle
+        // theta is at least |dy| / sin(theta) long, and at least as long as the straight line.
+        // It is a norm (its unit ball is the disc cut to |dy| <= sin(theta)), no move costs
+        // less than the norm of its step, so the heuristic is consistent.
         let heuristic = |cell: usize| {
             let p = self.centre(cell);
-            ((p[0] - g[0]).hypot(p[1] - g[1]) / COST_UNIT_M) as u32
+            let (dy, dz) = (p[0] - g[0], p[1] - g[1]);
+            let d = (dy * dy + dz * dz).sqrt().max(dy.abs() / self.sin_cone);
+            (d / COST_UNIT_M) as u32
         };
         for s in 0..2 {
             dist[start * 2 + s] = 0;
@@ -234,7 +250,7 @@ impl Lattice {
                 for &(oc, or) in &m.cells {
                     let k = ((r + flip * or) * cols + (c + oc)) as usize;
                     match self.flags[k] {
-                        BLOCKED => continue 'moves,
+                        BLOCKED if self.blocked(k, start) => continue 'moves,
                         SOFT => soft = true,
                         _ => {}
                     }
@@ -289,7 +305,7 @@ impl Lattice {
                     continue;
                 }
                 let k = (nr * cols + nc) as usize;
-                if !seen[k] && !self.blocked(k) {
+                if !seen[k] && !self.blocked(k, from) {
                     seen[k] = true;
                     queue.push_back(k);
                 }

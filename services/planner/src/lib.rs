@@ -112,6 +112,9 @@ const SAMPLE_S: f64 = 0.05;
 const SPEED_FRACTION: f64 = 0.9;
 /// The lattice covers the start, the goal and the target between, and this much around [m].
 const PAD_M: f64 = 1.0;
+/// A leg replaces at most this many lattice steps (so the shortening's cost does not grow
+/// with the square of the path).
+const SHORTCUT_REACH: usize = 80;
 /// At most this many cells; beyond, the cell grows.
 const MAX_CELLS: usize = 400_000;
 
@@ -137,7 +140,8 @@ impl<'a> Geometry<'a> {
             tan_cone: cone.tan(),
             margin,
             soft,
-            index: ObstacleIndex::new(&params.obstacles, soft + 1.0),
+            // Every question asked of it compares against at most `soft`.
+            index: ObstacleIndex::new(&params.obstacles, soft + 0.1),
         }
     }
 
@@ -226,10 +230,11 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
         }
         _ => vec![(start.t, start.position)],
     };
+    let lattice = lattice_for(&ctx, &departures);
     let mut best: Option<Candidate> = None;
     let mut verdict = None;
     for (t_dep, dep) in departures {
-        match candidate(&ctx, t_dep, dep) {
+        match candidate(&ctx, &lattice, t_dep, dep) {
             Ok(c) => {
                 if best.as_ref().is_none_or(|b| c.better_than(b)) {
                     best = Some(c);
@@ -329,13 +334,18 @@ impl Candidate {
     }
 }
 
-/// The lattice from `dep` at `t_dep`, and the legs to the earliest point of the target's
-/// final stretch that they reach before the target does (or to the goal, late).
-fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, Unreachable> {
+/// The lattice over what plans from `departures` can touch: the departures, the goal and the
+/// target after the earliest departure, with [`PAD_M`] around, grown once to hold every
+/// obstacle that reaches into it.
+fn lattice_for(ctx: &Context<'_>, departures: &[(f64, [f64; 2])]) -> Lattice {
     let (g, follow, times, goal) = (ctx.g, ctx.follow, ctx.times, ctx.goal);
-    let mut lo = [dep[0].min(goal[0]), dep[1].min(goal[1])];
-    let mut hi = [dep[0].max(goal[0]), dep[1].max(goal[1])];
-    for &t in times.iter().filter(|&&t| t >= t_dep) {
+    let t_first = departures.iter().map(|d| d.0).fold(f64::INFINITY, f64::min);
+    let (mut lo, mut hi) = (goal, goal);
+    for &(_, p) in departures {
+        lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+        hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+    }
+    for &t in times.iter().filter(|&&t| t >= t_first) {
         let s = follow.target(t);
         lo = [lo[0].min(s.p.x), lo[1].min(s.p.y)];
         hi = [hi[0].max(s.p.x), hi[1].max(s.p.y)];
@@ -361,7 +371,7 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
     while ((hi[0] - lo[0]) / h) * ((hi[1] - lo[1]) / h) > MAX_CELLS as f64 {
         h *= 1.5;
     }
-    let lattice = Lattice::new(
+    Lattice::new(
         &g.index,
         lo,
         hi,
@@ -370,14 +380,24 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
         g.margin,
         g.soft,
         g.planner.cusp_cost_m,
-        dep,
-    );
+    )
+}
+
+/// The search from `dep` at `t_dep`, and the legs to the earliest point of the target's
+/// final stretch that they reach before the target does (or to the goal, late).
+fn candidate(
+    ctx: &Context<'_>,
+    lattice: &Lattice,
+    t_dep: f64,
+    dep: [f64; 2],
+) -> Result<Candidate, Unreachable> {
+    let (g, follow, times, goal) = (ctx.g, ctx.follow, ctx.times, ctx.goal);
     let (Some(dep_cell), Some(goal_cell)) = (lattice.cell_of(dep), lattice.cell_of(goal)) else {
         return Err(Unreachable::Enclosed);
     };
     let field = lattice.search(dep_cell, goal_cell);
     // The goal's cell, or a reachable neighbour when the grid cell sits in the margin.
-    let Some(goal_node) = reachable_near(&lattice, &field, goal) else {
+    let Some(goal_node) = reachable_near(lattice, &field, goal) else {
         return Err(if lattice.connected(dep_cell, goal_cell) {
             Unreachable::NoGripPath
         } else {
@@ -392,7 +412,7 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
         let s = follow.target(t_join);
         let join = [s.p.x, s.p.y];
         let next_k = |t: f64| times.partition_point(|&x| x < t).max(k + 5);
-        let Some(cell) = reachable_near(&lattice, &field, join) else {
+        let Some(cell) = reachable_near(lattice, &field, join) else {
             k += 5;
             continue;
         };
@@ -403,7 +423,7 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
             continue;
         }
         tried += 1;
-        if let Some(legs) = legs_to(g, &lattice, &field, cell) {
+        if let Some(legs) = legs_to(g, lattice, &field, cell) {
             let duration = legs_duration(g, &legs);
             if t_dep + duration <= t_join {
                 return Ok(Candidate {
@@ -419,7 +439,9 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
             k += 5;
         }
     }
-    let legs = legs_to(g, &lattice, &field, goal_node).ok_or(Unreachable::NoGripPath)?;
+    let legs = approach(g, lattice, dep_cell, dep, goal)
+        .or_else(|| legs_to(g, lattice, &field, goal_node))
+        .ok_or(Unreachable::NoGripPath)?;
     let arrival = t_dep + legs_duration(g, &legs);
     Ok(Candidate {
         t_dep,
@@ -428,6 +450,51 @@ fn candidate(ctx: &Context<'_>, t_dep: f64, dep: [f64; 2]) -> Result<Candidate, 
         on_time: arrival <= ctx.goal_time_s && ctx.tail < times.len(),
         legs,
     })
+}
+
+/// Length of the straight, vertical last leg into a goal the legs drive to [m]: the drone's
+/// sideways error settles along it (a goal beside the drone cannot be driven to directly).
+const APPROACH_M: f64 = 0.4;
+
+/// Legs to the goal that end with a straight vertical leg of [`APPROACH_M`] into it, from
+/// below (forwards) or from above (backwards), the side the drone is on first; `None` if
+/// neither staging point is reachable or its last leg would not keep the clearance.
+fn approach(
+    g: &Geometry<'_>,
+    lattice: &Lattice,
+    dep_cell: usize,
+    dep: [f64; 2],
+    goal: [f64; 2],
+) -> Option<Vec<Leg>> {
+    let goal_cell = lattice.cell_of(goal)?;
+    let end = lattice.centre(goal_cell);
+    let sides = if dep[1] <= goal[1] {
+        [-1.0, 1.0]
+    } else {
+        [1.0, -1.0]
+    };
+    for side in sides {
+        let stage = lattice.cell_of([end[0], end[1] + side * APPROACH_M])?;
+        let from = lattice.centre(stage);
+        if !g
+            .index
+            .segment_keeps(from, end, g.soft.min(g.index.clearance(end)) - 1e-6)
+        {
+            continue;
+        }
+        let field = lattice.search(dep_cell, stage);
+        let Some(mut legs) = legs_to(g, lattice, &field, stage) else {
+            continue;
+        };
+        let sense = if side < 0.0 { Sense::Up } else { Sense::Down };
+        legs.push(Leg {
+            from,
+            to: end,
+            sense,
+        });
+        return Some(merge(legs));
+    }
+    None
 }
 
 /// One straight leg of a plan.
@@ -577,15 +644,20 @@ fn legs_to(
         let clear: Vec<f64> = pts.iter().map(|&p| g.index.clearance(p)).collect();
         let mut i = 0;
         while i + 1 < pts.len() {
-            let mut best = i + 1;
-            let mut floor = clear[i].min(clear[i + 1]);
-            for j in i + 2..pts.len() {
-                floor = floor.min(clear[j]);
-                let need = wanted.min(floor).max(g.margin.min(floor)) - 1e-6;
-                if g.in_cone(pts[i], pts[j]) && g.index.segment_clearance(pts[i], pts[j]) >= need {
-                    best = j;
-                }
+            // The clearance a leg from i to j must keep: what the lattice path kept between.
+            let end = pts.len().min(i + 2 + SHORTCUT_REACH);
+            let mut floor = vec![clear[i]; end - i];
+            for j in i + 1..end {
+                floor[j - i] = floor[j - i - 1].min(clear[j]);
             }
+            // The farthest point a straight leg reaches, looking from the far end back.
+            let best = (i + 2..end)
+                .rev()
+                .find(|&j| {
+                    let need = wanted.min(floor[j - i]) - 1e-6;
+                    g.in_cone(pts[i], pts[j]) && g.index.segment_keeps(pts[i], pts[j], need)
+                })
+                .unwrap_or(i + 1);
             legs.push(Leg {
                 from: pts[i],
                 to: pts[best],
@@ -594,9 +666,16 @@ fn legs_to(
             i = best;
         }
     }
-    // Consecutive legs of one sense in one direction are one leg.
+    Some(merge(legs))
+}
+
+/// Consecutive legs of one sense in one direction are one leg; legs of no length go.
+fn merge(legs: Vec<Leg>) -> Vec<Leg> {
     let mut merged: Vec<Leg> = Vec::new();
     for leg in legs {
+        if leg.length() < 1e-9 {
+            continue;
+        }
         if let Some(last) = merged.last_mut() {
             let (a, b) = (
                 [last.to[0] - last.from[0], last.to[1] - last.from[1]],
@@ -611,7 +690,7 @@ fn legs_to(
         }
         merged.push(leg);
     }
-    Some(merged)
+    merged
 }
 
 fn dedup(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
