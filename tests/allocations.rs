@@ -103,3 +103,35 @@ fn joint_ticks_allocate_only_clarabels_one_per_solve() {
     );
     assert_eq!(plant, 0);
 }
+
+#[test]
+fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
+    // The planner plans on its own thread (and may allocate there); the ticks that ask for a
+    // plan, adopt it and follow it allocate nothing of ours. The counter is per thread.
+    let s = common::load("switchback.toml");
+    assert!(s.controller.planner.enabled);
+    let mut pilot = gecko_planner::Pilot::new(
+        s.controller.clone(),
+        s.goal_time_s(),
+        gecko_planner::pilot::PlanWait::Deterministic,
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let mut plant = Plant::new(s.plant, s.initial);
+    let dt = s.controller.dt_s;
+    let mut solves = 0;
+    for k in 0..20_000u32 {
+        let x = plant.state().measure();
+        let before = allocations();
+        let cmd = pilot.step(f64::from(k) * dt, &x);
+        let solved = u64::from(cmd.qp_iterations > 0);
+        assert_eq!(
+            allocations() - before,
+            solved,
+            "tick {k}: allocations beyond Clarabel's own"
+        );
+        solves += solved;
+        assert!(!plant.step(cmd.thrust_n, cmd.torque_nm).detached);
+    }
+    assert!(pilot.report().adopted >= 1, "the plan was adopted");
+    assert!(solves > 0);
+}

@@ -54,18 +54,20 @@ fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"))
 }
 
-#[test]
-fn lockstep_run_gives_the_same_trajectory_as_sim() {
-    let dir = scratch("lockstep");
-    let config = common::config_path("paper.toml");
+/// Runs `config` with `gecko sim` and `gecko run --lockstep` (with `extra` arguments on both)
+/// and asserts the traces agree to 1e-9 row by row. Returns the scratch directory.
+fn lockstep_matches_sim(name: &str, config: &str, extra: &[&str]) -> (common::Scratch, String) {
+    let dir = scratch(name);
+    let config = common::config_path(config);
     run_ok(
         gecko()
             .args(["sim", "--no-plots", "--config"])
             .arg(&config)
+            .args(extra)
             .arg("--out")
             .arg(dir.join("sim")),
     );
-    let p = prefix("lockstep");
+    let p = prefix(name);
     run_ok(
         gecko()
             .args([
@@ -77,6 +79,7 @@ fn lockstep_run_gives_the_same_trajectory_as_sim() {
                 "--config",
             ])
             .arg(&config)
+            .args(extra)
             .arg("--out")
             .arg(dir.join("run")),
     );
@@ -93,6 +96,23 @@ fn lockstep_run_gives_the_same_trajectory_as_sim() {
         .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
         .fold(0.0, f64::max);
     assert!(worst <= 1e-9, "largest state difference {worst}");
+    (dir, p)
+}
+
+#[test]
+fn lockstep_run_with_the_planner_gives_the_same_trajectory_as_sim() {
+    // The plan is made on the controller's worker thread and adopted at a fixed tick: the
+    // process run is as deterministic as the in-process one (switchbacks, reversals).
+    let (dir, _p) = lockstep_matches_sim("planned", "switchback.toml", &[]);
+    let (sim, run) = (summary(&dir.join("sim")), summary(&dir.join("run")));
+    assert_eq!(sim["goal_reached"], true, "{sim}");
+    assert_eq!(run["goal_reached"], true, "{run}");
+    assert_eq!(run["planner"], true);
+}
+
+#[test]
+fn lockstep_run_gives_the_same_trajectory_as_sim() {
+    let (dir, p) = lockstep_matches_sim("lockstep", "paper.toml", &[]);
     let s = summary(&dir.join("run"));
     for key in ["state_to_command_us", "command_ipc_us", "tick_lateness_us"] {
         for q in ["p50", "p99", "p999", "max"] {

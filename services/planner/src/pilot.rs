@@ -272,7 +272,15 @@ impl Pilot {
             return;
         }
         let got = match self.wait {
-            PlanWait::Deterministic => w.plans.recv().ok(),
+            // Polled, not a blocking recv: a blocking receive registers this thread with the
+            // channel, which allocates; the tick allocates nothing of ours.
+            PlanWait::Deterministic => loop {
+                match w.plans.try_recv() {
+                    Ok(p) => break Some(p),
+                    Err(TryRecvError::Empty) => std::thread::yield_now(),
+                    Err(TryRecvError::Disconnected) => break None,
+                }
+            },
             PlanWait::Never => match w.plans.try_recv() {
                 Ok(p) => Some(p),
                 Err(TryRecvError::Empty) => return,
