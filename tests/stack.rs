@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -54,11 +54,16 @@ fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// Runs `config` with `gecko sim` and `gecko run --lockstep` (with `extra` arguments on both)
-/// and asserts the traces agree to 1e-9 row by row. Returns the scratch directory.
-fn lockstep_matches_sim(name: &str, config: &str, extra: &[&str]) -> (common::Scratch, String) {
+/// Runs `config` (a path) with `gecko sim` and `gecko run --lockstep` (with `extra`
+/// arguments on both) and asserts the traces agree to 1e-9 row by row, `rows` of them.
+/// Returns the scratch directory and the prefix.
+fn lockstep_matches_sim(
+    name: &str,
+    config: &Path,
+    extra: &[&str],
+    rows: Option<usize>,
+) -> (common::Scratch, String) {
     let dir = scratch(name);
-    let config = common::config_path(config);
     run_ok(
         gecko()
             .args(["sim", "--no-plots", "--config"])
@@ -87,7 +92,9 @@ fn lockstep_matches_sim(name: &str, config: &str, extra: &[&str]) -> (common::Sc
         read_trace(&dir.join("sim/trace.csv")),
         read_trace(&dir.join("run/trace.csv")),
     );
-    assert_eq!(sim.len(), 20_000);
+    if let Some(n) = rows {
+        assert_eq!(sim.len(), n);
+    }
     assert_eq!(run.len(), sim.len(), "every step recorded");
     // Columns: t, y, z, yd, zd, y', z', beta, gamma, beta', gamma', V, slide speed.
     let worst = sim
@@ -103,7 +110,8 @@ fn lockstep_matches_sim(name: &str, config: &str, extra: &[&str]) -> (common::Sc
 fn lockstep_run_with_the_planner_gives_the_same_trajectory_as_sim() {
     // The plan is made on the controller's worker thread and adopted at a fixed tick: the
     // process run is as deterministic as the in-process one (switchbacks, reversals).
-    let (dir, _p) = lockstep_matches_sim("planned", "switchback.toml", &[]);
+    let config = common::config_path("switchback.toml");
+    let (dir, _p) = lockstep_matches_sim("planned", &config, &[], Some(20_000));
     let (sim, run) = (summary(&dir.join("sim")), summary(&dir.join("run")));
     assert_eq!(sim["goal_reached"], true, "{sim}");
     assert_eq!(run["goal_reached"], true, "{run}");
@@ -111,8 +119,25 @@ fn lockstep_run_with_the_planner_gives_the_same_trajectory_as_sim() {
 }
 
 #[test]
+fn a_run_goes_on_past_its_duration_until_the_goal_and_stops_there() {
+    // sim.duration_s = 10, the goal is reached at about 11.2 s: both the in-process run and
+    // the processes go on to it and end on the same step.
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/late-goal.toml");
+    let (dir, _p) = lockstep_matches_sim("late", &config, &[], None);
+    let s = summary(&dir.join("run"));
+    assert_eq!(s["goal_reached"], true, "{s}");
+    let t = s["duration_s"].as_f64().unwrap_or(0.0);
+    assert!(t > 10.5 && t < 20.0, "ran {t} s");
+}
+
+#[test]
 fn lockstep_run_gives_the_same_trajectory_as_sim() {
-    let (dir, p) = lockstep_matches_sim("lockstep", "paper.toml", &[]);
+    let (dir, p) = lockstep_matches_sim(
+        "lockstep",
+        &common::config_path("paper.toml"),
+        &[],
+        Some(20_000),
+    );
     let s = summary(&dir.join("run"));
     for key in ["state_to_command_us", "command_ipc_us", "tick_lateness_us"] {
         for q in ["p50", "p99", "p999", "max"] {

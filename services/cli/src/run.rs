@@ -93,7 +93,16 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
         extra.extend(["--planner", p]);
     }
     let mut controller = spawn(&exe, "controller", args, &extra)?;
-    let mut plant = spawn(&exe, "plant", args, &[])?;
+    // The plant may go on past the duration (sim.goal_time_factor); the recorder stops the
+    // stack once the goal is reached after it, and `trace` cuts the run where `gecko sim`
+    // would have ended it.
+    let longest = format!("{}", scenario.duration_s * scenario.goal_time_factor);
+    let mut plant = spawn(&exe, "plant", args, &["--duration-s", &longest])?;
+    let (goal, _) = gecko_sim::goal_of(scenario);
+    let ticks = (scenario.duration_s / scenario.controller.dt_s).round() as u64;
+    let at_goal = |s: &StateSample| {
+        s.seq >= ticks && (s.y - goal[0]).hypot(s.z - goal[1]) <= scenario.goal_tolerance_m
+    };
     let expected = (scenario.duration_s / scenario.controller.dt_s).round() as usize;
     let mut rec = Recording {
         states: Vec::with_capacity(expected + 1),
@@ -125,6 +134,9 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
             interrupted = true;
             eprintln!();
             tracing::warn!("interrupted: stopping the stack");
+            break;
+        }
+        if rec.states.last().is_some_and(at_goal) {
             break;
         }
         if let Some(status) = plant.try_wait()? {
@@ -259,6 +271,16 @@ pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
             gecko_sim::trace::target_at(scenario, time),
             p,
         ));
+    }
+    // Where `gecko sim` ends the run: after the first step from the duration's last on
+    // that starts at the goal.
+    let (goal, _) = gecko_sim::goal_of(scenario);
+    let ticks = (scenario.duration_s / dt).round() as usize;
+    if let Some(end) = rows.iter().position(|r| {
+        (r.t / dt).round() as usize + 1 >= ticks
+            && (r.state.y - goal[0]).hypot(r.state.z - goal[1]) <= scenario.goal_tolerance_m
+    }) {
+        rows.truncate(end + 1);
     }
     rows
 }
