@@ -67,7 +67,7 @@ fn lockstep_matches_sim(
     run_ok(
         gecko()
             .args(["sim", "--no-plots", "--config"])
-            .arg(&config)
+            .arg(config)
             .args(extra)
             .arg("--out")
             .arg(dir.join("sim")),
@@ -83,7 +83,7 @@ fn lockstep_matches_sim(
                 &p,
                 "--config",
             ])
-            .arg(&config)
+            .arg(config)
             .args(extra)
             .arg("--out")
             .arg(dir.join("run")),
