@@ -112,6 +112,38 @@ fn bad_configs_give_errors_that_name_the_key_and_the_file() {
             "filter.joint.braking_reserve_m_s2",
         ),
         ("duration_s = 20.0", "duration_s = -1.0", "sim.duration_s"),
+        // The planner's table and the goal's keys.
+        (
+            "enabled = false",
+            "enabled = true\nspeed_m_s = 0.5",
+            "planner.speed_m_s",
+        ),
+        (
+            "enabled = false",
+            "enabled = true\ncone_fraction = 1.5",
+            "planner.cone_fraction",
+        ),
+        (
+            "enabled = false",
+            "enabled = true\nresolution_m = 0.0",
+            "planner.resolution_m",
+        ),
+        (
+            "enabled = false",
+            "enabled = true\nclearance_m = -0.1",
+            "planner.clearance_m",
+        ),
+        ("enabled = false", "enabled = true\nstall = 1.0", "stall"),
+        (
+            "duration_s = 20.0",
+            "duration_s = 20.0\ngoal_time_factor = 0.5",
+            "sim.goal_time_factor",
+        ),
+        (
+            "duration_s = 20.0",
+            "duration_s = 20.0\ngoal_tolerance_m = 0.0",
+            "sim.goal_tolerance_m",
+        ),
         // Unknown keys, at the top and in a table: the parser names them.
         (
             "name = \"paper\"",
