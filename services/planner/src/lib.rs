@@ -711,6 +711,12 @@ mod tests {
     use super::*;
     use gecko_control::{Obstacle, Trajectory};
 
+    /// At rest at the origin at t = 0.
+    const ORIGIN: Start = Start {
+        position: [0.0, 0.0],
+        t: 0.0,
+    };
+
     fn params(obstacles: Vec<Obstacle>, trajectory: Trajectory) -> ControllerParams {
         let mut p = ControllerParams::paper_corrected();
         p.planner.enabled = true;
@@ -769,14 +775,7 @@ mod tests {
             vec![ob(-0.2, 1.0, 0.5)],
             ControllerParams::paper_corrected().trajectory,
         );
-        let plan = plan(
-            &p,
-            Start {
-                position: [0.0, 0.0],
-                t: 0.0,
-            },
-            19.0,
-        );
+        let plan = plan(&p, ORIGIN, 19.0);
         assert!(plan.reachable() && plan.on_time, "{plan:?}");
         assert!(plan.legs >= 1);
         check(&p, &plan, 19.0);
@@ -785,14 +784,7 @@ mod tests {
     #[test]
     fn a_free_target_is_followed_as_it_is() {
         let p = params(vec![], ControllerParams::paper_corrected().trajectory);
-        let plan = plan(
-            &p,
-            Start {
-                position: [0.0, 0.0],
-                t: 0.0,
-            },
-            19.0,
-        );
+        let plan = plan(&p, ORIGIN, 19.0);
         assert_eq!(plan.legs, 0);
         assert!(plan.on_time && plan.reachable());
         assert_eq!(plan.reference.pieces(), &[Piece::Follow { t0: 0.0 }]);
@@ -805,14 +797,7 @@ mod tests {
                 vec![ob(goal[0] * 0.5, goal[1] * 0.5 + 0.1, 0.15)],
                 to(&[[0.0, 0.0], goal]),
             );
-            let plan = plan(
-                &p,
-                Start {
-                    position: [0.0, 0.0],
-                    t: 0.0,
-                },
-                15.0,
-            );
+            let plan = plan(&p, ORIGIN, 15.0);
             assert!(plan.reachable(), "goal {goal:?}: {:?}", plan.unreachable);
             assert!(
                 !plan.on_time,
@@ -850,14 +835,7 @@ mod tests {
                 }
             }
             let p = params(obstacles, to(&[[0.0, 0.0], goal]));
-            let plan = plan(
-                &p,
-                Start {
-                    position: [0.0, 0.0],
-                    t: 0.0,
-                },
-                20.0,
-            );
+            let plan = plan(&p, ORIGIN, 20.0);
             if plan.reachable() {
                 reachable += 1;
                 check(&p, &plan, 20.0);
@@ -868,10 +846,7 @@ mod tests {
 
     #[test]
     fn each_unreachable_reason_is_found() {
-        let start = Start {
-            position: [0.0, 0.0],
-            t: 0.0,
-        };
+        let start = ORIGIN;
         // The goal inside an obstacle's margin.
         let p = params(vec![ob(0.0, 2.0, 0.3)], to(&[[0.0, 0.0], [0.0, 1.71]]));
         assert_eq!(
