@@ -124,6 +124,26 @@ pub fn write_failures(file: &Path, title: &str, records: &[Record]) -> Result<()
                 .label(format!("{} ({n})", class.name()))
                 .legend(move |(x, y)| Circle::new((x + 8, y), 5, c.filled()));
         }
+        // Every stall (reachable, goal not reached), whatever its class: a ring on top.
+        let stalls: Vec<(f64, f64)> = records
+            .iter()
+            .filter(|r| r.outcome.stalled)
+            .map(|r| (panel.at)(r))
+            .filter(|p| p.0.is_finite() && p.1.is_finite())
+            .collect();
+        if !stalls.is_empty() {
+            let ring = RGBColor(200, 0, 120);
+            let n = stalls.len();
+            chart
+                .draw_series(
+                    stalls
+                        .into_iter()
+                        .map(|p| Circle::new(p, 8, ring.stroke_width(2))),
+                )
+                .map_err(|e| draw_err(file, e))?
+                .label(format!("stalled, any class ({n})"))
+                .legend(move |(x, y)| Circle::new((x + 8, y), 6, ring.stroke_width(2)));
+        }
         chart
             .configure_series_labels()
             .position(SeriesLabelPosition::UpperRight)
