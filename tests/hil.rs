@@ -140,6 +140,24 @@ fn hil_over_udp_passes_the_safety_checks() {
 }
 
 #[test]
+fn hil_with_the_planner_detours_over_mavlink_and_reaches_the_goal() {
+    // The planner runs in the real-time controller process (its worker thread): the paper's
+    // scenario over UDP passes the obstacle with room and ends at the goal.
+    let dir = scratch("planner");
+    let (s, o) = hil(
+        &udp_config(&dir, 20.0),
+        &dir.join("out"),
+        &["--planner", "on"],
+    );
+    assert_safe(&s, &o);
+    assert_eq!(s["planner"], true, "{s}");
+    assert_eq!(s["goal_reached"], true, "{s}");
+    // Without the planner the filter skims its 2 cm margin (+0.026 m^2); the detour keeps
+    // about 7 cm (+0.07 m^2). A generous bound: the real-time run jitters.
+    assert!(s["min_h_obst"].as_f64().unwrap() > 0.04, "{s}");
+}
+
+#[test]
 fn hil_over_a_serial_pty_at_921600_baud_passes_the_safety_checks() {
     let dir = scratch("serial");
     let pty = dir.join("ttyAP");
