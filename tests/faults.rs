@@ -787,6 +787,11 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
     let text = std::fs::read_to_string(common::config_path("paper.toml")).unwrap_or_default();
     assert!(text.contains("max_iter = 50"));
     let config = dir.join("qp-fails.toml");
+    // The run ends at the duration, goal or not, to compare with the 20 s in-process run.
+    let text = text.replace(
+        "duration_s = 20.0",
+        "duration_s = 20.0\ngoal_time_factor = 1.0",
+    );
     std::fs::write(&config, text.replace("max_iter = 50", "max_iter = 1"))
         .unwrap_or_else(|e| panic!("{e}"));
     let p = format!("gecko-test-{}-qp", std::process::id());
@@ -807,7 +812,7 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
     let trace = std::fs::read_to_string(dir.join("trace.csv")).unwrap_or_default();
     let in_trace = trace
         .lines()
-        .filter(|l| l.ends_with(",solver_fallback"))
+        .filter(|l| l.contains(",solver_fallback,"))
         .count() as u64;
     assert_eq!(in_trace, fallbacks, "fallback ticks through the stack");
     assert!(

@@ -733,7 +733,17 @@ impl Scenario {
             },
             initial,
             duration_s: c.positive("sim.duration_s", rs.duration_s)?,
-            goal_time_factor: c.within("sim.goal_time_factor", rs.goal_time_factor, 1.0, 100.0)?,
+            goal_time_factor: {
+                let f = c.finite("sim.goal_time_factor", rs.goal_time_factor)?;
+                if !(1.0..=100.0).contains(&f) {
+                    return Err(c.fail(
+                        "sim.goal_time_factor",
+                        f,
+                        "must be in [1, 100] (1: the run ends at sim.duration_s, goal or not)",
+                    ));
+                }
+                f
+            },
             goal_tolerance_m: c.positive("sim.goal_tolerance_m", rs.goal_tolerance_m)?,
             divergence: DivergenceLimits {
                 max_speed_m_s: c.positive("sim.max_speed_m_s", rs.max_speed_m_s)?,
