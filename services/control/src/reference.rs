@@ -339,11 +339,6 @@ impl Reference {
             }
         }
     }
-
-    /// When the last piece starts (after it the reference follows or holds) [s].
-    pub fn last_start_s(&self) -> f64 {
-        self.pieces.last().map_or(0.0, Piece::t0)
-    }
 }
 
 #[cfg(test)]

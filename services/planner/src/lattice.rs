@@ -175,9 +175,9 @@ impl Lattice {
         ]
     }
 
-    /// The clearance the search saw at a cell [m].
-    pub fn clearance_at(&self, cell: usize) -> f64 {
-        f64::from(self.clear[cell])
+    /// The cell's side [m].
+    pub fn cell_m(&self) -> f64 {
+        self.h
     }
 
     /// Blocked for a search from `start`: inside the margin, except near the start at no

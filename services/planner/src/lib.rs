@@ -582,10 +582,7 @@ fn reachable_near(lattice: &Lattice, field: &lattice::Field, p: [f64; 2]) -> Opt
     let mut best: Option<(f64, usize)> = None;
     for dy in [-1.0, 0.0, 1.0] {
         for dz in [-1.0, 0.0, 1.0] {
-            let q = [
-                p[0] + dy * lattice_h(lattice),
-                p[1] + dz * lattice_h(lattice),
-            ];
+            let q = [p[0] + dy * lattice.cell_m(), p[1] + dz * lattice.cell_m()];
             if let Some(c) = lattice.cell_of(q) {
                 if let Some(cost) = field.cost_m(c) {
                     if best.is_none_or(|(b, _)| cost < b) {
@@ -596,12 +593,6 @@ fn reachable_near(lattice: &Lattice, field: &lattice::Field, p: [f64; 2]) -> Opt
         }
     }
     best.map(|(_, c)| c)
-}
-
-fn lattice_h(lattice: &Lattice) -> f64 {
-    let a = lattice.centre(0);
-    let b = lattice.centre(1);
-    (b[0] - a[0]).abs()
 }
 
 /// The lattice path to `cell`, shortened into
