@@ -1,4 +1,4 @@
-//! Issue 7's fault matrix, one test per row (the README's fault table lists them with the
+//! Issue 7's fault matrix, one test per row (docs/realtime.md's fault table lists them with the
 //! detection times these tests print; run with `-- --nocapture --test-threads 1` to see them):
 //!
 //! * bad state samples: a test publisher takes the plant's place and sends bad samples; the

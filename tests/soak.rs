@@ -1,4 +1,4 @@
-//! `gecko soak` for 30 s (the README's 10-minute figures come from
+//! `gecko soak` for 30 s (docs/realtime.md's 10-minute figures come from
 //! `gecko soak --minutes 10`): the stack runs the looping scenario, the report has every
 //! figure, memory does not grow after the warm-up; and a process dying fails the soak.
 
