@@ -20,10 +20,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_msgs::{
-    command_flags, make_node, node_kind, now_ns, publisher, subscriber, CommandSample,
-    HealthSample, StateSample, Subscriber, Topic, TruthSample,
-};
+use gecko_msgs::{command_flags, node_kind, CommandSample, StateSample, TruthSample};
+use gecko_runtime::{make_node, now_ns, publisher, subscriber, topic, Subscriber};
 
 /// The bound on every detection time here: the watchdogs trip at 5 ms, this machine (2 shared
 /// cores) has been seen to deschedule a process for up to 0.1 s; the times are printed.
@@ -32,14 +30,11 @@ const DETECTED_WITHIN_MS: f64 = 250.0;
 #[test]
 fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
     let p = format!("gecko-test-{}-faults", std::process::id());
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-test-faults").unwrap_or_else(|e| panic!("{e}"));
-    let states =
-        publisher::<StateSample>(&node, &p, Topic::State).unwrap_or_else(|e| panic!("{e}"));
-    let commands = subscriber::<CommandSample>(&node, &p, Topic::Command, 4096)
-        .unwrap_or_else(|e| panic!("{e}"));
-    let health =
-        subscriber::<HealthSample>(&node, &p, Topic::Health, 256).unwrap_or_else(|e| panic!("{e}"));
+    let states = publisher::<topic::State>(&node, &p).unwrap_or_else(|e| panic!("{e}"));
+    let commands = subscriber::<topic::Command>(&node, &p, 4096).unwrap_or_else(|e| panic!("{e}"));
+    let health = subscriber::<topic::Health>(&node, &p, 256).unwrap_or_else(|e| panic!("{e}"));
     let mut controller = Command::new(common::gecko_exe())
         .args(["controller", "--prefix", &p, "--config"])
         .arg(common::config_path("paper.toml"))
@@ -58,9 +53,7 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
         ..Default::default()
     };
     let send = |s: StateSample| {
-        if let Ok(l) = states.loan_uninit() {
-            let _ = l.write_payload(s).send();
-        }
+        let _ = states.publish(s);
     };
     // Collects commands for `d` while `feed` publishes one state per millisecond.
     let phase = |d: Duration, feed: &mut dyn FnMut() -> StateSample| -> Vec<CommandSample> {
@@ -70,7 +63,7 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
             send(feed());
             std::thread::sleep(Duration::from_millis(1));
             while let Ok(Some(c)) = commands.receive() {
-                got.push(*c.payload());
+                got.push(c.payload);
             }
         }
         got
@@ -180,11 +173,11 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
 }
 
 /// The highest `rejected` count that `node` reported in the health samples received so far.
-fn rejected_by(health: &Subscriber<HealthSample>, node: u8) -> u64 {
+fn rejected_by(health: &Subscriber<topic::Health>, node: u8) -> u64 {
     let mut rejected = 0;
     while let Ok(Some(h)) = health.receive() {
-        if h.payload().node == node {
-            rejected = rejected.max(h.payload().rejected);
+        if h.payload.node == node {
+            rejected = rejected.max(h.payload.rejected);
         }
     }
     rejected
@@ -225,9 +218,9 @@ fn signal(child: &Child, sig: nix::sys::signal::Signal) -> u64 {
 struct Observer {
     /// Kept alive for the subscribers.
     _node: Box<dyn std::any::Any>,
-    truth_sub: Subscriber<TruthSample>,
-    state_sub: Subscriber<StateSample>,
-    command_sub: Subscriber<CommandSample>,
+    truth_sub: Subscriber<topic::Truth>,
+    state_sub: Subscriber<topic::State>,
+    command_sub: Subscriber<topic::Command>,
     truths: Vec<TruthSample>,
     /// States in arrival order, with their arrival time.
     states: Vec<(StateSample, u64)>,
@@ -236,15 +229,15 @@ struct Observer {
 
 impl Observer {
     fn new(prefix: &str) -> Self {
-        gecko_msgs::quiet_iceoryx2();
+        gecko_runtime::quiet_iceoryx2();
         let node = make_node("gecko-test-observer").unwrap_or_else(|e| panic!("{e}"));
-        let big = gecko_msgs::ports::MAX_BUFFER;
+        let big = gecko_runtime::MAX_BUFFER;
         Observer {
-            truth_sub: subscriber(&node, prefix, Topic::Truth, big)
+            truth_sub: subscriber::<topic::Truth>(&node, prefix, big)
                 .unwrap_or_else(|e| panic!("{e}")),
-            state_sub: subscriber(&node, prefix, Topic::State, big)
+            state_sub: subscriber::<topic::State>(&node, prefix, big)
                 .unwrap_or_else(|e| panic!("{e}")),
-            command_sub: subscriber(&node, prefix, Topic::Command, big)
+            command_sub: subscriber::<topic::Command>(&node, prefix, big)
                 .unwrap_or_else(|e| panic!("{e}")),
             _node: Box::new(node),
             truths: Vec::new(),
@@ -255,13 +248,13 @@ impl Observer {
 
     fn drain(&mut self) {
         while let Ok(Some(t)) = self.truth_sub.receive() {
-            self.truths.push(*t.payload());
+            self.truths.push(t.payload);
         }
         while let Ok(Some(s)) = self.state_sub.receive() {
-            self.states.push((*s.payload(), now_ns()));
+            self.states.push((s.payload, now_ns()));
         }
         while let Ok(Some(c)) = self.command_sub.receive() {
-            self.commands.push(*c.payload());
+            self.commands.push(c.payload);
         }
     }
 
@@ -361,7 +354,7 @@ impl Drop for Stack {
                     nix::sys::signal::Signal::SIGCONT,
                 );
             }
-            gecko_msgs::process::terminate(c, Duration::from_secs(5));
+            gecko_runtime::process::terminate(c, Duration::from_secs(5));
         }
         // Then the fields drop: the scratch directory goes unless the test failed.
     }
@@ -520,7 +513,7 @@ struct PlantOnly(Child);
 
 impl Drop for PlantOnly {
     fn drop(&mut self) {
-        gecko_msgs::process::terminate(&mut self.0, Duration::from_secs(5));
+        gecko_runtime::process::terminate(&mut self.0, Duration::from_secs(5));
     }
 }
 
@@ -535,10 +528,8 @@ fn a_new_plant_does_not_apply_commands_that_answer_another_plants_states() {
     let prefix = format!("gecko-test-{}-foreign", std::process::id());
     let mut o = Observer::new(&prefix);
     let node = make_node("gecko-test-old-controller").unwrap_or_else(|e| panic!("{e}"));
-    let commands = publisher::<CommandSample>(&node, &prefix, Topic::Command)
-        .unwrap_or_else(|e| panic!("{e}"));
-    let health = subscriber::<HealthSample>(&node, &prefix, Topic::Health, 256)
-        .unwrap_or_else(|e| panic!("{e}"));
+    let commands = publisher::<topic::Command>(&node, &prefix).unwrap_or_else(|e| panic!("{e}"));
+    let health = subscriber::<topic::Health>(&node, &prefix, 256).unwrap_or_else(|e| panic!("{e}"));
     let mut seq = 0u64;
     let mut send = |state_seq: u64, state_stamp_ns: u64, pitch_torque: f64| {
         seq += 1;
@@ -552,9 +543,7 @@ fn a_new_plant_does_not_apply_commands_that_answer_another_plants_states() {
             flags: command_flags::FAILSAFE,
             ..Default::default()
         };
-        if let Ok(l) = commands.loan_uninit() {
-            let _ = l.write_payload(c).send();
-        }
+        let _ = commands.publish(c);
         seq
     };
     // The state of a plant that is gone (stamped before the new one starts).
@@ -634,7 +623,7 @@ fn with_state_delay(delay_us: u64) -> (Stack, u64) {
         plant, controller, ..
     } = &mut stack;
     for c in [plant, controller] {
-        gecko_msgs::process::terminate(c, Duration::from_secs(5));
+        gecko_runtime::process::terminate(c, Duration::from_secs(5));
     }
     stack.o.drain();
     assert!(ran, "delay {delay_us} us: the stack did not run 5 s");
@@ -1012,7 +1001,7 @@ fn services_of_another_user_are_a_clear_error_at_start_up() {
                 err.lines().last().unwrap_or_default()
             );
         }
-        gecko_msgs::process::terminate(&mut first, Duration::from_secs(5));
+        gecko_runtime::process::terminate(&mut first, Duration::from_secs(5));
         chmod(&dir, 0o755);
     }
 }

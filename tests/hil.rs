@@ -14,11 +14,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_bridge::codec::Encoder;
-use gecko_bridge::frames::WallFrame;
-use gecko_bridge::messages;
 use gecko_control::WallState;
-use gecko_msgs::{make_node, subscriber, LinkSample, StateSample, Topic};
+use gecko_mavlink::codec::Encoder;
+use gecko_mavlink::frames::WallFrame;
+use gecko_mavlink::messages;
+use gecko_msgs::LinkSample;
+use gecko_runtime::{make_node, subscriber, topic};
 
 fn exe(name: &str) -> PathBuf {
     common::gecko_exe().with_file_name(name)
@@ -292,8 +293,8 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
     .unwrap();
     let prefix = format!("gecko-hil-{}-bad", std::process::id());
     let node = make_node("hil-test").unwrap();
-    let states = subscriber::<StateSample>(&node, &prefix, Topic::State, 4096).unwrap();
-    let links = subscriber::<LinkSample>(&node, &prefix, Topic::Link, 4096).unwrap();
+    let states = subscriber::<topic::State>(&node, &prefix, 4096).unwrap();
+    let links = subscriber::<topic::Link>(&node, &prefix, 4096).unwrap();
     let mut bridge = Command::new(exe("gecko-bridge"))
         .arg("--config")
         .arg(&config)
@@ -364,14 +365,14 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
     std::thread::sleep(Duration::from_millis(300));
     let mut got = Vec::new();
     while let Some(s) = states.receive().unwrap() {
-        got.push(*s.payload());
+        got.push(s.payload);
     }
     let mut last = LinkSample::default();
     while let Some(l) = links.receive().unwrap() {
-        last = *l.payload();
+        last = l.payload;
     }
     assert!(bridge.try_wait().unwrap().is_none(), "the bridge died");
-    gecko_msgs::process::terminate(&mut bridge, Duration::from_secs(3));
+    gecko_runtime::process::terminate(&mut bridge, Duration::from_secs(3));
     // Nearly every good pair passed (the link comes up with the first heartbeat).
     assert!(
         got.len() as f64 >= 0.95 * sent_states.len() as f64,
@@ -436,7 +437,7 @@ fn the_bridge_speaks_sd_notify() {
     }
     // Every half period (50 ms) while the loop runs, however loaded the machine.
     assert!(pings >= 3, "{pings} pings");
-    gecko_msgs::process::terminate(&mut bridge, Duration::from_secs(3));
+    gecko_runtime::process::terminate(&mut bridge, Duration::from_secs(3));
 }
 
 /// `gecko check-config` gives the bridge's own start-up errors: a key file others can read.

@@ -4,7 +4,7 @@
 //!
 //! The test publishes commands of known thrust and torques on `<prefix>/command`; the peer
 //! decodes the bridge's SET_ACTUATOR_CONTROL_TARGET (#139) frames and reports them. The peer
-//! sends wall states (computed in Python from the frame conventions of bridge/src/frames.rs)
+//! sends wall states (computed in Python from the frame conventions of bridge/mavlink/src/frames.rs)
 //! as ATTITUDE_QUATERNION + LOCAL_POSITION_NED; the test reads what the bridge republished on
 //! `<prefix>/state`. With signing, the bridge and the peer check each other's signatures.
 //!
@@ -27,10 +27,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use gecko_control::ActuatorLimits;
-use gecko_msgs::{
-    link_state, make_node, now_ns, publisher, subscriber, CommandSample, LinkSample, StateSample,
-    Topic,
-};
+use gecko_msgs::{link_state, CommandSample, LinkSample, StateSample};
+use gecko_runtime::{make_node, now_ns, publisher, subscriber, topic};
 use serde_json::Value;
 
 /// The tests that run a link take turns.
@@ -331,15 +329,10 @@ fn spawn_bridge(s: &Setup) -> (Child, PathBuf) {
 /// also checks every received signature against it, by hand).
 fn run_link(s: &Setup, peer_key: Option<&Path>, other_key: Option<&[u8; 32]>) -> Outcome {
     let node = make_node(&format!("interop-{}", s.name)).unwrap();
-    let command_pub = publisher::<CommandSample>(&node, &s.prefix, Topic::Command).unwrap();
-    let state_sub = subscriber::<StateSample>(
-        &node,
-        &s.prefix,
-        Topic::State,
-        gecko_msgs::ports::MAX_BUFFER,
-    )
-    .unwrap();
-    let link_sub = subscriber::<LinkSample>(&node, &s.prefix, Topic::Link, 64).unwrap();
+    let command_pub = publisher::<topic::Command>(&node, &s.prefix).unwrap();
+    let state_sub =
+        subscriber::<topic::State>(&node, &s.prefix, gecko_runtime::MAX_BUFFER).unwrap();
+    let link_sub = subscriber::<topic::Link>(&node, &s.prefix, 64).unwrap();
 
     let (mut bridge, bridge_log) = spawn_bridge(s);
     // The bridge binds its port before it opens its topics: its first link sample means the
@@ -359,7 +352,7 @@ fn run_link(s: &Setup, peer_key: Option<&Path>, other_key: Option<&[u8; 32]>) ->
             read_log(&bridge_log)
         );
         while let Some(l) = link_sub.receive().unwrap() {
-            link = Some(*l.payload());
+            link = Some(l.payload);
         }
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -413,20 +406,15 @@ fn run_link(s: &Setup, peer_key: Option<&Path>, other_key: Option<&[u8; 32]>) ->
             torque_nm,
             ..Default::default()
         };
-        command_pub
-            .loan_uninit()
-            .unwrap()
-            .write_payload(c)
-            .send()
-            .unwrap();
+        command_pub.publish(c).unwrap();
         while let Some(x) = state_sub.receive().unwrap() {
-            let x = *x.payload();
+            let x = x.payload;
             newest_seq = x.seq;
             state_time.insert(x.seq, x.sim_time_s);
             states.push(x);
         }
         while let Some(l) = link_sub.receive().unwrap() {
-            link = Some(*l.payload());
+            link = Some(l.payload);
         }
         match peer_done {
             None => {
@@ -458,9 +446,9 @@ fn run_link(s: &Setup, peer_key: Option<&Path>, other_key: Option<&[u8; 32]>) ->
         if next < now {
             next = now; // late (a loaded machine): no burst to catch up
         }
-        gecko_msgs::rt::sleep_until_ns(next);
+        gecko_runtime::rt::sleep_until_ns(next);
     }
-    let stopped = gecko_msgs::process::terminate(&mut bridge, Duration::from_secs(10));
+    let stopped = gecko_runtime::process::terminate(&mut bridge, Duration::from_secs(10));
     let bridge_log = read_log(&bridge_log);
     assert!(stopped, "gecko-bridge ignored SIGTERM:\n{bridge_log}");
     let status = bridge.wait().unwrap();
@@ -808,7 +796,7 @@ fn the_bridge_refuses_a_key_file_that_others_can_read() {
             break status;
         }
         if Instant::now() > until {
-            gecko_msgs::process::terminate(&mut bridge, Duration::from_secs(5));
+            gecko_runtime::process::terminate(&mut bridge, Duration::from_secs(5));
             panic!(
                 "gecko-bridge started with a 0644 key file:\n{}",
                 read_log(&log)

@@ -8,9 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_msgs::{
-    make_node, now_ns, open_topic, subscriber, CommandSample, StateSample, Topic, TruthSample,
-};
+use gecko_msgs::TruthSample;
+use gecko_runtime::{make_node, now_ns, open_topic, subscriber, topic};
 
 fn gecko() -> Command {
     Command::new(common::gecko_exe())
@@ -214,7 +213,7 @@ fn spawn(role: &str, config: &Path, p: &str) -> Child {
 }
 
 fn stop(mut c: Child) {
-    gecko_msgs::process::terminate(&mut c, Duration::from_secs(5));
+    gecko_runtime::process::terminate(&mut c, Duration::from_secs(5));
 }
 
 #[test]
@@ -228,14 +227,11 @@ fn sigkill_of_the_controller_makes_the_plant_hold_and_a_new_controller_takes_ove
     )
     .unwrap_or_else(|e| panic!("{e}"));
     let p = prefix("sigkill");
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-test-observer").unwrap_or_else(|e| panic!("{e}"));
-    let truths =
-        subscriber::<TruthSample>(&node, &p, Topic::Truth, 4096).unwrap_or_else(|e| panic!("{e}"));
-    let states =
-        subscriber::<StateSample>(&node, &p, Topic::State, 4096).unwrap_or_else(|e| panic!("{e}"));
-    let _commands =
-        open_topic::<CommandSample>(&node, &p, Topic::Command).unwrap_or_else(|e| panic!("{e}"));
+    let truths = subscriber::<topic::Truth>(&node, &p, 4096).unwrap_or_else(|e| panic!("{e}"));
+    let states = subscriber::<topic::State>(&node, &p, 4096).unwrap_or_else(|e| panic!("{e}"));
+    let _commands = open_topic::<topic::Command>(&node, &p).unwrap_or_else(|e| panic!("{e}"));
 
     let controller = spawn("controller", &config, &p);
     let plant = spawn("plant", &config, &p);
@@ -247,11 +243,11 @@ fn sigkill_of_the_controller_makes_the_plant_hold_and_a_new_controller_takes_ove
                 while let Ok(Some(s)) = states.receive() {
                     stamps
                         .borrow_mut()
-                        .insert(s.payload().seq, s.payload().stamp_ns);
+                        .insert(s.payload.seq, s.payload.stamp_ns);
                 }
                 while let Ok(Some(t)) = truths.receive() {
-                    if pred(t.payload()) {
-                        return Some(*t.payload());
+                    if pred(&t.payload) {
+                        return Some(t.payload);
                     }
                 }
                 std::thread::sleep(Duration::from_micros(200));

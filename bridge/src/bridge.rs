@@ -15,32 +15,25 @@ use std::time::Duration;
 
 use gecko_config::{MavlinkParams, Scenario};
 use gecko_control::{Controller, FilterMode, WallState};
+use gecko_mavlink::{load_key, mavlink_params, SetupError};
 use gecko_msgs::{
-    link_state, make_node, node_kind, now_ns, publisher, run_state, subscriber, CommandSample,
-    HealthSample, LinkSample, StateSample, Topic, TopicError,
+    link_state, node_kind, run_state, CommandSample, HealthSample, LinkSample, StateSample,
 };
+use gecko_runtime::{make_node, now_ns, publisher, subscriber, topic, PortError};
 use mavlink::dialects::common::{MavMessage, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA};
 
-use crate::codec::{Decoder, Encoder, Frame};
-use crate::frames::WallFrame;
-use crate::messages;
-use crate::transport::{Link, LinkError, Sent};
-use crate::BRIDGE_COMPONENT_ID;
+use gecko_mavlink::codec::{Decoder, Encoder, Frame};
+use gecko_mavlink::frames::WallFrame;
+use gecko_mavlink::messages;
+use gecko_mavlink::transport::{Link, LinkError, Sent};
+use gecko_mavlink::BRIDGE_COMPONENT_ID;
 
 /// Why the bridge stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum BridgeError {
-    /// The config has no `[mavlink]` table.
-    #[error("{0}: no [mavlink] table: the bridge needs one (see configs/hil-udp.toml)")]
-    NoMavlink(String),
-    /// The signing key file is unusable.
-    #[error("signing key {path}: {reason}")]
-    Key {
-        /// The file.
-        path: String,
-        /// Why.
-        reason: String,
-    },
+    /// No `[mavlink]` table, or an unusable signing key.
+    #[error(transparent)]
+    Setup(#[from] SetupError),
     /// The serial link cannot carry the configured rate.
     #[error("serial link {link}: {reason}")]
     Budget {
@@ -55,70 +48,12 @@ pub enum BridgeError {
     /// The link failed while running.
     #[error("link I/O: {0}")]
     Io(#[from] std::io::Error),
-    /// A node, service or port could not be opened.
+    /// A node, topic or port failed.
     #[error(transparent)]
-    Topic(#[from] TopicError),
-    /// A port could not be used.
-    #[error("iceoryx2: {0}")]
-    Port(String),
+    Port(#[from] PortError),
     /// The hold law could not be built.
     #[error(transparent)]
     Control(#[from] gecko_control::ControlError),
-}
-
-fn port_err(e: impl std::fmt::Debug) -> BridgeError {
-    BridgeError::Port(format!("{e:?}"))
-}
-
-/// Reads a MAVLink 2 signing key: 32 raw bytes, or 64 hex digits (a trailing newline is
-/// allowed), from a file that only its owner can read or write (mode 0600 or stricter).
-pub fn load_key(path: &std::path::Path) -> Result<[u8; 32], BridgeError> {
-    use std::os::unix::fs::PermissionsExt;
-    let err = |reason: String| BridgeError::Key {
-        path: path.display().to_string(),
-        reason,
-    };
-    let meta = std::fs::metadata(path).map_err(|e| err(e.to_string()))?;
-    let mode = meta.permissions().mode() & 0o777;
-    if mode & 0o077 != 0 {
-        return Err(err(format!(
-            "mode {mode:04o} lets others read or write the key; it must be 0600 or stricter \
-             (chmod 600 {})",
-            path.display()
-        )));
-    }
-    let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
-    if bytes.len() == 32 {
-        let mut k = [0u8; 32];
-        k.copy_from_slice(&bytes);
-        return Ok(k);
-    }
-    let text = std::str::from_utf8(&bytes)
-        .map(str::trim_end)
-        .map_err(|_| {
-            err(format!(
-                "{} bytes: expected 32 raw bytes or 64 hex digits",
-                bytes.len()
-            ))
-        })?;
-    if text.len() != 64 || !text.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return Err(err(format!(
-            "{} bytes: expected 32 raw bytes or 64 hex digits",
-            bytes.len()
-        )));
-    }
-    let mut k = [0u8; 32];
-    for (i, byte) in k.iter_mut().enumerate() {
-        *byte = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).map_err(|e| err(e.to_string()))?;
-    }
-    Ok(k)
-}
-
-/// The `[mavlink]` table of a scenario, or a clear error.
-pub fn mavlink_params(s: &Scenario) -> Result<&MavlinkParams, BridgeError> {
-    s.mavlink
-        .as_ref()
-        .ok_or_else(|| BridgeError::NoMavlink(s.source.display().to_string()))
 }
 
 /// What the bridge counted.
@@ -156,7 +91,7 @@ struct Bridge<'a> {
     limits: gecko_control::ActuatorLimits,
     hold_law: Controller,
     encoder: Encoder,
-    state_pub: &'a gecko_msgs::Publisher<StateSample>,
+    state_pub: &'a gecko_runtime::Publisher<topic::State>,
     ls: LinkSample,
     pairing: Pairing,
     /// Autopilot time_boot_ms of each published state seq (by seq % SEQ_RING).
@@ -261,12 +196,7 @@ impl Bridge<'_> {
             beta_dot: x.beta_dot,
             gamma_dot: x.gamma_dot,
         };
-        self.state_pub
-            .loan_uninit()
-            .map_err(port_err)?
-            .write_payload(sample)
-            .send()
-            .map_err(port_err)?;
+        self.state_pub.publish(sample)?;
         self.ls.states_published += 1;
         Ok(())
     }
@@ -331,8 +261,8 @@ pub fn preflight(scenario: &Scenario) -> Result<Option<[u8; 32]>, BridgeError> {
     let m = mavlink_params(scenario)?;
     let key = m.signing_key_file.as_deref().map(load_key).transpose()?;
     if let Some(baud) = m.bridge_link.baud() {
-        let bytes = crate::codec::actuator_frame_bytes(key.is_some());
-        crate::codec::check_serial_budget(
+        let bytes = gecko_mavlink::codec::actuator_frame_bytes(key.is_some());
+        gecko_mavlink::codec::check_serial_budget(
             baud,
             m.command_rate_hz,
             bytes,
@@ -348,7 +278,6 @@ pub fn preflight(scenario: &Scenario) -> Result<Option<[u8; 32]>, BridgeError> {
 
 /// Runs the bridge until SIGTERM/SIGINT.
 pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeError> {
-    gecko_msgs::quiet_iceoryx2();
     let key = preflight(scenario)?;
     let m = mavlink_params(scenario)?.clone();
     let mut hold_params = scenario.controller.clone();
@@ -358,12 +287,12 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
     let mut link = Some(Link::open(&m.bridge_link)?);
     let mut next_reopen = 0u64;
     let node = make_node("gecko-bridge")?;
-    let command_sub = subscriber::<CommandSample>(&node, prefix, Topic::Command, 1)?;
-    let state_pub = publisher::<StateSample>(&node, prefix, Topic::State)?;
-    let health_pub = publisher::<HealthSample>(&node, prefix, Topic::Health)?;
-    let link_pub = publisher::<LinkSample>(&node, prefix, Topic::Link)?;
+    let command_sub = subscriber::<topic::Command>(&node, prefix, 1)?;
+    let state_pub = publisher::<topic::State>(&node, prefix)?;
+    let health_pub = publisher::<topic::Health>(&node, prefix)?;
+    let link_pub = publisher::<topic::Link>(&node, prefix)?;
     let rt = scenario.realtime;
-    let got = gecko_msgs::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
+    let got = gecko_runtime::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
     tracing::info!(
         prefix,
         link = %m.bridge_link,
@@ -372,7 +301,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         policy = got.policy,
         "bridge running"
     );
-    let mut notifier = gecko_msgs::notify::Notifier::from_env();
+    let mut notifier = gecko_runtime::notify::Notifier::from_env();
     notifier.ready();
 
     let mut decoder = Decoder::new(key);
@@ -419,8 +348,8 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         health.ticks += 1;
 
         // The controller: its newest command.
-        while let Some(sample) = command_sub.receive().map_err(port_err)? {
-            let c = *sample.payload();
+        while let Some(sample) = command_sub.receive()? {
+            let c = sample.payload;
             let finite = c.thrust_n.is_finite() && c.torque_nm.iter().all(|t| t.is_finite());
             // Ordered by publish time: a restarted controller starts its seq at 1 again.
             if !finite || b.newest_cmd.is_some_and(|n| c.publish_ns <= n.publish_ns) {
@@ -542,12 +471,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
             b.ls.seq_lost = c.seq_lost;
             b.ls.signature_failures = c.signature_failures;
             b.ls.heartbeat_on = u8::from(heartbeat_on);
-            link_pub
-                .loan_uninit()
-                .map_err(port_err)?
-                .write_payload(b.ls)
-                .send()
-                .map_err(port_err)?;
+            link_pub.publish(b.ls)?;
             health.stamp_ns = now;
             health.state = if b.ls.link == link_state::UP && !b.command_stale {
                 run_state::RUNNING
@@ -557,20 +481,14 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
             health.stale_events = b.ls.command_stale_events + b.ls.link_lost_events;
             health.failsafe_ticks = b.ls.hold_sent;
             health.last_seq = b.state_seq;
-            health_pub
-                .loan_uninit()
-                .map_err(port_err)?
-                .write_payload(health)
-                .send()
-                .map_err(port_err)?;
+            health_pub.publish(health)?;
         }
-        gecko_msgs::rt::sleep_until_ns(now + 50_000);
+        gecko_runtime::rt::sleep_until_ns(now + 50_000);
     }
     notifier.stopping();
     health.state = run_state::STOPPING;
-    if let Ok(l) = health_pub.loan_uninit() {
-        let _ = l.write_payload(health).send();
-    }
+    // On the way out: the last health is best effort.
+    let _ = health_pub.publish(health);
     tracing::info!(counters = ?decoder.counters, link = ?b.ls, dropped = b.send_dropped, "bridge stopped");
     Ok(BridgeReport { link: b.ls })
 }

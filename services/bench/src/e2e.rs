@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_msgs::{make_node, subscriber, CommandSample, Topic, TruthSample};
+use gecko_runtime::{make_node, subscriber, topic};
 
 use crate::{row, BenchError, Report};
 
@@ -32,18 +32,17 @@ fn spawn(
 }
 
 fn stop(mut c: Child) {
-    gecko_msgs::process::terminate(&mut c, Duration::from_secs(3));
+    gecko_runtime::process::terminate(&mut c, Duration::from_secs(3));
 }
 
 /// Runs the stack for `seconds` of real time and measures every command that reaches the plant.
 pub fn run(exe: &Path, config: &Path, seconds: f64) -> Result<Report, BenchError> {
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let prefix = format!("gecko-bench-e2e-{}", std::process::id());
     let node = make_node("gecko-bench-e2e").map_err(other)?;
-    let big = gecko_msgs::ports::MAX_BUFFER;
-    let truths = subscriber::<TruthSample>(&node, &prefix, Topic::Truth, big).map_err(other)?;
-    let commands =
-        subscriber::<CommandSample>(&node, &prefix, Topic::Command, big).map_err(other)?;
+    let big = gecko_runtime::MAX_BUFFER;
+    let truths = subscriber::<topic::Truth>(&node, &prefix, big).map_err(other)?;
+    let commands = subscriber::<topic::Command>(&node, &prefix, big).map_err(other)?;
     let controller = spawn(exe, "controller", config, &prefix, &[])?;
     let plant = spawn(
         exe,
@@ -58,11 +57,11 @@ pub fn run(exe: &Path, config: &Path, seconds: f64) -> Result<Report, BenchError
     let deadline = Instant::now() + Duration::from_secs_f64(seconds + 10.0);
     loop {
         while let Ok(Some(c)) = commands.receive() {
-            let c = *c.payload();
+            let c = c.payload;
             sent.insert(c.seq, (c.state_stamp_ns, c.publish_ns));
         }
         while let Ok(Some(t)) = truths.receive() {
-            let t = *t.payload();
+            let t = t.payload;
             if t.command_received_ns > 0 {
                 arrivals.push((t.command_seq, t.command_received_ns));
             }
@@ -75,7 +74,7 @@ pub fn run(exe: &Path, config: &Path, seconds: f64) -> Result<Report, BenchError
     stop(plant);
     stop(controller);
     while let Ok(Some(c)) = commands.receive() {
-        let c = *c.payload();
+        let c = c.payload;
         sent.insert(c.seq, (c.state_stamp_ns, c.publish_ns));
     }
     let (mut s2c, mut ipc) = (Vec::new(), Vec::new());

@@ -2,7 +2,7 @@
 //! alternatives, on one machine, with the same payload, the same N and the same pacing.
 //!
 //! # What one sample is
-//! ONE-WAY latency: the sender reads CLOCK_MONOTONIC ([`gecko_msgs::now_ns`]) right before its
+//! ONE-WAY latency: the sender reads CLOCK_MONOTONIC ([`gecko_runtime::now_ns`]) right before its
 //! send call and writes that stamp into the payload; the receiver reads CLOCK_MONOTONIC right
 //! after its receive call handed it the message and records the difference. Both ends are on
 //! the same machine, so they read the same clock. What the sender does to prepare a message
@@ -65,7 +65,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use gecko_msgs::{now_ns, CommandSample};
+use gecko_msgs::CommandSample;
+use gecko_runtime::now_ns;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
@@ -173,7 +174,7 @@ pub enum IpcError {
     },
     /// gecko's node helper refused.
     #[error(transparent)]
-    Topic(#[from] gecko_msgs::TopicError),
+    Topic(#[from] gecko_runtime::PortError),
     /// A socket, file or thread operation failed.
     #[error("cannot {what}: {source}")]
     Io {
@@ -233,7 +234,7 @@ pub fn run(opts: &IpcOptions, self_exe: &Path) -> Result<Vec<Sample>, IpcError> 
 /// exactly the strings [`run`] passed after `bench-peer`. Sends the messages, then returns.
 pub fn peer(args: &[String]) -> Result<(), IpcError> {
     let a = PeerArgs::parse(args)?;
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     if let Some(cpu) = a.cpu {
         pin(cpu)?;
     }
@@ -425,7 +426,7 @@ fn run_with(opts: &IpcOptions, launcher: &Launcher<'_>) -> Result<Vec<Sample>, I
             "payload size {s} B is outside {HEADER_BYTES} B .. {MAX_SIZE} B"
         )));
     }
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let cmd = Plan::new(opts, COMMAND_BYTES);
     let rx_cpu = cmd.receiver_cpu;
     let mut out = Vec::new();
@@ -887,7 +888,7 @@ fn recv_ice_command(
     event: bool,
 ) -> Result<Vec<u64>, IpcError> {
     let tag = unique_tag();
-    let node = gecko_msgs::make_node(&node_name("rx"))?;
+    let node = gecko_runtime::make_node(&node_name("rx"))?;
     let service = node
         .service_builder(&service_name(&format!("{tag}/data"))?)
         .publish_subscribe::<CommandSample>()
@@ -1004,7 +1005,7 @@ fn recv_ice_command(
 
 fn recv_ice_slice(plan: &Plan, launcher: &Launcher<'_>) -> Result<Vec<u64>, IpcError> {
     let tag = unique_tag();
-    let node = gecko_msgs::make_node(&node_name("rx"))?;
+    let node = gecko_runtime::make_node(&node_name("rx"))?;
     let service = node
         .service_builder(&service_name(&format!("{tag}/data"))?)
         .publish_subscribe::<[u8]>()
@@ -1068,7 +1069,7 @@ fn wait_subscribers(count: impl Fn() -> usize, present: bool) -> Result<(), IpcE
 }
 
 fn send_ice_command(a: &PeerArgs, event: bool) -> Result<(), IpcError> {
-    let node = gecko_msgs::make_node(&node_name("tx"))?;
+    let node = gecko_runtime::make_node(&node_name("tx"))?;
     let service = node
         .service_builder(&service_name(&format!("{}/data", a.target))?)
         .publish_subscribe::<CommandSample>()
@@ -1128,7 +1129,7 @@ fn send_ice_command(a: &PeerArgs, event: bool) -> Result<(), IpcError> {
 }
 
 fn send_ice_slice(a: &PeerArgs) -> Result<(), IpcError> {
-    let node = gecko_msgs::make_node(&node_name("tx"))?;
+    let node = gecko_runtime::make_node(&node_name("tx"))?;
     let service = node
         .service_builder(&service_name(&format!("{}/data", a.target))?)
         .publish_subscribe::<[u8]>()

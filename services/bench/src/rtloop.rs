@@ -5,7 +5,7 @@
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use gecko_msgs::{now_ns, rt};
+use gecko_runtime::{now_ns, rt};
 
 use crate::{row, BenchError, Report};
 

@@ -9,7 +9,8 @@ use gecko_config::Scenario;
 use gecko_control::filter::{FilterInput, SafetyFilter};
 use gecko_control::model::{body_torque, thrust_for_accel};
 use gecko_control::{nominal, FilterMode, WallState};
-use gecko_msgs::{make_node, now_ns, publisher, subscriber, CommandSample, Topic};
+use gecko_msgs::CommandSample;
+use gecko_runtime::{make_node, now_ns, publisher, subscriber, topic};
 
 use crate::{row, BenchError, Report};
 
@@ -23,12 +24,11 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
     let states: Vec<(f64, WallState)> =
         sim.trace.iter().map(|r| (r.t, r.state.measure())).collect();
     let n = n.clamp(1, states.len().max(1));
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let prefix = format!("gecko-bench-tick-{}", std::process::id());
     let node = make_node("gecko-bench-tick").map_err(other)?;
-    let publisher = publisher::<CommandSample>(&node, &prefix, Topic::Command).map_err(other)?;
-    let subscriber =
-        subscriber::<CommandSample>(&node, &prefix, Topic::Command, 1).map_err(other)?;
+    let publisher = publisher::<topic::Command>(&node, &prefix).map_err(other)?;
+    let subscriber = subscriber::<topic::Command>(&node, &prefix, 1).map_err(other)?;
     let mut report = Report::new("tick");
     report.settings.push(("n".into(), n.to_string()));
     report
@@ -82,10 +82,7 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
                 ..Default::default()
             };
             publisher
-                .loan_uninit()
-                .map_err(|e| other(format!("{e:?}")))?
-                .write_payload(sample)
-                .send()
+                .publish(sample)
                 .map_err(|e| other(format!("{e:?}")))?;
             let t3 = now_ns();
             while let Ok(Some(_)) = subscriber.receive() {}

@@ -19,10 +19,8 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 
 use gecko_config::{LinkAddress, Scenario};
-use gecko_msgs::{
-    make_node, now_ns, subscriber, CommandSample, HealthSample, LinkSample, StateSample, Topic,
-    TruthSample,
-};
+use gecko_msgs::{LinkSample, StateSample};
+use gecko_runtime::{make_node, now_ns, subscriber, topic};
 
 use crate::run::{self, Recording};
 
@@ -107,17 +105,17 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     let report_path = args.out.join("autopilot.json");
     let _ = std::fs::remove_file(&report_path);
 
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-hil")?;
-    let big = gecko_msgs::ports::MAX_BUFFER;
+    let big = gecko_runtime::MAX_BUFFER;
     let rig_prefix = format!("{}/rig", args.prefix);
     let p = args.prefix.as_str();
-    let states = subscriber::<StateSample>(&node, p, Topic::State, big)?;
-    let commands = subscriber::<CommandSample>(&node, p, Topic::Command, big)?;
-    let health = subscriber::<HealthSample>(&node, p, Topic::Health, big)?;
-    let links = subscriber::<LinkSample>(&node, p, Topic::Link, big)?;
-    let rig_states = subscriber::<StateSample>(&node, &rig_prefix, Topic::State, big)?;
-    let rig_truths = subscriber::<TruthSample>(&node, &rig_prefix, Topic::Truth, big)?;
+    let states = subscriber::<topic::State>(&node, p, big)?;
+    let commands = subscriber::<topic::Command>(&node, p, big)?;
+    let health = subscriber::<topic::Health>(&node, p, big)?;
+    let links = subscriber::<topic::Link>(&node, p, big)?;
+    let rig_states = subscriber::<topic::State>(&node, &rig_prefix, big)?;
+    let rig_truths = subscriber::<topic::Truth>(&node, &rig_prefix, big)?;
 
     let config = args.config.as_os_str();
     let prefix = std::ffi::OsStr::new(p);
@@ -182,25 +180,25 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
         links: Vec::new(),
         killed: Vec::new(),
     };
-    let err = |e: iceoryx2::port::ReceiveError| anyhow::anyhow!("{e:?}");
+    let err = |e: gecko_runtime::PortError| anyhow::anyhow!(e);
     let drain = |rec: &mut HilRecording| -> Result<()> {
         while let Some(s) = states.receive().map_err(err)? {
-            rec.bridge_states.push(*s.payload());
+            rec.bridge_states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(err)? {
-            rec.rig.commands.push(*s.payload());
+            rec.rig.commands.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(err)? {
-            rec.rig.health.push(*s.payload());
+            rec.rig.health.push(s.payload);
         }
         while let Some(s) = links.receive().map_err(err)? {
-            rec.links.push(*s.payload());
+            rec.links.push(s.payload);
         }
         while let Some(s) = rig_states.receive().map_err(err)? {
-            rec.rig.states.push(*s.payload());
+            rec.rig.states.push(s.payload);
         }
         while let Some(s) = rig_truths.receive().map_err(err)? {
-            rec.rig.truths.push(*s.payload());
+            rec.rig.truths.push(s.payload);
         }
         Ok(())
     };

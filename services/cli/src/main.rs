@@ -13,7 +13,6 @@ mod status;
 mod sweep;
 
 use gecko_config::Scenario;
-use gecko_control::FilterMode;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -113,51 +112,11 @@ enum Command {
         #[arg(long, hide = true)]
         stop_bridge_at_s: Option<f64>,
     },
-    /// The 1 kHz controller process (what `run` and the systemd unit start).
-    Controller {
-        /// Scenario or deployment config (TOML).
-        #[arg(long)]
-        config: PathBuf,
-        /// Service-name prefix.
-        #[arg(long, default_value = "gecko")]
-        prefix: String,
-        /// Answer each state as it arrives instead of ticking on the clock.
-        #[arg(long)]
-        lockstep: bool,
-        /// Override the config's safety filter.
-        #[arg(long, value_enum)]
-        filter: Option<Filter>,
-        /// Override the config's `[planner] enabled`.
-        #[arg(long, value_enum)]
-        planner: Option<OnOff>,
-        /// (test only) hang the loop after this many ticks.
-        #[arg(long, hide = true)]
-        fault_hang_after_ticks: Option<u64>,
-    },
-    /// The loopback plant process: simulates the drone on the wall for the config's duration.
-    Plant {
-        /// Scenario config (TOML).
-        #[arg(long)]
-        config: PathBuf,
-        /// Service-name prefix.
-        #[arg(long, default_value = "gecko")]
-        prefix: String,
-        /// Step only when the command for the last state has arrived.
-        #[arg(long)]
-        lockstep: bool,
-        /// Override the config's sim.duration_s [s].
-        #[arg(long)]
-        duration_s: Option<f64>,
-        /// At the end of the duration start again from the initial state, until stopped.
-        #[arg(long)]
-        looping: bool,
-        /// (test only) publish each state sample this long after it was measured [us].
-        #[arg(long, hide = true, default_value_t = 0)]
-        fault_state_delay_us: u64,
-        /// (test only) from this simulated time on [s].
-        #[arg(long, hide = true, default_value_t = 0.0)]
-        fault_state_delay_from_s: f64,
-    },
+    /// The 1 kHz controller process (what `run` starts; the same as `gecko-controller`).
+    Controller(gecko_controller::cli::ControllerArgs),
+    /// The loopback plant process: simulates the drone on the wall for the config's duration
+    /// (the same as `gecko-plant`).
+    Plant(gecko_loopback::cli::PlantArgs),
     /// The real-time stack for M minutes on a looping scenario: resident memory of each
     /// process, deadline misses, watchdog events; exit 1 if memory grows after the warm-up.
     Soak {
@@ -252,48 +211,7 @@ enum BenchWhat {
     All,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum OnOff {
-    /// Enabled.
-    On,
-    /// Disabled.
-    Off,
-}
-
-impl OnOff {
-    fn name(self) -> &'static str {
-        match self {
-            OnOff::On => "on",
-            OnOff::Off => "off",
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Filter {
-    /// The nominal controller alone.
-    None,
-    /// The paper's cascade of one-variable ECBF-QPs (closed form).
-    Paper,
-    /// gecko's joint ECBF-QP over both torques and the thrust (Clarabel).
-    Joint,
-}
-
-impl Filter {
-    fn name(self) -> &'static str {
-        FilterMode::from(self).name()
-    }
-}
-
-impl From<Filter> for FilterMode {
-    fn from(f: Filter) -> Self {
-        match f {
-            Filter::None => FilterMode::None,
-            Filter::Paper => FilterMode::Paper,
-            Filter::Joint => FilterMode::Joint,
-        }
-    }
-}
+use gecko_controller::cli::{Filter, OnOff};
 
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
@@ -391,7 +309,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             no_plots,
         } => {
             let scenario = load_with_filter(&config, filter, planner)?;
-            gecko_controller::preflight::check()?;
+            gecko_runtime::preflight::check()?;
             let args = run::RunArgs {
                 config: config.clone(),
                 out: out.clone(),
@@ -450,64 +368,12 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             );
             Ok(report_run(&summary, &out))
         }
-        Command::Controller {
-            config,
-            prefix,
-            lockstep,
-            filter,
-            planner,
-            fault_hang_after_ticks,
-        } => {
-            let scenario = load_with_filter(&config, filter, planner)?;
-            let clocking = if lockstep {
-                gecko_controller::Clocking::Lockstep
-            } else {
-                gecko_controller::Clocking::RealTime
-            };
-            let faults = gecko_controller::Faults {
-                hang_after_ticks: fault_hang_after_ticks,
-            };
-            gecko_controller::run_with_faults(&scenario, &prefix, clocking, faults)?;
+        Command::Controller(args) => {
+            gecko_controller::cli::run(&args)?;
             Ok(std::process::ExitCode::SUCCESS)
         }
-        Command::Plant {
-            config,
-            prefix,
-            lockstep,
-            duration_s,
-            looping,
-            fault_state_delay_us,
-            fault_state_delay_from_s,
-        } => {
-            let mut s = load(&config)?;
-            if let Some(d) = duration_s {
-                anyhow::ensure!(
-                    d.is_finite() && d > 0.0,
-                    "--duration-s must be > 0, got {d}"
-                );
-                s.duration_s = d;
-            }
-            let params = gecko_plant::loopback::LoopbackParams {
-                controller: s.controller.clone(),
-                plant: s.plant,
-                initial: s.initial,
-                duration_s: s.duration_s,
-                realtime: s.realtime,
-            };
-            let clocking = if lockstep {
-                gecko_plant::loopback::PlantClocking::Lockstep
-            } else {
-                gecko_plant::loopback::PlantClocking::RealTime
-            };
-            let options = gecko_plant::loopback::PlantOptions {
-                looping,
-                faults: gecko_plant::loopback::PlantFaults {
-                    state_delay_ns: fault_state_delay_us.saturating_mul(1000),
-                    state_delay_from_s: fault_state_delay_from_s,
-                },
-            };
-            gecko_controller::preflight::check()?;
-            gecko_plant::loopback::run_with(&params, &prefix, clocking, options)?;
+        Command::Plant(args) => {
+            gecko_loopback::cli::run(&args)?;
             Ok(std::process::ExitCode::SUCCESS)
         }
         Command::Soak {

@@ -15,11 +15,9 @@ use serde_json::json;
 
 use gecko_config::Scenario;
 use gecko_control::{Command, FilterStatus};
-use gecko_msgs::{
-    command_flags, make_node, node_kind, subscriber, CommandSample, HealthSample, StateSample,
-    Topic, TruthSample,
-};
+use gecko_msgs::{command_flags, node_kind, CommandSample, HealthSample, StateSample, TruthSample};
 use gecko_plant::{PlantState, Truth};
+use gecko_runtime::{make_node, subscriber, topic};
 use gecko_sim::{Summary, TraceRow};
 
 /// What `gecko run` was asked to do.
@@ -70,20 +68,20 @@ fn spawn(exe: &Path, role: &str, args: &RunArgs, extra: &[&str]) -> Result<Child
 
 /// Stops a child with SIGTERM (SIGKILL after 3 s).
 pub fn terminate(child: &mut Child, name: &str) {
-    if !gecko_msgs::process::terminate(child, Duration::from_secs(3)) {
+    if !gecko_runtime::process::terminate(child, Duration::from_secs(3)) {
         tracing::warn!("{name} did not stop on SIGTERM within 3 s: killed");
     }
 }
 
 /// Runs the stack and records it.
 pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-run")?;
-    let big = gecko_msgs::ports::MAX_BUFFER;
-    let states = subscriber::<StateSample>(&node, &args.prefix, Topic::State, big)?;
-    let commands = subscriber::<CommandSample>(&node, &args.prefix, Topic::Command, big)?;
-    let truths = subscriber::<TruthSample>(&node, &args.prefix, Topic::Truth, big)?;
-    let health = subscriber::<HealthSample>(&node, &args.prefix, Topic::Health, big)?;
+    let big = gecko_runtime::MAX_BUFFER;
+    let states = subscriber::<topic::State>(&node, &args.prefix, big)?;
+    let commands = subscriber::<topic::Command>(&node, &args.prefix, big)?;
+    let truths = subscriber::<topic::Truth>(&node, &args.prefix, big)?;
+    let health = subscriber::<topic::Health>(&node, &args.prefix, big)?;
     let exe = std::env::current_exe().context("cannot find the gecko executable")?;
     let mut extra = Vec::new();
     if let Some(f) = args.filter {
@@ -115,16 +113,16 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     let mut interrupted = false;
     let drain = |rec: &mut Recording| -> Result<()> {
         while let Some(s) = states.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            rec.states.push(*s.payload());
+            rec.states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            rec.commands.push(*s.payload());
+            rec.commands.push(s.payload);
         }
         while let Some(s) = truths.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            rec.truths.push(*s.payload());
+            rec.truths.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            rec.health.push(*s.payload());
+            rec.health.push(s.payload);
         }
         Ok(())
     };

@@ -17,7 +17,8 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 
 use gecko_config::Scenario;
-use gecko_msgs::{make_node, node_kind, subscriber, HealthSample, Topic, TruthSample};
+use gecko_msgs::{node_kind, HealthSample};
+use gecko_runtime::{make_node, subscriber, topic};
 
 /// What `gecko soak` was asked to do.
 pub struct SoakArgs {
@@ -90,18 +91,13 @@ pub fn run(args: &SoakArgs, scenario: &Scenario) -> Result<bool> {
         "--minutes must be > 0, got {}",
         args.minutes
     );
-    gecko_msgs::quiet_iceoryx2();
-    gecko_controller::preflight::check()?;
+    gecko_runtime::quiet_iceoryx2();
+    gecko_runtime::preflight::check()?;
     let total = Duration::from_secs_f64(args.minutes * 60.0);
     let warmup = Duration::from_secs_f64(args.warmup_s.max(0.0).min(total.as_secs_f64() / 3.0));
     let node = make_node("gecko-soak")?;
-    let health = subscriber::<HealthSample>(&node, &args.prefix, Topic::Health, 256)?;
-    let truths = subscriber::<TruthSample>(
-        &node,
-        &args.prefix,
-        Topic::Truth,
-        gecko_msgs::ports::MAX_BUFFER,
-    )?;
+    let health = subscriber::<topic::Health>(&node, &args.prefix, 256)?;
+    let truths = subscriber::<topic::Truth>(&node, &args.prefix, gecko_runtime::MAX_BUFFER)?;
     let exe = std::env::current_exe().context("cannot find the gecko executable")?;
     let mut children = vec![
         ("controller", spawn(&exe, "controller", args, &[])?),
@@ -119,7 +115,7 @@ pub fn run(args: &SoakArgs, scenario: &Scenario) -> Result<bool> {
     );
     // The plant first, so that it does not hold on a controller that stopped before it.
     for (name, child) in children.iter_mut().rev() {
-        if !gecko_msgs::process::terminate(child, Duration::from_secs(3)) {
+        if !gecko_runtime::process::terminate(child, Duration::from_secs(3)) {
             tracing::warn!("{name} did not stop on SIGTERM within 3 s: killed");
         }
     }
@@ -127,7 +123,7 @@ pub fn run(args: &SoakArgs, scenario: &Scenario) -> Result<bool> {
     // The processes' last health (written as they stop) has their final counters.
     std::thread::sleep(Duration::from_millis(50));
     while let Some(h) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-        watched.take(h.payload());
+        watched.take(&h.payload);
     }
     report(args, scenario, &watched, warmup)
 }
@@ -158,8 +154,8 @@ fn watch(
     args: &SoakArgs,
     scenario: &Scenario,
     node: &iceoryx2::node::Node<iceoryx2::service::ipc::Service>,
-    health: &gecko_msgs::Subscriber<HealthSample>,
-    truths: &gecko_msgs::Subscriber<TruthSample>,
+    health: &gecko_runtime::Subscriber<gecko_runtime::topic::Health>,
+    truths: &gecko_runtime::Subscriber<gecko_runtime::topic::Truth>,
     children: &mut [(&'static str, Child)],
     total: Duration,
     warmup: Duration,
@@ -182,10 +178,10 @@ fn watch(
     };
     let drain = |w: &mut Watched| -> Result<()> {
         while let Some(h) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            w.take(h.payload());
+            w.take(&h.payload);
         }
         while let Some(t) = truths.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            let t = t.payload();
+            let t = &t.payload;
             let s = &mut w.safety;
             s.steps += 1;
             s.holding_steps += u64::from(t.holding != 0);

@@ -4,7 +4,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
-use gecko_msgs::{make_node, node_kind, now_ns, run_state, subscriber, HealthSample, Topic};
+use gecko_msgs::{node_kind, run_state, HealthSample};
+use gecko_runtime::{make_node, now_ns, subscriber, topic};
 
 fn node_name(k: u8) -> &'static str {
     match k {
@@ -27,14 +28,14 @@ fn state_name(s: u8) -> &'static str {
 
 /// Listens to `<prefix>/health` for `wait_s` and prints the newest sample of each process.
 pub fn print(prefix: &str, wait_s: f64) -> Result<std::process::ExitCode> {
-    gecko_msgs::quiet_iceoryx2();
+    gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-status")?;
-    let sub = subscriber::<HealthSample>(&node, prefix, Topic::Health, 64)?;
+    let sub = subscriber::<topic::Health>(&node, prefix, 64)?;
     let mut newest: Vec<HealthSample> = Vec::new();
     let until = Instant::now() + Duration::from_secs_f64(wait_s.max(0.0));
     while Instant::now() < until {
         while let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            let h = *s.payload();
+            let h = s.payload;
             match newest
                 .iter_mut()
                 .find(|n| n.node == h.node && n.pid == h.pid)

@@ -21,7 +21,6 @@ use gecko_control::{
     ActuatorLimits, ControllerParams, FilterMode, FilterParams, JointWeights, ModelParams,
     Obstacle, PlannerParams, TrackingGains, Trajectory,
 };
-use gecko_msgs::rt::RealtimeParams;
 use gecko_plant::{PlantParams, PlantState};
 
 /// Why a config was refused.
@@ -55,6 +54,29 @@ pub enum ConfigError {
         /// What it must be.
         reason: String,
     },
+}
+
+/// Real-time settings of the processes: watchdog thresholds and scheduling.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RealtimeParams {
+    /// The controller goes to its failsafe when the newest state is older than this [ns].
+    pub stale_state_ns: u64,
+    /// The plant holds when the newest command is older than this [ns].
+    pub stale_command_ns: u64,
+    /// A tick that starts later than this after its deadline is a deadline miss [ns].
+    pub deadline_miss_ns: u64,
+    /// A tick whose compute takes longer than this is over budget [ns].
+    pub compute_budget_ns: u64,
+    /// After this many consecutive deadline misses the controller goes to its failsafe.
+    pub failsafe_after_misses: u32,
+    /// Health publication period [ns].
+    pub health_period_ns: u64,
+    /// SCHED_FIFO priority (1-99), or 0 for the default scheduler.
+    pub sched_fifo_priority: u8,
+    /// Pin the loop's thread to this CPU.
+    pub cpu: Option<usize>,
+    /// Lock all memory (mlockall) before the loop.
+    pub mlockall: bool,
 }
 
 // ---------------------------------------------------------------- the schema as written

@@ -4,33 +4,12 @@
 //! number and its sample time on CLOCK_MONOTONIC (nanoseconds, the same clock in every
 //! process of the machine). Each has a `#[type_name]` so that every binary agrees on it.
 //!
-//! Topics are latest-value: a subscriber that fell behind takes the newest sample (iceoryx2's
-//! safe overflow; the real-time ports use a buffer of one) and reads the sample's own
-//! timestamps, not its arrival order. Service names are `<prefix>/<topic>`, so two stacks (or
-//! two tests) with different prefixes run side by side without meeting.
+//! This crate is data only: no ports, no clock (those are gecko-runtime's). It depends on
+//! iceoryx2's derive macro and marker trait alone, so the physics and the tools that use
+//! these types do not build iceoryx2.
 
-use iceoryx2::prelude::*;
-
-pub mod notify;
-pub mod ports;
-pub mod process;
-pub mod rt;
-
-pub use ports::{
-    make_node, open_topic, publisher, quiet_iceoryx2, subscriber, Publisher, Subscriber, Topic,
-    TopicError,
-};
-
-/// Now on CLOCK_MONOTONIC [ns].
-pub fn now_ns() -> u64 {
-    match nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC) {
-        Ok(ts) => (ts.tv_sec() as u64)
-            .saturating_mul(1_000_000_000)
-            .saturating_add(ts.tv_nsec() as u64),
-        // CLOCK_MONOTONIC cannot fail on Linux; 0 reads as "infinitely old" to every watchdog.
-        Err(_) => 0,
-    }
-}
+use iceoryx2_bb_derive_macros::ZeroCopySend;
+use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 /// The plant's (or the autopilot's) state: what the controller measures.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
@@ -279,12 +258,5 @@ mod tests {
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
         assert_eq!(std::mem::size_of::<LinkSample>(), 16 * 8 + 8);
-    }
-
-    #[test]
-    fn the_clock_is_monotonic() {
-        let a = now_ns();
-        let b = now_ns();
-        assert!(a > 0 && b >= a);
     }
 }

@@ -21,7 +21,9 @@
 //! assert!(!truth.slipping && !truth.detached);
 //! ```
 
-pub mod loopback;
+pub mod rig;
+
+pub use rig::{Follow, Rig, RigStep};
 
 use gecko_control::{ModelParams, WallState};
 

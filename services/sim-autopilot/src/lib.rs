@@ -22,19 +22,15 @@
 use std::path::Path;
 use std::time::Duration;
 
-use gecko_bridge::codec::{Decoder, Encoder, Frame, RxCounters};
-use gecko_bridge::frames::WallFrame;
-use gecko_bridge::messages;
-use gecko_bridge::transport::{Link, LinkError};
-use gecko_bridge::BRIDGE_COMPONENT_ID;
 use gecko_config::Scenario;
-use gecko_control::{Controller, FilterMode};
-use gecko_msgs::{
-    make_node, node_kind, now_ns, publisher, run_state, HealthSample, StateSample, Topic,
-    TopicError, TruthSample,
-};
-use gecko_plant::loopback::{state_sample, truth_sample, AppliedCommand};
-use gecko_plant::{Plant, PlantState};
+use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters};
+use gecko_mavlink::frames::WallFrame;
+use gecko_mavlink::messages;
+use gecko_mavlink::transport::{Link, LinkError};
+use gecko_mavlink::{SetupError, BRIDGE_COMPONENT_ID};
+use gecko_msgs::{node_kind, run_state, HealthSample};
+use gecko_plant::{Follow, Rig};
+use gecko_runtime::{make_node, now_ns, publisher, topic, PortError};
 use hdrhistogram::Histogram;
 use mavlink::dialects::common::MavMessage;
 
@@ -44,21 +40,18 @@ pub enum AutopilotError {
     /// The config cannot run in HIL.
     #[error("{0}")]
     Config(String),
-    /// The bridge library refused (no [mavlink] table, a bad key file).
+    /// No [mavlink] table, or a bad key file.
     #[error(transparent)]
-    Bridge(#[from] gecko_bridge::BridgeError),
+    Setup(#[from] SetupError),
     /// The link could not be opened.
     #[error(transparent)]
     Link(#[from] LinkError),
     /// The link failed while running.
     #[error("link I/O: {0}")]
     Io(#[from] std::io::Error),
-    /// A node, service or port could not be opened.
+    /// A node, topic or port failed.
     #[error(transparent)]
-    Topic(#[from] TopicError),
-    /// A port could not be used.
-    #[error("iceoryx2: {0}")]
-    Port(String),
+    Port(#[from] PortError),
     /// The hold law could not be built.
     #[error(transparent)]
     Control(#[from] gecko_control::ControlError),
@@ -70,10 +63,6 @@ pub enum AutopilotError {
         /// Why.
         reason: String,
     },
-}
-
-fn port_err(e: impl std::fmt::Debug) -> AutopilotError {
-    AutopilotError::Port(format!("{e:?}"))
 }
 
 /// Latency percentiles [us].
@@ -176,8 +165,8 @@ struct Applied {
     /// The autopilot step whose state it answers (0: unknown).
     answers_step: u64,
     received_ns: u64,
-    /// Already applied on an earlier step.
-    used: bool,
+    /// Tells one command from the next (the count of commands taken).
+    id: u64,
 }
 
 /// How long the autopilot waits for the first offboard command before it gives up.
@@ -188,8 +177,7 @@ const SENT_RING: usize = 4096;
 
 /// Runs the scenario for its duration (or until SIGTERM/SIGINT) and returns its report.
 pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, AutopilotError> {
-    gecko_msgs::quiet_iceoryx2();
-    let m = gecko_bridge::mavlink_params(scenario)?.clone();
+    let m = gecko_mavlink::mavlink_params(scenario)?.clone();
     let autopilot_link = m.autopilot_link.clone().ok_or_else(|| {
         AutopilotError::Config(format!(
             "{}: [mavlink] has no autopilot_link: the sim-autopilot's end of the link",
@@ -209,33 +197,29 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let key = m
         .signing_key_file
         .as_deref()
-        .map(gecko_bridge::load_key)
+        .map(gecko_mavlink::load_key)
         .transpose()?;
     let signed = key.is_some();
     let state_every = ((1.0 / dt) / m.state_rate_hz).round().max(1.0) as u64;
     if let Some(baud) = autopilot_link.baud() {
         let rate = 1.0 / dt / state_every as f64;
-        gecko_bridge::codec::check_serial_budget(
+        gecko_mavlink::codec::check_serial_budget(
             baud,
             rate,
-            gecko_bridge::codec::state_frames_bytes(signed),
+            gecko_mavlink::codec::state_frames_bytes(signed),
             "ATTITUDE_QUATERNION + LOCAL_POSITION_NED",
         )
         .map_err(AutopilotError::Config)?;
     }
-    let mut hold_params = scenario.controller.clone();
-    hold_params.filter.mode = FilterMode::None;
-    let hold_law = Controller::new(hold_params)?;
-    let obstacles = scenario.controller.obstacles.clone();
     let limits = scenario.controller.limits;
     let frame = WallFrame::new(m.wall_azimuth_rad);
 
     let mut link = Link::open(&autopilot_link)?;
-    let rig = format!("{prefix}/rig");
+    let rig_prefix = format!("{prefix}/rig");
     let node = make_node("gecko-sim-autopilot")?;
-    let state_pub = publisher::<StateSample>(&node, &rig, Topic::State)?;
-    let truth_pub = publisher::<TruthSample>(&node, &rig, Topic::Truth)?;
-    let health_pub = publisher::<HealthSample>(&node, prefix, Topic::Health)?;
+    let state_pub = publisher::<topic::State>(&node, &rig_prefix)?;
+    let truth_pub = publisher::<topic::Truth>(&node, &rig_prefix)?;
+    let health_pub = publisher::<topic::Health>(&node, prefix)?;
     let mut decoder = Decoder::new(key);
     let mut encoder = Encoder::new(
         m.system_id,
@@ -253,13 +237,12 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         "sim-autopilot running"
     );
 
-    let mut plant = Plant::new(scenario.plant, scenario.initial);
+    let mut rig = Rig::new(&scenario.controller, scenario.plant, scenario.initial)?;
     let mut report = AutopilotReport::default();
     let mut latency = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
         .map_err(|e| AutopilotError::Config(e.to_string()))?;
     let mut sent_ns = vec![(u64::MAX, 0u64); SENT_RING];
     let mut newest: Option<Applied> = None;
-    let mut holding = false;
     let mut buf = vec![0u8; 4096];
     let mut health = HealthSample {
         node: node_kind::SIM_AUTOPILOT,
@@ -268,21 +251,15 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     };
     let mut send = |link: &mut Link, msg: &MavMessage, report: &mut AutopilotReport| {
         link.send(encoder.encode(msg)).map(|s| {
-            if s == gecko_bridge::transport::Sent::Dropped {
+            if s == gecko_mavlink::transport::Sent::Dropped {
                 report.send_dropped += 1;
             }
         })
     };
 
-    let publish_rig_state = |k: u64, s: &PlantState| -> Result<(), AutopilotError> {
-        let sample = state_sample(k, k as f64 * dt, s, now_ns());
-        state_pub
-            .loan_uninit()
-            .map_err(port_err)?
-            .write_payload(sample)
-            .send()
-            .map_err(port_err)?;
-        Ok(())
+    let publish_rig_state = |rig: &Rig| -> Result<(), AutopilotError> {
+        let k = rig.steps();
+        Ok(state_pub.publish(rig.state_sample(k as f64 * dt, now_ns()))?)
     };
 
     let start = now_ns();
@@ -291,7 +268,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut next_health = start;
     let mut k = 0u64;
     let mut periods = 0u64;
-    publish_rig_state(0, plant.state())?;
+    publish_rig_state(&rig)?;
     loop {
         // Between steps: take frames as they come, so that arrival times are exact.
         loop {
@@ -335,7 +312,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
             if now >= deadline {
                 break;
             }
-            gecko_msgs::rt::sleep_until_ns(deadline.min(now + 50_000));
+            gecko_runtime::rt::sleep_until_ns(deadline.min(now + 50_000));
         }
         if report.interrupted {
             break;
@@ -345,7 +322,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         // The state of step k, to the bridge (at the state rate), then the step.
         periods += 1;
         if periods % state_every == 0 {
-            let x = plant.state().measure();
+            let x = rig.state().measure();
             let (att, pos) = messages::state_messages(&frame, &x, (k * dt_ms) as u32);
             send(&mut link, &att, &mut report)?;
             send(&mut link, &pos, &mut report)?;
@@ -378,9 +355,16 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         }
         let fresh =
             newest.filter(|c| now.saturating_sub(c.received_ns) <= m.offboard_loss_timeout_ns);
-        if fresh.is_none() != holding {
-            holding = fresh.is_none();
-            if holding {
+        let step = rig.step(fresh.map(|c| Follow {
+            thrust_n: c.thrust_n,
+            torque_nm: c.torque_nm,
+            command_seq: c.answers_step,
+            id: c.id,
+            received_ns: c.received_ns,
+        }));
+        let holding = rig.holding();
+        match step.hold_changed {
+            Some(true) => {
                 report.offboard_loss_events += 1;
                 let since = newest.map_or(0, |c| now.saturating_sub(c.received_ns));
                 report.offboard_loss_detect_ms.push(since as f64 / 1e6);
@@ -389,55 +373,23 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
                     since_last_command_ms = since as f64 / 1e6,
                     "offboard loss: the autopilot holds"
                 );
-            } else {
-                tracing::info!(step = k, "offboard commands again");
             }
+            Some(false) => tracing::info!(step = k, "offboard commands again"),
+            None => {}
         }
-        let (thrust, torque, command_seq, received) = match fresh {
-            Some(c) => {
-                let first = !c.used;
-                if let Some(n) = newest.as_mut() {
-                    n.used = true;
-                }
-                (
-                    c.thrust_n,
-                    c.torque_nm,
-                    c.answers_step,
-                    if first { c.received_ns } else { 0 },
-                )
-            }
-            None => {
-                report.hold_steps += 1;
-                let h = hold_law.hold_command(&plant.state().measure());
-                (h.thrust_n, h.torque_nm, u64::MAX, 0)
-            }
-        };
-        let before = *plant.state();
-        let truth = plant.step(thrust, torque);
-        let applied = AppliedCommand {
-            thrust_n: thrust,
-            torque_nm: torque,
-            command_seq,
-            received_ns: received,
-        };
-        let t = truth_sample(k, &applied, &truth, &before, &obstacles, holding);
-        truth_pub
-            .loan_uninit()
-            .map_err(port_err)?
-            .write_payload(t)
-            .send()
-            .map_err(port_err)?;
+        report.hold_steps = rig.hold_steps();
+        truth_pub.publish(step.truth)?;
         k += 1;
         report.steps = k;
-        if truth.detached || truth.non_finite {
-            report.detached = truth.detached;
+        if step.ended {
+            report.detached = step.truth.detached != 0;
             tracing::error!(
                 step = k,
                 "the drone left the wall or the state is not finite"
             );
             break;
         }
-        publish_rig_state(k, plant.state())?;
+        publish_rig_state(&rig)?;
 
         if now >= next_heartbeat {
             next_heartbeat = now + 1_000_000_000;
@@ -460,12 +412,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
             health.failsafe_ticks = report.hold_steps;
             health.rejected = report.commands_rejected;
             health.last_seq = k;
-            health_pub
-                .loan_uninit()
-                .map_err(port_err)?
-                .write_payload(health)
-                .send()
-                .map_err(port_err)?;
+            health_pub.publish(health)?;
         }
         deadline += period_ns;
         if now_ns() > deadline + period_ns {
@@ -535,7 +482,7 @@ fn on_frame(
                 torque_nm,
                 answers_step: if c.time_usec > 0 { answers_step } else { 0 },
                 received_ns: now,
-                used: false,
+                id: report.commands,
             });
         }
         _ => {}

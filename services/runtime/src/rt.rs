@@ -1,29 +1,6 @@
 //! Real-time helpers for the loops: their settings, absolute-deadline sleep, SCHED_FIFO, CPU
 //! pinning, mlockall.
 
-/// Real-time settings of the processes: watchdog thresholds and scheduling.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RealtimeParams {
-    /// The controller goes to its failsafe when the newest state is older than this [ns].
-    pub stale_state_ns: u64,
-    /// The plant holds when the newest command is older than this [ns].
-    pub stale_command_ns: u64,
-    /// A tick that starts later than this after its deadline is a deadline miss [ns].
-    pub deadline_miss_ns: u64,
-    /// A tick whose compute takes longer than this is over budget [ns].
-    pub compute_budget_ns: u64,
-    /// After this many consecutive deadline misses the controller goes to its failsafe.
-    pub failsafe_after_misses: u32,
-    /// Health publication period [ns].
-    pub health_period_ns: u64,
-    /// SCHED_FIFO priority (1-99), or 0 for the default scheduler.
-    pub sched_fifo_priority: u8,
-    /// Pin the loop's thread to this CPU.
-    pub cpu: Option<usize>,
-    /// Lock all memory (mlockall) before the loop.
-    pub mlockall: bool,
-}
-
 /// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so lateness does not accumulate).
 /// Returns at once if the deadline has passed.
 pub fn sleep_until_ns(deadline_ns: u64) {

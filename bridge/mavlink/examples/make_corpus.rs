@@ -1,13 +1,13 @@
-//! Writes the fixed corpus of bad link input to `bridge/fuzz/corpus/receive/` (the seed
+//! Writes the fixed corpus of bad link input to `bridge/mavlink/fuzz/corpus/receive/` (the seed
 //! corpus of the fuzz target, and the input of `tests/corpus.rs`):
-//! `cargo run -p gecko-bridge --example make_corpus`.
+//! `cargo run -p gecko-mavlink --example make_corpus`.
 //!
 //! Each file is one fuzz input: a mode byte (bit 0: the decoder verifies signatures with
 //! [`KEY`]; bit 1: a stream rather than datagrams; bits 2..: the size of each stream chunk or
 //! datagram, 0 for one datagram of everything) and the bytes.
 
-use gecko_bridge::codec::Encoder;
-use gecko_bridge::messages;
+use gecko_mavlink::codec::Encoder;
+use gecko_mavlink::messages;
 
 /// The key the signed corpus files are made and checked with.
 pub const KEY: [u8; 32] = [0x42; 32];

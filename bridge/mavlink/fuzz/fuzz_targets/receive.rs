@@ -3,7 +3,7 @@
 //! must be accounted for (a frame, a counted bad frame, or junk).
 #![no_main]
 
-use gecko_bridge::codec::{Decoder, RxCounters};
+use gecko_mavlink::codec::{Decoder, RxCounters};
 use libfuzzer_sys::fuzz_target;
 
 const KEY: [u8; 32] = [0x42; 32];

@@ -1,10 +1,10 @@
-//! Feeds the fixed corpus of bad link input (bridge/fuzz/corpus/receive, written by
-//! `cargo run -p gecko-bridge --example make_corpus`, grown by `cargo fuzz`) to the receive
+//! Feeds the fixed corpus of bad link input (bridge/mavlink/fuzz/corpus/receive, written by
+//! `cargo run -p gecko-mavlink --example make_corpus`, grown by `cargo fuzz`) to the receive
 //! path: nothing panics, every refused frame is counted under its reason, and good frames
 //! mixed with garbage still pass.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use gecko_bridge::codec::{Decoder, RxCounters};
+use gecko_mavlink::codec::{Decoder, RxCounters};
 
 const KEY: [u8; 32] = [0x42; 32];
 

@@ -1,0 +1,19 @@
+//! gecko's MAVLink library, from the wire inwards:
+//!
+//! * [`transport`]: UDP, serial and pseudo-terminal links, non-blocking;
+//! * [`codec`]: MAVLink 2 framing with counters (CRC, unknown ids, lost frames, signing);
+//! * [`frames`]: the wall frame and body axes against NED and FRD;
+//! * [`messages`]: gecko's values as MAVLink messages and back.
+//!
+//! Both ends of gecko's link use it: the bridge (gecko-bridge) and the simulated autopilot
+//! of HIL runs (gecko-sim-autopilot). It has no iceoryx2 and no process loop.
+
+pub mod codec;
+pub mod frames;
+pub mod messages;
+pub mod setup;
+pub mod transport;
+
+pub use setup::{load_key, mavlink_params, SetupError};
+
+pub use gecko_config::mavlink::BRIDGE_COMPONENT_ID;

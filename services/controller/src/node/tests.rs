@@ -1,0 +1,295 @@
+//! The controller's decisions with stepped time: no ports, no sleeps.
+
+use super::*;
+use gecko_msgs::command_flags;
+
+const LIMITS: StateLimits = StateLimits {
+    max_speed_m_s: 5.0,
+    max_future_ns: 1_000_000,
+};
+const NOW: u64 = 10_000_000_000;
+
+fn ok_state() -> StateSample {
+    StateSample {
+        seq: 5,
+        gamma: 0.3,
+        stamp_ns: NOW,
+        ..Default::default()
+    }
+}
+
+fn check(s: StateSample, last: Option<u64>) -> Result<WallState, &'static str> {
+    validate_state(&s, last, &LIMITS, NOW)
+}
+
+#[test]
+fn bad_states_are_rejected() {
+    assert!(check(ok_state(), Some(4)).is_ok());
+    assert_eq!(
+        check(
+            StateSample {
+                y: f64::NAN,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("not finite")
+    );
+    assert_eq!(
+        check(
+            StateSample {
+                z_dot: f64::INFINITY,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("not finite")
+    );
+    assert_eq!(
+        check(
+            StateSample {
+                sim_time_s: f64::NAN,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("not finite")
+    );
+    assert_eq!(
+        check(
+            StateSample {
+                beta: 3.5,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("not physical")
+    );
+    assert_eq!(
+        check(
+            StateSample {
+                gamma: 1.6,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("not physical")
+    );
+    assert_eq!(
+        check(
+            StateSample {
+                y_dot: 4.0,
+                z_dot: 4.0,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("not physical")
+    );
+    assert_eq!(check(ok_state(), Some(5)), Err("seq not increasing"));
+    assert_eq!(check(ok_state(), Some(9)), Err("seq not increasing"));
+    assert_eq!(
+        check(
+            StateSample {
+                stamp_ns: NOW + 2_000_000,
+                ..ok_state()
+            },
+            None
+        ),
+        Err("stamped in the future")
+    );
+    assert!(check(
+        StateSample {
+            stamp_ns: NOW + 500_000,
+            ..ok_state()
+        },
+        None
+    )
+    .is_ok());
+}
+
+const MS: u64 = 1_000_000;
+const T0: u64 = 1_000 * MS;
+
+fn scenario() -> Scenario {
+    match Scenario::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../configs/paper.toml"
+    )) {
+        Ok(s) => s,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn node(clocking: Clocking) -> (ControllerNode, RealtimeParams) {
+    let s = scenario();
+    match ControllerNode::new(&s, clocking) {
+        Ok(n) => (n, s.realtime),
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn state(seq: u64, stamp_ns: u64, origin: u128) -> Received<StateSample> {
+    Received {
+        payload: StateSample {
+            seq,
+            stamp_ns,
+            sim_time_s: seq as f64 * 1e-3,
+            ..Default::default()
+        },
+        origin,
+        received_ns: stamp_ns,
+    }
+}
+
+fn tick(
+    n: &mut ControllerNode,
+    now_ns: u64,
+    lateness_ns: u64,
+    arrived: &[Received<StateSample>],
+) -> Step<ControllerOutputs> {
+    let mut inputs = ControllerInputs::default();
+    for a in arrived {
+        inputs.push(*a);
+    }
+    match n.update(
+        Tick {
+            now_ns,
+            lateness_ns,
+        },
+        &mut inputs,
+    ) {
+        Ok(s) => s,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn command(s: Step<ControllerOutputs>) -> CommandSample {
+    match s {
+        Step::Publish(o) | Step::Last(o) => o.command.unwrap_or_else(|| panic!("no command")),
+        Step::Wait => panic!("waited"),
+    }
+}
+
+fn failsafe(c: &CommandSample) -> bool {
+    c.flags & command_flags::FAILSAFE != 0
+}
+
+#[test]
+fn a_state_older_than_stale_state_ms_gives_the_failsafe_from_that_tick_and_fresh_state_ends_it() {
+    let (mut n, rt) = node(Clocking::RealTime);
+    assert!(!failsafe(&command(tick(&mut n, T0, 0, &[state(1, T0, 7)]))));
+    // No new state: the tick whose age first exceeds stale_state_ns holds.
+    let expected = rt.stale_state_ns / MS + 1;
+    let mut first = None;
+    for k in 1..=expected + 3 {
+        let c = command(tick(&mut n, T0 + k * MS, 0, &[]));
+        if failsafe(&c) && first.is_none() {
+            first = Some(k);
+        }
+    }
+    assert_eq!(first, Some(expected));
+    assert_eq!(n.counters().stale_events, 1);
+    assert_eq!(n.counters().failsafe_ticks, 4);
+    let t = T0 + (expected + 4) * MS;
+    assert!(!failsafe(&command(tick(&mut n, t, 0, &[state(2, t, 7)]))));
+    assert_eq!(n.counters().stale_events, 1);
+}
+
+#[test]
+fn n_consecutive_deadline_misses_give_the_failsafe_and_one_good_tick_ends_it() {
+    let (mut n, rt) = node(Clocking::RealTime);
+    let late = rt.deadline_miss_ns + 1;
+    let mut flags = Vec::new();
+    for k in 0..rt.failsafe_after_misses as u64 + 1 {
+        let t = T0 + k * MS;
+        flags.push(failsafe(&command(tick(
+            &mut n,
+            t,
+            late,
+            &[state(k + 1, t, 7)],
+        ))));
+    }
+    let n_misses = rt.failsafe_after_misses as usize;
+    assert!(flags[..n_misses - 1].iter().all(|f| !f), "{flags:?}");
+    assert!(flags[n_misses - 1] && flags[n_misses], "{flags:?}");
+    let t = T0 + 100 * MS;
+    assert!(!failsafe(&command(tick(&mut n, t, 0, &[state(200, t, 7)]))));
+    assert_eq!(n.counters().deadline_misses, n_misses as u64 + 1);
+}
+
+#[test]
+fn a_new_publisher_or_time_going_back_restarts_the_law() {
+    let (mut n, _) = node(Clocking::Lockstep);
+    command(tick(&mut n, T0, 0, &[state(5, T0, 7)]));
+    assert_eq!(n.counters().resets, 0);
+    // A restarted plant: a new publisher, seq from 0 again.
+    command(tick(&mut n, T0 + MS, 0, &[state(0, T0 + MS, 8)]));
+    assert_eq!(n.counters().resets, 1);
+    // The same publisher going back in time (a looping plant).
+    let mut back = state(10, T0 + 2 * MS, 8);
+    back.payload.sim_time_s = 0.0;
+    command(tick(&mut n, T0 + 2 * MS, 0, &[state(9, T0 + 2 * MS, 8)]));
+    command(tick(&mut n, T0 + 3 * MS, 0, &[back]));
+    assert_eq!(n.counters().resets, 2);
+}
+
+#[test]
+fn lockstep_answers_each_state_once_and_waits_for_the_next() {
+    let (mut n, _) = node(Clocking::Lockstep);
+    assert_eq!(tick(&mut n, T0, 0, &[]), Step::Wait);
+    let c = command(tick(&mut n, T0, 0, &[state(1, T0, 7)]));
+    assert_eq!(c.state_seq, 1);
+    assert_eq!(tick(&mut n, T0 + 1, 0, &[]), Step::Wait);
+    // An old state in lockstep is never stale: no failsafe even 1 s later.
+    assert!(!failsafe(&command(tick(
+        &mut n,
+        T0 + 1000 * MS,
+        0,
+        &[state(2, T0, 7)]
+    ))));
+    assert_eq!(n.counters().ticks, 2);
+}
+
+#[test]
+fn bad_states_are_counted_and_the_newest_valid_one_is_used() {
+    let (mut n, _) = node(Clocking::RealTime);
+    let mut nan = state(3, T0, 7);
+    nan.payload.y = f64::NAN;
+    let future = state(4, T0 + 10 * MS, 7);
+    let c = command(tick(
+        &mut n,
+        T0,
+        0,
+        &[state(2, T0, 7), nan, future, state(1, T0, 7)],
+    ));
+    assert_eq!(c.state_seq, 2);
+    assert_eq!(n.counters().rejected, 3);
+}
+
+#[test]
+fn health_goes_out_at_its_period_and_a_stopping_one_at_the_end() {
+    let (mut n, rt) = node(Clocking::RealTime);
+    let mut at = Vec::new();
+    let period_ms = rt.health_period_ns / MS;
+    for k in 0..(2 * period_ms + 5) {
+        let t = T0 + k * MS;
+        if let Step::Publish(o) = tick(&mut n, t, 0, &[state(k + 1, t, 7)]) {
+            if o.health.is_some() {
+                at.push(k);
+            }
+        }
+    }
+    assert_eq!(at, vec![0, period_ms, 2 * period_ms]);
+    let last = n.finish(T0).and_then(|o| o.health).map(|h| h.state);
+    assert_eq!(last, Some(run_state::STOPPING));
+}
+
+#[test]
+fn compute_over_budget_is_counted() {
+    let (mut n, rt) = node(Clocking::RealTime);
+    n.computed(rt.compute_budget_ns + 1);
+    n.computed(1);
+    assert_eq!(n.counters().over_budget, 1);
+    assert_eq!(n.counters().worst_compute_ns, rt.compute_budget_ns + 1);
+}
