@@ -265,9 +265,9 @@ impl Controller {
         if p.filter.mode == FilterMode::Joint {
             // The joint filter's nominal pitch: gamma_d, or more where the heading needs it to
             // grip at rest while braking at `joint_braking_reserve_m_s2`. With gamma_d alone the
-            // slip barrier held the pitch just at the grip's edge, where braking (less thrust,
-            // less normal force) is no longer possible, and an obstacle ahead could then only
-            // be met by relaxing a barrier (sweep seed 17078355582101366938).
+            // slip barrier holds the pitch just at the grip's edge, where braking (less thrust,
+            // less normal force) is no longer possible, and an obstacle ahead can then only be
+            // met by relaxing a barrier (a case: `gecko sweep --only 17078355582101366938`).
             let f = &p.filter;
             let grip = nominal::grip_pitch(
                 x.beta,

@@ -1,0 +1,168 @@
+//! Tests of the crate root.
+
+use super::*;
+use gecko_control::{Obstacle, Trajectory};
+
+/// At rest at the origin at t = 0.
+const ORIGIN: Start = Start {
+    position: [0.0, 0.0],
+    t: 0.0,
+};
+
+fn params(obstacles: Vec<Obstacle>, trajectory: Trajectory) -> ControllerParams {
+    let mut p = ControllerParams::paper_corrected();
+    p.planner.enabled = true;
+    p.obstacles = obstacles;
+    p.trajectory = trajectory;
+    p
+}
+
+fn ob(y: f64, z: f64, r: f64) -> Obstacle {
+    Obstacle {
+        centre: [y, z],
+        radius_m: r,
+    }
+}
+
+fn to(points: &[[f64; 2]]) -> Trajectory {
+    Trajectory::waypoints(points, 0.2).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// An independent check of a plan: its reference sampled every 10 ms (not the planner's
+/// lattice or legs) keeps every obstacle's margin, scanned over the whole list, and
+/// where it moves on a leg its direction is inside the grip cone, up or down.
+fn check(p: &ControllerParams, plan: &Plan, goal_time: f64) {
+    let cone = max_heading(&p.filter) * p.planner.cone_fraction;
+    let margin = p.filter.joint_margin_m;
+    let end = plan.arrival_s.max(goal_time) + 2.0;
+    let mut t = 0.0;
+    let pieces = plan.reference.pieces();
+    while t < end {
+        let s = plan.reference.sample(t);
+        let q = s.target.p;
+        for o in &p.obstacles {
+            let d = (q.x - o.centre[0]).hypot(q.y - o.centre[1]) - o.radius_m;
+            assert!(d >= margin - 1e-9, "t {t}: {d} m from an edge at {q:?}");
+        }
+        let i = pieces.partition_point(|x| x.t0() <= t).max(1) - 1;
+        let v = s.target.v;
+        if matches!(pieces[i], Piece::Leg { .. }) && v.norm() > 1e-6 {
+            let off_vertical = v.x.abs().atan2(v.y.abs());
+            assert!(
+                off_vertical <= cone + 1e-9,
+                "t {t}: moving {off_vertical} rad off the vertical, cone {cone}"
+            );
+        }
+        t += 0.01;
+    }
+    // It ends at the goal.
+    let g = plan.reference.target(goal_time).p;
+    let last = plan.reference.sample(end).target.p;
+    assert!((g - last).norm() < 1e-9, "ends at {last:?}, goal {g:?}");
+}
+
+#[test]
+fn the_paper_detour_is_clear_of_the_obstacle_and_inside_the_cone() {
+    let p = params(
+        vec![ob(-0.2, 1.0, 0.5)],
+        ControllerParams::paper_corrected().trajectory,
+    );
+    let plan = plan(&p, ORIGIN, 19.0);
+    assert!(plan.reachable() && plan.on_time, "{plan:?}");
+    assert!(plan.legs >= 1);
+    check(&p, &plan, 19.0);
+}
+
+#[test]
+fn a_free_target_is_followed_as_it_is() {
+    let p = params(vec![], ControllerParams::paper_corrected().trajectory);
+    let plan = plan(&p, ORIGIN, 19.0);
+    assert_eq!(plan.legs, 0);
+    assert!(plan.on_time && plan.reachable());
+    assert_eq!(plan.reference.pieces(), &[Piece::Follow { t0: 0.0 }]);
+}
+
+#[test]
+fn switchbacks_reach_goals_beside_and_below_the_start() {
+    for goal in [[-2.0, 0.0], [1.5, 0.2], [0.8, -1.5], [-1.2, -0.3]] {
+        let p = params(
+            vec![ob(goal[0] * 0.5, goal[1] * 0.5 + 0.1, 0.15)],
+            to(&[[0.0, 0.0], goal]),
+        );
+        let plan = plan(&p, ORIGIN, 15.0);
+        assert!(plan.reachable(), "goal {goal:?}: {:?}", plan.unreachable);
+        assert!(
+            !plan.on_time,
+            "goal {goal:?}: a sideways target cannot be tracked in time"
+        );
+        check(&p, &plan, 15.0);
+        if goal[1].abs() < goal[0].abs() {
+            assert!(
+                plan.cusps >= 1,
+                "goal {goal:?} beside the start needs a reversal"
+            );
+        }
+    }
+}
+
+#[test]
+fn random_scenes_give_clear_plans_inside_the_cone() {
+    let mut x = 0x9e3779b97f4a7c15u64;
+    let mut rnd = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut reachable = 0;
+    for _ in 0..40 {
+        let goal = [rnd() * 4.0 - 2.0, rnd() * 5.0 - 1.0];
+        let mut obstacles = Vec::new();
+        while obstacles.len() < 3 {
+            let o = ob(rnd() * 4.0 - 2.0, rnd() * 5.0 - 1.0, 0.15 + rnd() * 0.4);
+            let far =
+                |q: [f64; 2]| (q[0] - o.centre[0]).hypot(q[1] - o.centre[1]) > o.radius_m + 0.2;
+            if far([0.0, 0.0]) && far(goal) {
+                obstacles.push(o);
+            }
+        }
+        let p = params(obstacles, to(&[[0.0, 0.0], goal]));
+        let plan = plan(&p, ORIGIN, 20.0);
+        if plan.reachable() {
+            reachable += 1;
+            check(&p, &plan, 20.0);
+        }
+    }
+    assert!(reachable >= 35, "only {reachable} of 40 reachable");
+}
+
+#[test]
+fn each_unreachable_reason_is_found() {
+    let start = ORIGIN;
+    // The goal inside an obstacle's margin.
+    let p = params(vec![ob(0.0, 2.0, 0.3)], to(&[[0.0, 0.0], [0.0, 1.71]]));
+    assert_eq!(
+        plan(&p, start, 15.0).unreachable,
+        Some(Unreachable::GoalInMargin)
+    );
+    // The goal inside a ring of obstacles.
+    let ring: Vec<Obstacle> = (0..16)
+        .map(|k| {
+            let a = f64::from(k) * std::f64::consts::TAU / 16.0;
+            ob(1.5 * a.cos(), 2.0 + 1.5 * a.sin(), 0.35)
+        })
+        .collect();
+    let p = params(ring, to(&[[0.0, 0.0], [0.0, 2.0]]));
+    assert_eq!(
+        plan(&p, start, 15.0).unreachable,
+        Some(Unreachable::Enclosed)
+    );
+    // Almost no grip: the cone is too narrow for any lattice move off the vertical, and
+    // the goal is beside the start.
+    let mut p = params(vec![], to(&[[0.0, 0.0], [1.0, 0.0]]));
+    p.filter.mu = 0.005;
+    assert_eq!(
+        plan(&p, start, 15.0).unreachable,
+        Some(Unreachable::NoGripPath)
+    );
+}
