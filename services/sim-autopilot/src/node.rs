@@ -1,0 +1,428 @@
+//! The sim-autopilot's decisions: one autopilot period per update, time injected, no I/O.
+//!
+//! Each update takes the frames that arrived since the last one (each with its arrival
+//! time) and then, for its period:
+//! 1. sends the state of step k (ATTITUDE_QUATERNION + LOCAL_POSITION_NED, every
+//!    `state_every` periods), remembering the step so the first command answering it
+//!    measures the round trip (the ports report when the pair actually left);
+//! 2. ends the run once the scenario's steps are done;
+//! 3. before the first valid command, waits (the initial state is re-sent, the heartbeat
+//!    says "no failsafe") and gives up after [`WAIT_FOR_OFFBOARD_NS`];
+//! 4. steps the rig with the newest valid command, or lets it hold when that command is
+//!    older than `mavlink.offboard_loss_timeout_ms` (counted, logged, the detection time
+//!    recorded);
+//! 5. sends the rig's state and truth, the heartbeat at 1 Hz and the health at its period.
+
+use gecko_config::Scenario;
+use gecko_control::ActuatorLimits;
+use gecko_mavlink::codec::Frame;
+use gecko_mavlink::frames::WallFrame;
+use gecko_mavlink::messages;
+use gecko_mavlink::BRIDGE_COMPONENT_ID;
+use gecko_msgs::{node_kind, run_state, HealthSample, StateSample, TruthSample};
+use gecko_plant::{Follow, Rig};
+use gecko_runtime::executor::{Node, Step, Tick};
+use hdrhistogram::Histogram;
+use mavlink::dialects::common::MavMessage;
+
+use crate::{AutopilotError, AutopilotReport, Percentiles, Settings};
+
+/// How long the autopilot waits for the first offboard command before it gives up [ns].
+pub const WAIT_FOR_OFFBOARD_NS: u64 = 30_000_000_000;
+
+/// The heartbeat's period [ns] (MAVLink's 1 Hz).
+pub const HEARTBEAT_PERIOD_NS: u64 = 1_000_000_000;
+
+/// The send times of recent states, by step, to measure the answers.
+const SENT_RING: usize = 4096;
+
+/// The most frames kept between two updates (the ports stop reading the link before the
+/// inbox could overflow; what is left waits in the link's buffer).
+pub const MAX_FRAMES: usize = 512;
+
+/// Failsafe events whose detection times are kept without growing the report's list.
+const DETECTIONS_RESERVED: usize = 64;
+
+/// A decoded frame and when it arrived.
+#[derive(Debug, Clone)]
+pub struct Arrived {
+    /// The frame.
+    pub frame: Frame,
+    /// When the ports took it from the link [ns].
+    pub received_ns: u64,
+}
+
+/// When the ports sent the state messages of a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StateSent {
+    /// The autopilot step whose state it was.
+    pub step: u64,
+    /// When the pair had left [ns].
+    pub sent_ns: u64,
+}
+
+/// What the ports deliver between two updates: the frames as they arrived (oldest first),
+/// in room reserved once, and the send time of the last state.
+#[derive(Debug)]
+pub struct AutopilotInputs {
+    frames: Vec<Arrived>,
+    /// The last state pair's send time, from the ports.
+    pub state_sent: Option<StateSent>,
+    /// Frames dropped because the inbox was full (the ports keep this at 0).
+    pub dropped: u64,
+}
+
+impl Default for AutopilotInputs {
+    fn default() -> Self {
+        AutopilotInputs {
+            frames: Vec::with_capacity(MAX_FRAMES),
+            state_sent: None,
+            dropped: 0,
+        }
+    }
+}
+
+impl AutopilotInputs {
+    /// Keeps `frame`, which arrived at `received_ns`; when full, drops and counts it (the
+    /// room reserved is never grown).
+    pub fn push(&mut self, frame: Frame, received_ns: u64) {
+        if self.frames.len() >= MAX_FRAMES {
+            self.dropped += 1;
+            return;
+        }
+        self.frames.push(Arrived { frame, received_ns });
+    }
+
+    /// How many more frames it can keep.
+    pub fn room(&self) -> usize {
+        MAX_FRAMES.saturating_sub(self.frames.len())
+    }
+
+    /// The kept frames, oldest first.
+    pub fn frames(&self) -> &[Arrived] {
+        &self.frames
+    }
+}
+
+/// The state of one step, as the pair of MAVLink messages that carries it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateMessages {
+    /// The autopilot step (its `time_boot_ms` is `step * dt_ms`).
+    pub step: u64,
+    /// ATTITUDE_QUATERNION (#31).
+    pub attitude: MavMessage,
+    /// LOCAL_POSITION_NED (#32).
+    pub position: MavMessage,
+}
+
+/// What one update sends, in this order: the state on the link, the truth and the rig's
+/// state to the recorder, the heartbeat on the link, the health.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct AutopilotOutputs {
+    /// The state of this period's step, at the state rate.
+    pub state: Option<StateMessages>,
+    /// The truth of the step taken.
+    pub truth: Option<TruthSample>,
+    /// The rig's state after the step (or the initial one), for `<prefix>/rig/state`.
+    pub rig_state: Option<StateSample>,
+    /// HEARTBEAT, at 1 Hz.
+    pub heartbeat: Option<MavMessage>,
+    /// Health, at its period.
+    pub health: Option<HealthSample>,
+}
+
+/// The answer to a TIMESYNC request (tc1 = 0) that arrived at `received_ns`: our clock in
+/// tc1, addressed to its sender; `None` for any other frame. The ports answer as the
+/// request arrives rather than at the next update, so the peer's round trip and clock
+/// offset are not skewed by the wait for a period.
+pub fn timesync_reply(f: &Frame, received_ns: u64) -> Option<MavMessage> {
+    match &f.message {
+        MavMessage::TIMESYNC(t) if t.tc1 == 0 => Some(messages::timesync_answer(
+            t,
+            received_ns as i64,
+            f.header.system_id as u8,
+            f.header.component_id,
+        )),
+        _ => None,
+    }
+}
+
+/// The newest valid command.
+#[derive(Debug, Clone, Copy)]
+struct Applied {
+    thrust_n: f64,
+    torque_nm: [f64; 3],
+    /// The autopilot step whose state it answers (0: unknown).
+    answers_step: u64,
+    received_ns: u64,
+    /// Tells one command from the next (the count of commands taken).
+    id: u64,
+}
+
+/// The sim-autopilot's decisions.
+#[derive(Debug)]
+pub struct AutopilotNode {
+    rig: Rig,
+    frame: WallFrame,
+    limits: ActuatorLimits,
+    system_id: u8,
+    component_id: u8,
+    dt_s: f64,
+    dt_ms: u64,
+    state_every: u64,
+    steps: u64,
+    offboard_loss_timeout_ns: u64,
+    health_period_ns: u64,
+    link: String,
+    pid: u32,
+    report: AutopilotReport,
+    latency: Histogram<u64>,
+    sent_ns: Box<[(u64, u64)]>,
+    newest: Option<Applied>,
+    start_ns: u64,
+    next_heartbeat_ns: u64,
+    next_health_ns: u64,
+    periods: u64,
+}
+
+impl AutopilotNode {
+    /// The autopilot of `scenario`, its rig at the initial state.
+    pub fn new(scenario: &Scenario, settings: &Settings) -> Result<Self, AutopilotError> {
+        let m = &settings.mavlink;
+        let mut report = AutopilotReport::default();
+        report.offboard_loss_detect_ms.reserve(DETECTIONS_RESERVED);
+        Ok(AutopilotNode {
+            rig: Rig::new(&scenario.controller, scenario.plant, scenario.initial)?,
+            frame: WallFrame::new(m.wall_azimuth_rad),
+            limits: scenario.controller.limits,
+            system_id: m.system_id,
+            component_id: m.autopilot_component_id,
+            dt_s: scenario.controller.dt_s,
+            dt_ms: settings.dt_ms,
+            state_every: settings.state_every,
+            steps: settings.steps,
+            offboard_loss_timeout_ns: m.offboard_loss_timeout_ns,
+            health_period_ns: scenario.realtime.health_period_ns,
+            link: settings.link.to_string(),
+            pid: std::process::id(),
+            report,
+            latency: Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
+                .map_err(|e| AutopilotError::Config(e.to_string()))?,
+            sent_ns: vec![(u64::MAX, 0u64); SENT_RING].into_boxed_slice(),
+            newest: None,
+            start_ns: 0,
+            next_heartbeat_ns: 0,
+            next_health_ns: 0,
+            periods: 0,
+        })
+    }
+
+    /// Starts the clocks at `now_ns`; the initial rig state is sent once before the loop.
+    pub fn start(&mut self, now_ns: u64) -> AutopilotOutputs {
+        self.start_ns = now_ns;
+        self.next_heartbeat_ns = now_ns;
+        self.next_health_ns = now_ns;
+        AutopilotOutputs {
+            rig_state: Some(self.rig.state_sample(0.0, now_ns)),
+            ..Default::default()
+        }
+    }
+
+    /// What it counted so far, with the round-trip percentiles (the link's counters and
+    /// `interrupted` are the ports' and the executor's).
+    pub fn report(&self) -> AutopilotReport {
+        AutopilotReport {
+            mavlink_state_to_command_us: Percentiles::of(&self.latency),
+            ..self.report.clone()
+        }
+    }
+
+    /// Takes what arrived: the last state's send time first (a command answering it can
+    /// only come after it), then the frames in their order.
+    fn take_inputs(&mut self, inputs: &mut AutopilotInputs) {
+        if let Some(s) = inputs.state_sent.take() {
+            self.sent_ns[(s.step % SENT_RING as u64) as usize] = (s.step, s.sent_ns);
+        }
+        for a in &inputs.frames {
+            self.on_frame(&a.frame, a.received_ns);
+        }
+        inputs.frames.clear();
+        if inputs.dropped > 0 {
+            tracing::warn!(
+                dropped = inputs.dropped,
+                "frames dropped: the inbox was full"
+            );
+            inputs.dropped = 0;
+        }
+    }
+
+    /// Takes a SET_ACTUATOR_CONTROL_TARGET that is for this autopilot, valid and answers a
+    /// state it has sent; counts the others as rejected. Other messages are ignored
+    /// (TIMESYNC requests are answered on arrival, [`timesync_reply`]).
+    fn on_frame(&mut self, f: &Frame, now: u64) {
+        let MavMessage::SET_ACTUATOR_CONTROL_TARGET(c) = &f.message else {
+            return;
+        };
+        let for_us = c.group_mlx == 0
+            && c.target_system == self.system_id
+            && (c.target_component == self.component_id || c.target_component == 0)
+            && f.header.component_id == BRIDGE_COMPONENT_ID;
+        let Some((thrust_n, torque_nm)) = for_us
+            .then(|| messages::denormalise(&c.controls, &self.limits))
+            .flatten()
+        else {
+            self.report.commands_rejected += 1;
+            return;
+        };
+        let answers_step = c.time_usec / 1000 / self.dt_ms;
+        if answers_step > self.rig.steps() {
+            // It answers a state this autopilot has not sent: another run's (the bridge
+            // forwarding, for a moment, what the controller said to the autopilot before
+            // a restart). Applied here, it would act on a state it was not computed for.
+            self.report.commands_rejected += 1;
+            return;
+        }
+        self.report.commands += 1;
+        if c.time_usec > 0 {
+            let (step, sent) = self.sent_ns[(answers_step % SENT_RING as u64) as usize];
+            // Only the first command answering a state measures the round trip.
+            let first = self.newest.is_none_or(|n| n.answers_step < answers_step);
+            if step == answers_step && first {
+                self.latency
+                    .saturating_record(now.saturating_sub(sent).max(1));
+            }
+        }
+        self.newest = Some(Applied {
+            thrust_n,
+            torque_nm,
+            answers_step: if c.time_usec > 0 { answers_step } else { 0 },
+            received_ns: now,
+            id: self.report.commands,
+        });
+    }
+
+    /// The heartbeat, if one is due at `now`.
+    fn heartbeat(&mut self, now: u64, holding: bool) -> Option<MavMessage> {
+        if now < self.next_heartbeat_ns {
+            return None;
+        }
+        self.next_heartbeat_ns = now + HEARTBEAT_PERIOD_NS;
+        Some(messages::autopilot_heartbeat(holding))
+    }
+
+    fn health(&self, now: u64, holding: bool) -> HealthSample {
+        let k = self.rig.steps();
+        HealthSample {
+            node: node_kind::SIM_AUTOPILOT,
+            pid: self.pid,
+            stamp_ns: now,
+            state: if holding {
+                run_state::FAILSAFE
+            } else {
+                run_state::RUNNING
+            },
+            ticks: k,
+            stale_events: self.report.offboard_loss_events,
+            failsafe_ticks: self.report.hold_steps,
+            rejected: self.report.commands_rejected,
+            last_seq: k,
+            ..Default::default()
+        }
+    }
+}
+
+impl Node for AutopilotNode {
+    type Inputs = AutopilotInputs;
+    type Outputs = AutopilotOutputs;
+    type Error = AutopilotError;
+
+    fn update(
+        &mut self,
+        tick: Tick,
+        inputs: &mut AutopilotInputs,
+    ) -> Result<Step<AutopilotOutputs>, AutopilotError> {
+        let now = tick.now_ns;
+        self.take_inputs(inputs);
+        let k = self.rig.steps();
+        let mut out = AutopilotOutputs::default();
+
+        // The state of step k, to the bridge (at the state rate), then the step.
+        self.periods += 1;
+        if self.periods % self.state_every == 0 {
+            let x = self.rig.state().measure();
+            let (attitude, position) =
+                messages::state_messages(&self.frame, &x, (k * self.dt_ms) as u32);
+            out.state = Some(StateMessages {
+                step: k,
+                attitude,
+                position,
+            });
+            self.report.states_sent += 1;
+        }
+        if k >= self.steps {
+            return Ok(Step::Last(out));
+        }
+        let Some(newest) = self.newest else {
+            // Before the first offboard command the scenario has not started (as before
+            // arming into offboard mode): the state stays the initial one and is re-sent.
+            if now.saturating_sub(self.start_ns) > WAIT_FOR_OFFBOARD_NS {
+                return Err(AutopilotError::NoOffboard {
+                    waited_s: WAIT_FOR_OFFBOARD_NS / 1_000_000_000,
+                    link: self.link.clone(),
+                });
+            }
+            out.heartbeat = self.heartbeat(now, false);
+            return Ok(Step::Publish(out));
+        };
+        let since = now.saturating_sub(newest.received_ns);
+        let fresh = (since <= self.offboard_loss_timeout_ns).then_some(newest);
+        let step = self.rig.step(fresh.map(|c| Follow {
+            thrust_n: c.thrust_n,
+            torque_nm: c.torque_nm,
+            command_seq: c.answers_step,
+            id: c.id,
+            received_ns: c.received_ns,
+        }));
+        let holding = self.rig.holding();
+        match step.hold_changed {
+            Some(true) => {
+                self.report.offboard_loss_events += 1;
+                self.report.offboard_loss_detect_ms.push(since as f64 / 1e6);
+                tracing::warn!(
+                    step = k,
+                    since_last_command_ms = since as f64 / 1e6,
+                    "offboard loss: the autopilot holds"
+                );
+            }
+            Some(false) => tracing::info!(step = k, "offboard commands again"),
+            None => {}
+        }
+        self.report.hold_steps = self.rig.hold_steps();
+        out.truth = Some(step.truth);
+        let k = self.rig.steps();
+        self.report.steps = k;
+        if step.ended {
+            self.report.detached = step.truth.detached != 0;
+            tracing::error!(
+                step = k,
+                "the drone left the wall or the state is not finite"
+            );
+            return Ok(Step::Last(out));
+        }
+        out.rig_state = Some(self.rig.state_sample(k as f64 * self.dt_s, now));
+        out.heartbeat = self.heartbeat(now, holding);
+        if now >= self.next_health_ns {
+            self.next_health_ns = now + self.health_period_ns;
+            out.health = Some(self.health(now, holding));
+        }
+        Ok(Step::Publish(out))
+    }
+
+    /// The autopilot sends no last health: its run is over when the loop ends.
+    fn finish(&mut self, _now_ns: u64) -> Option<AutopilotOutputs> {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,403 @@
+//! The sim-autopilot's decisions with stepped time: no link, no topics, no sleeps.
+//!
+//! Update n runs at T0 + n ms (the hil-udp scenario's 1 kHz); once commands come, update n
+//! steps k = n - 1 when they came from update 1. The harness plays the ports:
+//! it hands the node the frames with their arrival times and reports each state pair as
+//! sent at the update's time.
+
+use super::*;
+use gecko_mavlink::messages::Normalised;
+use mavlink::dialects::common::{MavState, TIMESYNC_DATA};
+use mavlink::MavHeader;
+
+const MS: u64 = 1_000_000;
+const T0: u64 = 1_000 * MS;
+
+fn scenario() -> Scenario {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/hil-udp.toml");
+    Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The node of the hil-udp scenario, changed by `edit`.
+struct Harness {
+    node: AutopilotNode,
+    inputs: AutopilotInputs,
+    scenario: Scenario,
+    law: gecko_control::Controller,
+}
+
+impl Harness {
+    fn new(edit: impl FnOnce(&mut Scenario)) -> Self {
+        let mut scenario = scenario();
+        edit(&mut scenario);
+        let settings = Settings::from_scenario(&scenario).unwrap_or_else(|e| panic!("{e}"));
+        let mut node = AutopilotNode::new(&scenario, &settings).unwrap_or_else(|e| panic!("{e}"));
+        let first = node.start(T0);
+        assert!(first
+            .rig_state
+            .is_some_and(|s| s.seq == 0 && s.stamp_ns == T0));
+        let mut hold = scenario.controller.clone();
+        hold.filter.mode = gecko_control::FilterMode::None;
+        Harness {
+            node,
+            inputs: AutopilotInputs::default(),
+            law: gecko_control::Controller::new(hold).unwrap_or_else(|e| panic!("{e}")),
+            scenario,
+        }
+    }
+
+    fn limits(&self) -> ActuatorLimits {
+        self.scenario.controller.limits
+    }
+
+    /// What a controller would send now: the hold law at the rig's state, which keeps the
+    /// drone on the wall however long the test runs.
+    fn normalised(&self) -> Normalised {
+        let c = self.law.hold_command(&self.node.rig.state().measure());
+        messages::normalise(c.thrust_n, c.torque_nm, &self.limits()).unwrap_or_else(|| panic!())
+    }
+
+    /// A #139 from the bridge answering the state of `time_usec`.
+    fn command(&self, time_usec: u64) -> Frame {
+        self.frame(
+            BRIDGE_COMPONENT_ID,
+            messages::actuator_message(&self.normalised(), time_usec, 1, 1),
+        )
+    }
+
+    fn frame(&self, component_id: u8, message: MavMessage) -> Frame {
+        Frame {
+            header: MavHeader {
+                system_id: 1,
+                component_id,
+                sequence: 0,
+            },
+            signed: false,
+            message,
+        }
+    }
+
+    /// Update n at T0 + n ms with `frames` arrived at the given times.
+    fn try_update(
+        &mut self,
+        n: u64,
+        frames: &[(Frame, u64)],
+    ) -> Result<Step<AutopilotOutputs>, AutopilotError> {
+        for (f, at) in frames {
+            self.inputs.push(f.clone(), *at);
+        }
+        let now = T0 + n * MS;
+        let step = self.node.update(
+            Tick {
+                now_ns: now,
+                lateness_ns: 0,
+            },
+            &mut self.inputs,
+        )?;
+        if let Step::Publish(o) | Step::Last(o) = &step {
+            if let Some(s) = &o.state {
+                self.inputs.state_sent = Some(StateSent {
+                    step: s.step,
+                    sent_ns: now,
+                });
+            }
+        }
+        Ok(step)
+    }
+
+    fn update(&mut self, n: u64, frames: &[(Frame, u64)]) -> AutopilotOutputs {
+        match self.try_update(n, frames) {
+            Ok(Step::Publish(o)) => o,
+            other => panic!("update {n}: {other:?}"),
+        }
+    }
+
+    /// Update n with a command answering the state of the node's current step (sent by
+    /// the update before; step 0's time is 0, "unknown"), arrived half a period before.
+    fn commanded(&mut self, n: u64) -> AutopilotOutputs {
+        let c = self.command(self.node.rig.steps() * 1000);
+        self.update(n, &[(c, T0 + n * MS - MS / 2)])
+    }
+}
+
+fn truth(o: &AutopilotOutputs) -> TruthSample {
+    o.truth.unwrap_or_else(|| panic!("no truth: {o:?}"))
+}
+
+fn heartbeat_critical(o: &AutopilotOutputs) -> Option<bool> {
+    match &o.heartbeat {
+        Some(MavMessage::HEARTBEAT(h)) => Some(h.system_status == MavState::MAV_STATE_CRITICAL),
+        Some(other) => panic!("not a heartbeat: {other:?}"),
+        None => None,
+    }
+}
+
+#[test]
+fn offboard_loss_holds_from_the_first_step_past_the_timeout_and_records_when() {
+    let mut h = Harness::new(|_| {});
+    // One command, arrived at T0 + 0.5 ms; none after it. The timeout is 100 ms.
+    h.commanded(1);
+    let mut first_hold = None;
+    for n in 2..=150 {
+        let t = truth(&h.update(n, &[]));
+        if t.holding == 1 && first_hold.is_none() {
+            first_hold = Some((n, t.seq, t.command_seq));
+        }
+    }
+    // At T0 + 100 ms the command is 99.5 ms old: followed; at 101 ms, 100.5 ms: the hold,
+    // on step 100 (update n steps k = n - 1).
+    assert_eq!(first_hold, Some((101, 100, u64::MAX)));
+    let r = h.node.report();
+    assert_eq!(r.offboard_loss_events, 1);
+    assert_eq!(r.offboard_loss_detect_ms, vec![100.5]);
+    assert_eq!(r.hold_steps, 50);
+    assert_eq!((r.steps, r.commands, r.commands_rejected), (150, 1, 0));
+}
+
+#[test]
+fn commands_again_after_a_hold_are_followed_on_the_next_step() {
+    let mut h = Harness::new(|_| {});
+    h.commanded(1);
+    for n in 2..=120 {
+        h.update(n, &[]);
+    }
+    assert_eq!(truth(&h.update(121, &[])).holding, 1);
+    let t = truth(&h.commanded(122));
+    assert_eq!((t.holding, t.seq, t.command_seq), (0, 121, 121));
+    assert_eq!(t.command_received_ns, T0 + 122 * MS - MS / 2);
+    // The same command again on the next step: followed, its arrival not reported twice.
+    let t = truth(&h.update(123, &[]));
+    assert_eq!(
+        (t.holding, t.command_seq, t.command_received_ns),
+        (0, 121, 0)
+    );
+    let r = h.node.report();
+    assert_eq!((r.offboard_loss_events, r.hold_steps), (1, 21));
+}
+
+#[test]
+fn a_command_answering_a_step_not_reached_is_another_runs_and_is_rejected() {
+    let mut h = Harness::new(|_| {});
+    // A restarted autopilot, waiting at step 0, gets the bridge's answer to step 30,000
+    // of the run before: rejected, counted, and the scenario does not start on it.
+    let other_run = h.command(30_000_000);
+    let o = h.update(1, &[(other_run, T0 + MS / 2)]);
+    assert!(o.truth.is_none());
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected, r.steps), (0, 1, 0));
+    // An answer of unknown time (0) starts it; steps 0 to 4 follow it.
+    let unknown = h.command(0);
+    assert_eq!(
+        truth(&h.update(2, &[(unknown, T0 + 2 * MS)])).command_seq,
+        0
+    );
+    for n in 3..=6 {
+        h.update(n, &[]);
+    }
+    // At step 5 its own states' answers are taken, also a step late, and so is an unknown
+    // one; the newest is applied.
+    let own = h.command(5_000);
+    assert_eq!(truth(&h.update(7, &[(own, T0 + 7 * MS)])).command_seq, 5);
+    let (late, unknown) = (h.command(5_000), h.command(0));
+    let t = truth(&h.update(8, &[(late, T0 + 8 * MS), (unknown, T0 + 8 * MS)]));
+    assert_eq!((t.seq, t.command_seq), (6, 0));
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected), (4, 1));
+    // At step 7, an answer to step 8 is not its own.
+    let ahead = h.command(8_000);
+    assert_eq!(truth(&h.update(9, &[(ahead, T0 + 9 * MS)])).command_seq, 0);
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected), (4, 2));
+}
+
+#[test]
+fn commands_not_for_this_autopilot_or_out_of_range_are_rejected() {
+    let mut h = Harness::new(|_| {});
+    let n = h.normalised();
+    let other_target = h.frame(BRIDGE_COMPONENT_ID, messages::actuator_message(&n, 0, 2, 1));
+    let not_the_bridge = h.frame(7, messages::actuator_message(&n, 0, 1, 1));
+    let mut bad = n;
+    bad.controls[3] = f32::NAN;
+    let not_finite = h.frame(
+        BRIDGE_COMPONENT_ID,
+        messages::actuator_message(&bad, 0, 1, 1),
+    );
+    let broadcast = h.frame(BRIDGE_COMPONENT_ID, messages::actuator_message(&n, 0, 1, 0));
+    let at = T0 + MS / 2;
+    let o = h.update(
+        1,
+        &[(other_target, at), (not_the_bridge, at), (not_finite, at)],
+    );
+    assert!(o.truth.is_none());
+    assert!(truth(&h.update(2, &[(broadcast, at)])).holding == 0);
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected), (1, 3));
+}
+
+#[test]
+fn a_timesync_request_is_answered_with_its_arrival_time_and_nothing_else_is() {
+    let h = Harness::new(|_| {});
+    let request = h.frame(
+        BRIDGE_COMPONENT_ID,
+        messages::timesync_request(42_000, 1, 1),
+    );
+    let answer = timesync_reply(&request, T0 + 7);
+    assert_eq!(
+        answer,
+        Some(MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: (T0 + 7) as i64,
+            ts1: 42_000,
+            target_system: 1,
+            target_component: BRIDGE_COMPONENT_ID,
+        }))
+    );
+    // An answer (tc1 set) is not a request, and a command is not TIMESYNC.
+    let Some(MavMessage::TIMESYNC(a)) = answer else {
+        panic!()
+    };
+    let an_answer = h.frame(BRIDGE_COMPONENT_ID, MavMessage::TIMESYNC(a));
+    assert_eq!(timesync_reply(&an_answer, T0), None);
+    assert_eq!(timesync_reply(&h.command(0), T0), None);
+    // Handed to the node, TIMESYNC changes nothing and starts nothing.
+    let mut h = h;
+    let o = h.update(1, &[(an_answer, T0), (request, T0)]);
+    assert!(o.truth.is_none());
+    assert_eq!(
+        h.node.report(),
+        AutopilotReport {
+            states_sent: 1,
+            ..Default::default()
+        }
+    );
+}
+
+#[test]
+fn heartbeats_go_out_at_1_hz_and_say_critical_under_the_hold() {
+    let mut h = Harness::new(|_| {});
+    let mut beats = Vec::new();
+    // Waiting for offboard, then commands until update 1500, then the hold.
+    for n in 1..=2500 {
+        let o = if (500..=1500).contains(&n) {
+            h.commanded(n)
+        } else {
+            h.update(n, &[])
+        };
+        if let Some(critical) = heartbeat_critical(&o) {
+            beats.push((n, critical));
+        }
+    }
+    assert_eq!(beats, vec![(1, false), (1001, false), (2001, true)]);
+}
+
+#[test]
+fn state_messages_go_out_at_the_state_rate_with_the_steps_time() {
+    let mut h = Harness::new(|s| {
+        if let Some(m) = s.mavlink.as_mut() {
+            m.state_rate_hz = 250.0;
+        }
+    });
+    let mut sent = Vec::new();
+    for n in 1..=20 {
+        let o = h.commanded(n);
+        if let Some(s) = o.state {
+            let MavMessage::ATTITUDE_QUATERNION(a) = &s.attitude else {
+                panic!("{s:?}")
+            };
+            let MavMessage::LOCAL_POSITION_NED(p) = &s.position else {
+                panic!("{s:?}")
+            };
+            assert_eq!(
+                (a.time_boot_ms, p.time_boot_ms),
+                (s.step as u32, s.step as u32)
+            );
+            sent.push((n, s.step));
+        }
+    }
+    // Every 4th period, the state of the step about to be taken (update n steps n - 1).
+    assert_eq!(sent, vec![(4, 3), (8, 7), (12, 11), (16, 15), (20, 19)]);
+    assert_eq!(h.node.report().states_sent, 5);
+}
+
+#[test]
+fn the_first_command_answering_a_state_measures_the_round_trip() {
+    let mut h = Harness::new(|_| {});
+    // Update 1 sends the state of step 0 at T0 + 1 ms; its answer (time_usec 0 is
+    // "unknown") measures nothing. Update 2 sends step 1's at T0 + 2 ms.
+    h.update(1, &[(h.command(0), T0 + MS / 2)]);
+    h.update(2, &[]);
+    // Step 1's answer 700 us later, then a second answer to it: one sample of 700 us.
+    let first = h.command(1_000);
+    let second = h.command(1_000);
+    h.update(
+        3,
+        &[
+            (first, T0 + 2 * MS + 700_000),
+            (second, T0 + 2 * MS + 900_000),
+        ],
+    );
+    let p = h.node.report().mavlink_state_to_command_us;
+    assert_eq!(p.n, 1);
+    assert!(
+        (p.p50 - 700.0).abs() < 1.0 && (p.max - 700.0).abs() < 1.0,
+        "{p:?}"
+    );
+}
+
+#[test]
+fn health_goes_out_at_its_period_once_the_scenario_runs() {
+    let mut h = Harness::new(|_| {});
+    let mut at = Vec::new();
+    for n in 1..=250 {
+        let o = if n < 10 {
+            h.update(n, &[])
+        } else {
+            h.commanded(n)
+        };
+        if let Some(s) = o.health {
+            assert_eq!(
+                (s.node, s.state),
+                (node_kind::SIM_AUTOPILOT, run_state::RUNNING)
+            );
+            assert_eq!((s.ticks, s.last_seq), (n - 9, n - 9));
+            at.push(n);
+        }
+    }
+    assert_eq!(at, vec![10, 110, 210]);
+}
+
+#[test]
+fn the_run_ends_after_its_steps_with_the_last_state() {
+    let mut h = Harness::new(|s| s.duration_s = 0.01);
+    for n in 1..=10 {
+        assert_eq!(truth(&h.commanded(n)).seq, n - 1);
+    }
+    // Update 11 sends the state after the last step and ends the run without stepping.
+    match h.try_update(11, &[]) {
+        Ok(Step::Last(o)) => {
+            assert_eq!(o.state.map(|s| s.step), Some(10));
+            assert!(o.truth.is_none() && o.rig_state.is_none());
+        }
+        other => panic!("{other:?}"),
+    }
+    let r = h.node.report();
+    assert_eq!((r.steps, r.states_sent, r.hold_steps), (10, 11, 0));
+    assert!(!r.detached);
+}
+
+#[test]
+fn without_a_command_within_wait_for_offboard_it_gives_up() {
+    let mut h = Harness::new(|_| {});
+    // While it waits, the initial state is sent again and nothing is stepped.
+    let o = h.update(1, &[]);
+    assert_eq!(o.state.map(|s| s.step), Some(0));
+    assert!(o.truth.is_none() && o.rig_state.is_none() && o.health.is_none());
+    let last_ok = WAIT_FOR_OFFBOARD_NS / MS;
+    assert!(h.try_update(last_ok, &[]).is_ok());
+    match h.try_update(last_ok + 1, &[]) {
+        Err(e @ AutopilotError::NoOffboard { waited_s: 30, .. }) => assert_eq!(
+            e.to_string(),
+            "no valid SET_ACTUATOR_CONTROL_TARGET within 30 s on udpout:127.0.0.1:14540"
+        ),
+        other => panic!("{other:?}"),
+    }
+}

@@ -1,0 +1,147 @@
+//! The sim-autopilot's I/O: the MAVLink link (with its decoder and encoder) and the
+//! recorder's iceoryx2 topics. No decisions but one protocol echo: a TIMESYNC request is
+//! answered as it arrives ([`timesync_reply`]).
+
+use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::transport::{Link, Sent};
+use gecko_runtime::executor::Ports;
+use gecko_runtime::{make_node, now_ns, publisher, topic, IpcNode, Publisher};
+use mavlink::dialects::common::MavMessage;
+
+use crate::node::{timesync_reply, AutopilotInputs, AutopilotNode, AutopilotOutputs, StateSent};
+use crate::{AutopilotError, Settings};
+
+/// Bytes taken from the link per read.
+const RECV_BYTES: usize = 4096;
+
+/// The smallest MAVLink 2 frame: 10 header bytes, an empty payload, the CRC.
+const MIN_FRAME: usize = 12;
+
+/// The most frames one read can complete (its bytes and the rest of a frame begun before).
+const MAX_FRAMES_PER_READ: usize = (RECV_BYTES + MAX_FRAME) / MIN_FRAME;
+
+/// The link, its codec and the recorder's topics (`<prefix>/rig/state`,
+/// `<prefix>/rig/truth`, `<prefix>/health`).
+pub struct AutopilotPorts {
+    node: IpcNode,
+    link: Link,
+    decoder: Decoder,
+    encoder: Encoder,
+    buf: Box<[u8]>,
+    rig_state: Publisher<topic::State>,
+    truth: Publisher<topic::Truth>,
+    health: Publisher<topic::Health>,
+    state_sent: Option<StateSent>,
+    send_dropped: u64,
+}
+
+impl AutopilotPorts {
+    /// Opens the link of `settings` and the topics under `prefix`.
+    pub fn open(settings: &Settings, prefix: &str) -> Result<Self, AutopilotError> {
+        let m = &settings.mavlink;
+        let link = Link::open(&settings.link)?;
+        let rig_prefix = format!("{prefix}/rig");
+        let node = make_node("gecko-sim-autopilot")?;
+        Ok(AutopilotPorts {
+            rig_state: publisher::<topic::State>(&node, &rig_prefix)?,
+            truth: publisher::<topic::Truth>(&node, &rig_prefix)?,
+            health: publisher::<topic::Health>(&node, prefix)?,
+            node,
+            link,
+            decoder: Decoder::new(settings.key),
+            encoder: Encoder::new(
+                m.system_id,
+                m.autopilot_component_id,
+                settings.key,
+                m.signing_link_id,
+            ),
+            buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
+            state_sent: None,
+            send_dropped: 0,
+        })
+    }
+
+    /// The receive path's counters.
+    pub fn rx_counters(&self) -> &RxCounters {
+        &self.decoder.counters
+    }
+
+    /// Frames that could not be sent (the link's buffer was full).
+    pub fn send_dropped(&self) -> u64 {
+        self.send_dropped
+    }
+
+    fn send(&mut self, msg: &MavMessage) -> Result<(), AutopilotError> {
+        if self.link.send(self.encoder.encode(msg))? == Sent::Dropped {
+            self.send_dropped += 1;
+        }
+        Ok(())
+    }
+}
+
+impl Ports<AutopilotNode> for AutopilotPorts {
+    type Error = AutopilotError;
+
+    /// Takes the frames that are there, each stamped as it is read; stops while the inbox
+    /// has no room for a whole read (the rest waits in the link's buffer).
+    fn read(&mut self, _now_ns: u64, inputs: &mut AutopilotInputs) -> Result<(), AutopilotError> {
+        if let Some(s) = self.state_sent.take() {
+            inputs.state_sent = Some(s);
+        }
+        while inputs.room() >= MAX_FRAMES_PER_READ {
+            let Some(n) = self.link.recv(&mut self.buf)? else {
+                break;
+            };
+            let now = now_ns();
+            let mut decoded = false;
+            let mut reply = None;
+            let mut take = |f: Frame| {
+                decoded = true;
+                match timesync_reply(&f, now) {
+                    Some(r) => reply = Some(r),
+                    None => inputs.push(f, now),
+                }
+            };
+            if self.link.is_datagram() {
+                self.decoder.push_datagram(&self.buf[..n], &mut take);
+            } else {
+                self.decoder.push_stream(&self.buf[..n], &mut take);
+            }
+            if decoded {
+                self.link.follow_last_sender();
+            }
+            if let Some(r) = reply {
+                self.send(&r)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn write(&mut self, _now_ns: u64, out: &AutopilotOutputs) -> Result<(), AutopilotError> {
+        if let Some(s) = &out.state {
+            self.send(&s.attitude)?;
+            self.send(&s.position)?;
+            self.state_sent = Some(StateSent {
+                step: s.step,
+                sent_ns: now_ns(),
+            });
+        }
+        if let Some(t) = out.truth {
+            self.truth.publish(t)?;
+        }
+        if let Some(s) = out.rig_state {
+            self.rig_state.publish(s)?;
+        }
+        if let Some(h) = &out.heartbeat {
+            self.send(h)?;
+        }
+        if let Some(h) = out.health {
+            self.health.publish(h)?;
+        }
+        Ok(())
+    }
+
+    fn interrupted(&self) -> bool {
+        self.node.wait(std::time::Duration::ZERO).is_err()
+    }
+}

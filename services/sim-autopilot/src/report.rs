@@ -1,0 +1,103 @@
+//! What a sim-autopilot run counted, written as JSON for `gecko hil`.
+
+use std::path::Path;
+
+use gecko_mavlink::codec::RxCounters;
+use hdrhistogram::Histogram;
+
+use crate::AutopilotError;
+
+/// Latency percentiles [us].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Percentiles {
+    /// Samples.
+    pub n: u64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// 99.9th percentile.
+    pub p999: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Percentiles {
+    /// The percentiles of a histogram of nanoseconds.
+    pub fn of(h: &Histogram<u64>) -> Self {
+        if h.is_empty() {
+            return Percentiles::default();
+        }
+        let us = |v: u64| v as f64 / 1000.0;
+        Percentiles {
+            n: h.len(),
+            p50: us(h.value_at_quantile(0.5)),
+            p99: us(h.value_at_quantile(0.99)),
+            p999: us(h.value_at_quantile(0.999)),
+            max: us(h.max()),
+        }
+    }
+}
+
+/// What the sim-autopilot counted; written as JSON with `--report`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct AutopilotReport {
+    /// Plant steps.
+    pub steps: u64,
+    /// Steps under the offboard-loss hold.
+    pub hold_steps: u64,
+    /// Transitions into the offboard-loss failsafe.
+    pub offboard_loss_events: u64,
+    /// When each failsafe began, and how long after the last valid command [ms].
+    pub offboard_loss_detect_ms: Vec<f64>,
+    /// Valid #139 received.
+    pub commands: u64,
+    /// #139 refused: out of range, not finite, other group or target, or answering a step
+    /// this autopilot has not reached (another run's).
+    pub commands_rejected: u64,
+    /// State updates sent (pairs of #31 and #32).
+    pub states_sent: u64,
+    /// Frames that could not be sent (the link's buffer was full).
+    pub send_dropped: u64,
+    /// From a state's send to the receipt of the first command answering it.
+    pub mavlink_state_to_command_us: Percentiles,
+    /// The receive path's counters.
+    pub frames_ok: u64,
+    /// See [`RxCounters`].
+    pub crc_errors: u64,
+    /// See [`RxCounters`].
+    pub unknown_ids: u64,
+    /// See [`RxCounters`].
+    pub seq_lost: u64,
+    /// See [`RxCounters`].
+    pub signature_failures: u64,
+    /// See [`RxCounters`].
+    pub truncated: u64,
+    /// The drone left the wall.
+    pub detached: bool,
+    /// Stopped by SIGTERM/SIGINT before the scenario's end.
+    pub interrupted: bool,
+}
+
+impl AutopilotReport {
+    /// Copies the receive path's counters (bad flags and undecodable payloads count as CRC
+    /// errors: frames that arrived damaged).
+    pub fn take_counters(&mut self, c: &RxCounters) {
+        self.frames_ok = c.frames_ok;
+        self.crc_errors = c.crc_errors + c.bad_flags + c.decode_errors;
+        self.unknown_ids = c.unknown_ids;
+        self.seq_lost = c.seq_lost;
+        self.signature_failures = c.signature_failures;
+        self.truncated = c.truncated;
+    }
+
+    /// Writes the report as JSON.
+    pub fn write(&self, path: &Path) -> Result<(), AutopilotError> {
+        let err = |reason: String| AutopilotError::Report {
+            path: path.display().to_string(),
+            reason,
+        };
+        let text = serde_json::to_string_pretty(self).map_err(|e| err(e.to_string()))?;
+        std::fs::write(path, text + "\n").map_err(|e| err(e.to_string()))
+    }
+}
