@@ -1,11 +1,10 @@
 //! The `[mavlink]` table: the MAVLink link between the bridge and the autopilot (or the
-//! sim-autopilot in HIL). Only the schema and its checks live here; the bridge does the I/O.
+//! sim-autopilot in HIL): its types, its schema and its reader; the bridge does the I/O.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use serde::Deserialize;
-
-use crate::{Checker, ConfigError};
+use crate::schema::{k, Checker, Default as D, Kind, Range as R, Section, SectionSpec};
+use crate::ConfigError;
 
 /// Where one end of the MAVLink link is.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -116,138 +115,97 @@ pub struct MavlinkParams {
     pub signing_link_id: u8,
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(crate) struct RawMavlink {
-    bridge_link: String,
-    #[serde(default)]
-    autopilot_link: Option<String>,
-    #[serde(default = "one")]
-    system_id: u8,
-    #[serde(default = "one")]
-    autopilot_component_id: u8,
-    #[serde(default = "khz")]
-    command_rate_hz: f64,
-    #[serde(default = "khz")]
-    state_rate_hz: f64,
-    #[serde(default = "command_timeout")]
-    command_timeout_ms: f64,
-    #[serde(default = "heartbeat_timeout")]
-    heartbeat_timeout_ms: f64,
-    #[serde(default = "offboard_loss")]
-    offboard_loss_timeout_ms: f64,
-    #[serde(default = "azimuth")]
-    wall_azimuth_deg: f64,
-    #[serde(default)]
-    signing_key_file: Option<PathBuf>,
-    #[serde(default = "one")]
-    signing_link_id: u8,
-}
+/// The period of MAVLink HEARTBEAT messages [ms]: 1 Hz, the protocol's convention, which
+/// the bridge and the sim-autopilot follow.
+pub const HEARTBEAT_PERIOD_MS: f64 = 1000.0;
 
-fn one() -> u8 {
-    1
-}
-fn khz() -> f64 {
-    1000.0
-}
-fn command_timeout() -> f64 {
-    20.0
-}
-fn heartbeat_timeout() -> f64 {
-    1500.0
-}
-fn offboard_loss() -> f64 {
-    100.0
-}
-fn azimuth() -> f64 {
-    90.0
-}
+const LINK_SYNTAX: R = R::Syntax("udpin:HOST:PORT, udpout:HOST:PORT, serial:PATH:BAUD or pty:PATH");
 
-pub(crate) fn validate(
-    c: &Checker<'_>,
-    r: &RawMavlink,
-    controller_rate_hz: f64,
-    file: &Path,
-) -> Result<MavlinkParams, ConfigError> {
-    let link = |key: &str, v: &str| {
-        LinkAddress::parse(v).map_err(|reason| c.fail(key, format!("{v:?}"), &reason))
+/// `[mavlink]`.
+pub const MAVLINK: SectionSpec = SectionSpec {
+    name: "mavlink",
+    variant: None,
+    required: false,
+    array: false,
+    meaning: "The MAVLink link between the bridge and the autopilot (or the sim-autopilot in \
+              HIL); none: no link (gecko sim, gecko run).",
+    keys: &[
+        k("bridge_link", Kind::Text, "", D::Required, LINK_SYNTAX,
+          "The bridge's end of the link (not pty:, which is the sim-autopilot's)."),
+        k("autopilot_link", Kind::Text, "", D::Absent, LINK_SYNTAX,
+          "The sim-autopilot's end (HIL only; a deployment config leaves it out)."),
+        k("system_id", Kind::Int, "", D::Int(1), R::Ints(1, 255),
+          "The vehicle's MAVLink system id (the autopilot's; the bridge uses it too); 0 is broadcast."),
+        k("autopilot_component_id", Kind::Int, "", D::Int(1), R::Ints(1, 255),
+          "The autopilot's component id (1: MAV_COMP_ID_AUTOPILOT1); not 191, the bridge's own."),
+        k("command_rate_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
+          "Rate of SET_ACTUATOR_CONTROL_TARGET (#139) frames; at most controller.rate_hz."),
+        k("state_rate_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
+          "Rate of the (sim-)autopilot's state, ATTITUDE_QUATERNION (#31) + LOCAL_POSITION_NED \
+           (#32); at most controller.rate_hz."),
+        k("command_timeout_ms", Kind::Float, "ms", D::Float(20.0), R::Positive,
+          "Bridge: no controller command this long -> it sends its own hold."),
+        k("heartbeat_timeout_ms", Kind::Float, "ms", D::Float(1500.0), R::Above(HEARTBEAT_PERIOD_MS),
+          "Bridge: no autopilot HEARTBEAT this long -> link lost; above the 1 s heartbeat period."),
+        k("offboard_loss_timeout_ms", Kind::Float, "ms", D::Float(100.0), R::Positive,
+          "Sim-autopilot: no #139 this long -> hold (like PX4's COM_OF_LOSS_T)."),
+        k("wall_azimuth_deg", Kind::Float, "deg", D::Float(90.0), R::Any,
+          "Azimuth of the wall's e2 axis, clockwise from north (the wall frame in NED)."),
+        k("signing_key_file", Kind::Text, "", D::Absent, R::Syntax("a file path, relative to the file that gives it"),
+          "MAVLink 2 signing key (32 bytes, mode 0600 or stricter); none: no signing."),
+        k("signing_link_id", Kind::Int, "", D::Int(1), R::Ints(0, 255), "The link id written into signed frames."),
+    ],
+};
+
+/// Reads the `[mavlink]` table; the limits that depend on other keys are in `checks.rs`.
+pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, ConfigError> {
+    let link = |key: &str| -> Result<Option<LinkAddress>, ConfigError> {
+        m.opt_str(key)?
+            .map(|v| {
+                LinkAddress::parse(v)
+                    .map_err(|reason| c.fail(&m.dotted(key), format!("{v:?}"), &reason))
+            })
+            .transpose()
     };
-    let bridge_link = link("mavlink.bridge_link", &r.bridge_link)?;
-    if matches!(bridge_link, LinkAddress::Pty(_)) {
+    let bridge_link =
+        link("bridge_link")?.ok_or_else(|| ConfigError::Schema(m.dotted("bridge_link")))?;
+    if let LinkAddress::Pty(p) = &bridge_link {
         return Err(c.fail(
             "mavlink.bridge_link",
-            format!("{:?}", r.bridge_link),
+            format!("\"pty:{}\"", p.display()),
             "pty: is for the sim-autopilot; the bridge opens the pty as serial:PATH:BAUD",
         ));
     }
-    let autopilot_link = r
-        .autopilot_link
-        .as_deref()
-        .map(|a| link("mavlink.autopilot_link", a))
-        .transpose()?;
-    let rate = |key: &str, v: f64| -> Result<f64, ConfigError> {
-        c.finite(key, v)?;
-        if (2.0..=controller_rate_hz).contains(&v) {
-            Ok(v)
-        } else {
-            Err(c.fail(
-                key,
-                v,
-                &format!("must be in [2, {controller_rate_hz}] (at least 2 Hz, at most the controller's rate)"),
-            ))
-        }
-    };
-    let command_rate_hz = rate("mavlink.command_rate_hz", r.command_rate_hz)?;
-    let state_rate_hz = rate("mavlink.state_rate_hz", r.state_rate_hz)?;
-    let ms =
-        |key: &str, v: f64| -> Result<u64, ConfigError> { Ok((c.positive(key, v)? * 1e6) as u64) };
-    let command_timeout_ns = ms("mavlink.command_timeout_ms", r.command_timeout_ms)?;
-    let command_period_ns = (1e9 / command_rate_hz) as u64;
-    if command_timeout_ns < 2 * command_period_ns {
-        return Err(c.fail(
-            "mavlink.command_timeout_ms",
-            r.command_timeout_ms,
-            &format!(
-                "must be at least two command periods ({} ms at {command_rate_hz} Hz)",
-                2.0 * 1e3 / command_rate_hz
-            ),
-        ));
-    }
-    if r.system_id == 0 {
-        return Err(c.fail("mavlink.system_id", 0, "must be 1..=255 (0 is broadcast)"));
-    }
-    if r.autopilot_component_id == 0 || r.autopilot_component_id == BRIDGE_COMPONENT_ID {
+    let autopilot_component_id: u8 = m.int("autopilot_component_id")?;
+    if autopilot_component_id == BRIDGE_COMPONENT_ID {
         return Err(c.fail(
             "mavlink.autopilot_component_id",
-            r.autopilot_component_id,
-            "must be 1..=255 and not 191 (the bridge's own component id)",
+            autopilot_component_id,
+            "must not be 191 (the bridge's own component id)",
         ));
     }
-    let signing_key_file = r.signing_key_file.as_ref().map(|p| {
+    let ns = |key: &str| -> Result<u64, ConfigError> { Ok((m.f64(key)? * 1e6) as u64) };
+    let signing_key_file = m.opt_str("signing_key_file")?.map(|p| {
+        let p = PathBuf::from(p);
         if p.is_absolute() {
-            p.clone()
+            p
         } else {
-            file.parent().unwrap_or(Path::new(".")).join(p)
+            c.dir_of("mavlink.signing_key_file").join(p)
         }
     });
     Ok(MavlinkParams {
         bridge_link,
-        autopilot_link,
-        system_id: r.system_id,
-        autopilot_component_id: r.autopilot_component_id,
-        command_rate_hz,
-        state_rate_hz,
-        command_timeout_ns,
-        heartbeat_timeout_ns: ms("mavlink.heartbeat_timeout_ms", r.heartbeat_timeout_ms)?,
-        offboard_loss_timeout_ns: ms(
-            "mavlink.offboard_loss_timeout_ms",
-            r.offboard_loss_timeout_ms,
-        )?,
-        wall_azimuth_rad: c
-            .finite("mavlink.wall_azimuth_deg", r.wall_azimuth_deg)?
-            .to_radians(),
+        autopilot_link: link("autopilot_link")?,
+        system_id: m.int("system_id")?,
+        autopilot_component_id,
+        command_rate_hz: m.f64("command_rate_hz")?,
+        state_rate_hz: m.f64("state_rate_hz")?,
+        command_timeout_ns: ns("command_timeout_ms")?,
+        heartbeat_timeout_ns: ns("heartbeat_timeout_ms")?,
+        offboard_loss_timeout_ns: ns("offboard_loss_timeout_ms")?,
+        wall_azimuth_rad: m.f64("wall_azimuth_deg")?.to_radians(),
         signing_key_file,
-        signing_link_id: r.signing_link_id,
+        signing_link_id: m.int("signing_link_id")?,
     })
 }
 

@@ -1,0 +1,571 @@
+//! The schema's vocabulary: what a key is ([`KeySpec`]), what a section is ([`SectionSpec`]),
+//! and the reader that takes values out of a parsed table by it.
+//!
+//! The tables themselves are in `sections.rs` and `mavlink.rs`. The reader is the only code
+//! that looks at raw TOML values: it refuses unknown keys, wrong types and missing required
+//! keys, fills in defaults and checks each value's range, all from the key's [`KeySpec`].
+//! What it hands back are plain numbers, still in the units the key names.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use toml::{Table, Value};
+
+use crate::extends::Origins;
+use crate::ConfigError;
+
+/// The TOML type of a key's value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// A number (an integer is taken as a float).
+    Float,
+    /// An integer.
+    Int,
+    /// `true` or `false`.
+    Bool,
+    /// A string.
+    Text,
+    /// An array of exactly this many numbers; the range applies to each.
+    Floats(usize),
+    /// An array of `[y, z]` points.
+    Points,
+}
+
+impl fmt::Display for Kind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Kind::Float => write!(f, "float"),
+            Kind::Int => write!(f, "integer"),
+            Kind::Bool => write!(f, "bool"),
+            Kind::Text => write!(f, "string"),
+            Kind::Floats(n) => write!(f, "[float; {n}]"),
+            Kind::Points => write!(f, "[[y, z], ...]"),
+        }
+    }
+}
+
+/// A key's value when the file does not give it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Default {
+    /// The key must be given.
+    Required,
+    /// Optional with no value: the loader says what its absence means (see the meaning).
+    Absent,
+    /// A number.
+    Float(f64),
+    /// An integer.
+    Int(i64),
+    /// A bool.
+    Bool(bool),
+    /// A string.
+    Text(&'static str),
+    /// An array of numbers.
+    Floats(&'static [f64]),
+}
+
+impl fmt::Display for Default {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Default::Required => write!(f, "required"),
+            Default::Absent => write!(f, "none"),
+            Default::Float(x) => write!(f, "{x}"),
+            Default::Int(i) => write!(f, "{i}"),
+            Default::Bool(b) => write!(f, "{b}"),
+            Default::Text(s) => write!(f, "{s:?}"),
+            Default::Floats(v) => {
+                let items: Vec<String> = v.iter().map(|x| x.to_string()).collect();
+                write!(f, "[{}]", items.join(", "))
+            }
+        }
+    }
+}
+
+/// The values a key accepts (numbers must also be finite). Limits that depend on another key
+/// are not ranges: they are the checks in `checks.rs`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Range {
+    /// Any finite number, any bool, any string.
+    Any,
+    /// > 0.
+    Positive,
+    /// >= 0.
+    NonNegative,
+    /// > the bound.
+    Above(f64),
+    /// (lo, hi).
+    Open(f64, f64),
+    /// [lo, hi].
+    Closed(f64, f64),
+    /// [lo, hi).
+    ClosedOpen(f64, f64),
+    /// (lo, hi].
+    OpenClosed(f64, f64),
+    /// An integer in [lo, hi].
+    Ints(i64, i64),
+    /// One of these strings.
+    OneOf(&'static [&'static str]),
+    /// A string whose syntax the loader checks; the text says which.
+    Syntax(&'static str),
+}
+
+impl Range {
+    /// Whether `v` is in the range (numeric ranges only; others accept every number).
+    fn contains(&self, v: f64) -> bool {
+        match *self {
+            Range::Positive => v > 0.0,
+            Range::NonNegative => v >= 0.0,
+            Range::Above(lo) => v > lo,
+            Range::Open(lo, hi) => v > lo && v < hi,
+            Range::Closed(lo, hi) => v >= lo && v <= hi,
+            Range::ClosedOpen(lo, hi) => v >= lo && v < hi,
+            Range::OpenClosed(lo, hi) => v > lo && v <= hi,
+            Range::Ints(lo, hi) => v >= lo as f64 && v <= hi as f64,
+            Range::Any | Range::OneOf(_) | Range::Syntax(_) => true,
+        }
+    }
+}
+
+impl Range {
+    /// The error's reason for a value outside the range.
+    pub fn must(&self) -> String {
+        match self {
+            Range::Positive | Range::NonNegative | Range::Above(_) => format!("must be {self}"),
+            Range::OneOf(_) => format!("must be one of {self}"),
+            _ => format!("must be in {self}"),
+        }
+    }
+}
+
+impl fmt::Display for Range {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Range::Any => write!(f, "any"),
+            Range::Positive => write!(f, "> 0"),
+            Range::NonNegative => write!(f, ">= 0"),
+            Range::Above(lo) => write!(f, "> {lo}"),
+            Range::Open(lo, hi) => write!(f, "({lo}, {hi})"),
+            Range::Closed(lo, hi) => write!(f, "[{lo}, {hi}]"),
+            Range::ClosedOpen(lo, hi) => write!(f, "[{lo}, {hi})"),
+            Range::OpenClosed(lo, hi) => write!(f, "({lo}, {hi}]"),
+            Range::Ints(lo, hi) => write!(f, "{lo}..={hi}"),
+            Range::OneOf(names) => {
+                let quoted: Vec<String> = names.iter().map(|n| format!("{n:?}")).collect();
+                write!(f, "{}", quoted.join(", "))
+            }
+            Range::Syntax(s) => write!(f, "{s}"),
+        }
+    }
+}
+
+/// One key of a section: everything a reader, the loader and the docs need to know about it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeySpec {
+    /// The key, as written in the file.
+    pub key: &'static str,
+    /// Its type.
+    pub kind: Kind,
+    /// Its unit (`""`: none); the key's name ends in it.
+    pub unit: &'static str,
+    /// Its value when the file leaves it out.
+    pub default: Default,
+    /// The values it accepts.
+    pub range: Range,
+    /// What it does, in a sentence or two.
+    pub meaning: &'static str,
+}
+
+/// A [`KeySpec`], in one line (the schema's tables are long).
+pub(crate) const fn k(
+    key: &'static str,
+    kind: Kind,
+    unit: &'static str,
+    default: Default,
+    range: Range,
+    meaning: &'static str,
+) -> KeySpec {
+    KeySpec {
+        key,
+        kind,
+        unit,
+        default,
+        range,
+        meaning,
+    }
+}
+
+/// One table of the file (or one kind of `[trajectory]`, or the element of an array of
+/// tables).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SectionSpec {
+    /// The dotted table name (`""` for the top level, `filter.joint`, `obstacles`).
+    pub name: &'static str,
+    /// For a table whose keys depend on its `kind`: the kind these keys are for.
+    pub variant: Option<&'static str>,
+    /// The file must have this table.
+    pub required: bool,
+    /// An array of tables (`[[obstacles]]`).
+    pub array: bool,
+    /// What the table is for.
+    pub meaning: &'static str,
+    /// Its keys.
+    pub keys: &'static [KeySpec],
+}
+
+impl SectionSpec {
+    /// The spec of `key`, if this section has it.
+    pub fn key(&self, key: &str) -> Option<&'static KeySpec> {
+        self.keys.iter().find(|k| k.key == key)
+    }
+
+    /// How the section is written in a file: `[model]`, `[[obstacles]]`, `[trajectory] kind = "line"`.
+    pub fn header(&self) -> String {
+        match (self.name, self.array, self.variant) {
+            ("", _, _) => "top level".to_string(),
+            (n, true, _) => format!("[[{n}]]"),
+            (n, false, Some(v)) => format!("[{n}] kind = {v:?}"),
+            (n, false, None) => format!("[{n}]"),
+        }
+    }
+}
+
+/// The file being loaded and where each of its values came from; makes the errors.
+pub(crate) struct Checker<'a> {
+    /// The file being loaded (the one that may extend others).
+    pub file: &'a Path,
+    /// Which file gave each key.
+    pub origins: &'a Origins,
+}
+
+impl Checker<'_> {
+    /// An [`ConfigError::Invalid`] for `key`; says which file gave the value if it was a base.
+    pub fn fail(&self, key: &str, value: impl fmt::Display, reason: &str) -> ConfigError {
+        let mut reason = reason.to_string();
+        if let Some(from) = self.origins.of(key).filter(|f| *f != self.file) {
+            reason.push_str(&format!(" (the value is from {})", from.display()));
+        }
+        ConfigError::Invalid {
+            file: self.file.to_path_buf(),
+            key: key.to_string(),
+            value: value.to_string(),
+            reason,
+        }
+    }
+
+    /// A [`ConfigError::Parse`]: a type, a missing key, an unknown key.
+    pub fn parse(&self, message: String) -> ConfigError {
+        ConfigError::Parse {
+            file: self.file.to_path_buf(),
+            message,
+        }
+    }
+
+    /// The directory that relative paths in `key`'s value are resolved against: that of the
+    /// file that gave it.
+    pub fn dir_of(&self, key: &str) -> PathBuf {
+        let file = self.origins.of(key).unwrap_or(self.file);
+        file.parent().unwrap_or(Path::new(".")).to_path_buf()
+    }
+}
+
+/// One table of the file opened against its [`SectionSpec`]; its getters return checked
+/// values or the default.
+pub(crate) struct Section<'a> {
+    c: &'a Checker<'a>,
+    /// The dotted path of the table in errors (`obstacles[1]`).
+    path: String,
+    table: Option<&'a Table>,
+    spec: &'static SectionSpec,
+}
+
+fn type_name(v: &Value) -> &'static str {
+    match v {
+        Value::String(_) => "a string",
+        Value::Integer(_) => "an integer",
+        Value::Float(_) => "a float",
+        Value::Boolean(_) => "a bool",
+        Value::Datetime(_) => "a date",
+        Value::Array(_) => "an array",
+        Value::Table(_) => "a table",
+    }
+}
+
+impl<'a> Section<'a> {
+    /// Opens `table` (the section's table, or `None` if the file has none) as `spec`.
+    /// Refuses a missing required table and keys the spec does not list; `children` are the
+    /// names of sub-tables that are sections of their own, `extra` keys read by someone else
+    /// (`kind` of `[trajectory]`).
+    pub fn open(
+        c: &'a Checker<'a>,
+        path: String,
+        table: Option<&'a Table>,
+        spec: &'static SectionSpec,
+        extra: &[&str],
+    ) -> Result<Self, ConfigError> {
+        if table.is_none() && spec.required {
+            return Err(c.parse(format!("missing table `[{path}]`")));
+        }
+        if let Some(t) = table {
+            let children = crate::sections::children(spec.name);
+            for key in t.keys() {
+                let known = spec.key(key).is_some()
+                    || extra.contains(&key.as_str())
+                    || children.iter().any(|c| c == key);
+                if !known {
+                    let mut expected: Vec<&str> = spec.keys.iter().map(|k| k.key).collect();
+                    expected.extend(extra.iter().copied());
+                    expected.extend(children.iter().copied());
+                    return Err(c.parse(format!(
+                        "unknown key `{}` (expected one of {})",
+                        join(&path, key),
+                        expected
+                            .iter()
+                            .map(|k| format!("`{k}`"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )));
+                }
+            }
+        }
+        Ok(Section {
+            c,
+            path,
+            table,
+            spec,
+        })
+    }
+
+    /// The dotted key of `key` in this section.
+    pub fn dotted(&self, key: &str) -> String {
+        join(&self.path, key)
+    }
+
+    fn spec_of(&self, key: &str) -> Result<&'static KeySpec, ConfigError> {
+        self.spec
+            .key(key)
+            .ok_or_else(|| ConfigError::Schema(self.dotted(key)))
+    }
+
+    /// The value the file gives `key`, if any.
+    fn given(&self, key: &str) -> Option<&'a Value> {
+        self.table.and_then(|t| t.get(key))
+    }
+
+    fn wrong_type(&self, key: &str, v: &Value, expected: &str) -> ConfigError {
+        self.c.parse(format!(
+            "`{}`: expected {expected}, found {} ({v})",
+            self.dotted(key),
+            type_name(v)
+        ))
+    }
+
+    fn missing(&self, key: &str) -> ConfigError {
+        self.c.parse(format!("missing key `{}`", self.dotted(key)))
+    }
+
+    fn check(&self, key: &str, spec: &KeySpec, v: f64) -> Result<f64, ConfigError> {
+        if !v.is_finite() {
+            return Err(self.c.fail(key, v, "must be a finite number"));
+        }
+        if !spec.range.contains(v) {
+            return Err(self.c.fail(key, v, &spec.range.must()));
+        }
+        Ok(v)
+    }
+
+    fn number(&self, key: &str, v: &Value) -> Result<f64, ConfigError> {
+        match v {
+            Value::Float(x) => Ok(*x),
+            Value::Integer(i) => Ok(*i as f64),
+            _ => Err(self.wrong_type(key, v, "a number")),
+        }
+    }
+
+    /// An optional number: `None` if absent and the default is [`Default::Absent`].
+    pub fn opt_f64(&self, key: &str) -> Result<Option<f64>, ConfigError> {
+        let spec = self.spec_of(key)?;
+        let v = match (self.given(key), spec.default) {
+            (Some(v), _) => self.number(key, v)?,
+            (None, Default::Float(d)) => d,
+            (None, Default::Absent) => return Ok(None),
+            (None, _) => return Err(self.missing(key)),
+        };
+        self.check(&self.dotted(key), spec, v).map(Some)
+    }
+
+    /// A number.
+    pub fn f64(&self, key: &str) -> Result<f64, ConfigError> {
+        self.opt_f64(key)?.ok_or_else(|| self.missing(key))
+    }
+
+    /// An optional integer, range-checked.
+    pub fn opt_int(&self, key: &str) -> Result<Option<i64>, ConfigError> {
+        let spec = self.spec_of(key)?;
+        let v = match (self.given(key), spec.default) {
+            (Some(Value::Integer(i)), _) => *i,
+            (Some(v), _) => return Err(self.wrong_type(key, v, "an integer")),
+            (None, Default::Int(d)) => d,
+            (None, Default::Absent) => return Ok(None),
+            (None, _) => return Err(self.missing(key)),
+        };
+        let dotted = self.dotted(key);
+        if !spec.range.contains(v as f64) {
+            return Err(self.c.fail(&dotted, v, &spec.range.must()));
+        }
+        Ok(Some(v))
+    }
+
+    /// An integer that fits `T` (the range in the table keeps it so).
+    pub fn int<T: TryFrom<i64>>(&self, key: &str) -> Result<T, ConfigError> {
+        let v = self.opt_int(key)?.ok_or_else(|| self.missing(key))?;
+        self.fit(key, v)
+    }
+
+    /// An optional integer that fits `T`.
+    pub fn opt_int_as<T: TryFrom<i64>>(&self, key: &str) -> Result<Option<T>, ConfigError> {
+        self.opt_int(key)?.map(|v| self.fit(key, v)).transpose()
+    }
+
+    fn fit<T: TryFrom<i64>>(&self, key: &str, v: i64) -> Result<T, ConfigError> {
+        T::try_from(v).map_err(|_| self.c.fail(&self.dotted(key), v, "out of range"))
+    }
+
+    /// A bool.
+    pub fn bool(&self, key: &str) -> Result<bool, ConfigError> {
+        let spec = self.spec_of(key)?;
+        match (self.given(key), spec.default) {
+            (Some(Value::Boolean(b)), _) => Ok(*b),
+            (Some(v), _) => Err(self.wrong_type(key, v, "true or false")),
+            (None, Default::Bool(d)) => Ok(d),
+            (None, _) => Err(self.missing(key)),
+        }
+    }
+
+    /// An optional string; a [`Range::OneOf`] is checked.
+    pub fn opt_str(&self, key: &str) -> Result<Option<&'a str>, ConfigError> {
+        let spec = self.spec_of(key)?;
+        let s = match (self.given(key), spec.default) {
+            (Some(Value::String(s)), _) => s.as_str(),
+            (Some(v), _) => return Err(self.wrong_type(key, v, "a string")),
+            (None, Default::Text(d)) => d,
+            (None, Default::Absent) => return Ok(None),
+            (None, _) => return Err(self.missing(key)),
+        };
+        if let Range::OneOf(names) = spec.range {
+            if !names.contains(&s) {
+                return Err(self
+                    .c
+                    .fail(&self.dotted(key), format!("{s:?}"), &spec.range.must()));
+            }
+        }
+        Ok(Some(s))
+    }
+
+    /// A string.
+    pub fn str(&self, key: &str) -> Result<&'a str, ConfigError> {
+        self.opt_str(key)?.ok_or_else(|| self.missing(key))
+    }
+
+    /// An array of `N` numbers, each range-checked (errors name `key[i]`).
+    pub fn f64s<const N: usize>(&self, key: &str) -> Result<[f64; N], ConfigError> {
+        let spec = self.spec_of(key)?;
+        let mut out = [0.0; N];
+        match (self.given(key), spec.default) {
+            (Some(v @ Value::Array(items)), _) => {
+                if items.len() != N {
+                    return Err(self.wrong_type(key, v, &format!("an array of {N} numbers")));
+                }
+                for (o, item) in out.iter_mut().zip(items) {
+                    *o = self.number(key, item)?;
+                }
+            }
+            (Some(v), _) => {
+                return Err(self.wrong_type(key, v, &format!("an array of {N} numbers")))
+            }
+            (None, Default::Floats(d)) if d.len() == N => out.copy_from_slice(d),
+            (None, _) => return Err(self.missing(key)),
+        }
+        let dotted = self.dotted(key);
+        for (i, x) in out.iter().enumerate() {
+            self.check(&format!("{dotted}[{i}]"), spec, *x)?;
+        }
+        Ok(out)
+    }
+
+    /// An array of `[y, z]` points, each coordinate range-checked (errors name `key[i]`).
+    pub fn points(&self, key: &str) -> Result<Vec<[f64; 2]>, ConfigError> {
+        let spec = self.spec_of(key)?;
+        let items = match self.given(key) {
+            Some(Value::Array(items)) => items,
+            Some(v) => return Err(self.wrong_type(key, v, "an array of [y, z] points")),
+            None => return Err(self.missing(key)),
+        };
+        let dotted = self.dotted(key);
+        let mut out = Vec::with_capacity(items.len());
+        for (i, item) in items.iter().enumerate() {
+            let pair = match item {
+                Value::Array(p) if p.len() == 2 => p,
+                v => return Err(self.wrong_type(key, v, "[y, z] points")),
+            };
+            let y = self.number(key, &pair[0])?;
+            let z = self.number(key, &pair[1])?;
+            for x in [y, z] {
+                self.check(&format!("{dotted}[{i}]"), spec, x)?;
+            }
+            out.push([y, z]);
+        }
+        Ok(out)
+    }
+}
+
+/// `a.b` (or `b` at the top level).
+pub(crate) fn join(path: &str, key: &str) -> String {
+    if path.is_empty() {
+        key.to_string()
+    } else {
+        format!("{path}.{key}")
+    }
+}
+
+/// The sub-table `name` of `t`, refusing a non-table value.
+pub(crate) fn sub_table<'a>(
+    c: &Checker<'_>,
+    t: &'a Table,
+    path: &str,
+    name: &str,
+) -> Result<Option<&'a Table>, ConfigError> {
+    match t.get(name) {
+        None => Ok(None),
+        Some(Value::Table(s)) => Ok(Some(s)),
+        Some(v) => Err(c.parse(format!(
+            "`{}`: expected a table, found {}",
+            join(path, name),
+            type_name(v)
+        ))),
+    }
+}
+
+/// The array of tables `name` of `t` (empty if absent).
+pub(crate) fn table_array<'a>(
+    c: &Checker<'_>,
+    t: &'a Table,
+    name: &str,
+) -> Result<Vec<&'a Table>, ConfigError> {
+    match t.get(name) {
+        None => Ok(Vec::new()),
+        Some(Value::Array(items)) => items
+            .iter()
+            .enumerate()
+            .map(|(i, v)| match v {
+                Value::Table(t) => Ok(t),
+                v => Err(c.parse(format!(
+                    "`{name}[{i}]`: expected a table, found {}",
+                    type_name(v)
+                ))),
+            })
+            .collect(),
+        Some(v) => Err(c.parse(format!(
+            "`{name}`: expected an array of tables, found {}",
+            type_name(v)
+        ))),
+    }
+}

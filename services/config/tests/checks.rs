@@ -1,0 +1,196 @@
+//! Keys that only make sense together are refused together, with an error naming both.
+
+mod common;
+
+use std::path::Path;
+
+use gecko_config::{ConfigError, Scenario};
+
+/// paper.toml (or hil-udp.toml with `hil`) with these replacements.
+fn config(hil: bool, edits: &[(&str, &str)]) -> String {
+    let name = if hil { "hil-udp.toml" } else { "paper.toml" };
+    let mut text =
+        std::fs::read_to_string(common::configs().join(name)).unwrap_or_else(|e| panic!("{e}"));
+    for (find, replace) in edits {
+        assert!(text.contains(find), "{name} has no {find:?}");
+        text = text.replacen(find, replace, 1);
+    }
+    text
+}
+
+/// Asserts that the edits are refused, naming `key` as the bad one and `other` in the reason.
+fn refused(hil: bool, edits: &[(&str, &str)], key: &str, other: &str) {
+    let err = Scenario::from_toml(&config(hil, edits), Path::new("configs/case.toml"))
+        .err()
+        .unwrap_or_else(|| panic!("{edits:?} was accepted"));
+    let msg = err.to_string();
+    match &err {
+        ConfigError::Invalid { key: k, .. } => assert_eq!(k, key, "{msg}"),
+        e => panic!("{edits:?}: not an Invalid error: {e}"),
+    }
+    assert!(
+        msg.contains(other),
+        "{edits:?}: {msg:?} does not name {other}"
+    );
+    assert!(msg.contains("configs/case.toml"), "{msg}");
+}
+
+fn accepted(hil: bool, edits: &[(&str, &str)]) {
+    if let Err(e) = Scenario::from_toml(&config(hil, edits), Path::new("configs/case.toml")) {
+        panic!("{edits:?}: {e}");
+    }
+}
+
+#[test]
+fn a_100_hz_state_with_a_5_ms_stale_state_watchdog_is_refused() {
+    // The example: the controller would spend half its ticks in failsafe.
+    let rate = ("rate_hz = 1000.0", "rate_hz = 100.0");
+    let slack = [
+        ("stale_command_ms = 5.0", "stale_command_ms = 20.0"),
+        ("compute_budget_us = 500.0", "compute_budget_us = 500.0"),
+    ];
+    refused(
+        false,
+        &[rate, slack[0]],
+        "realtime.stale_state_ms",
+        "controller.rate_hz",
+    );
+    accepted(
+        false,
+        &[
+            rate,
+            slack[0],
+            ("stale_state_ms = 5.0", "stale_state_ms = 20.0"),
+        ],
+    );
+}
+
+#[test]
+fn with_mavlink_the_stale_state_watchdog_is_checked_against_the_state_stream() {
+    let slow = ("state_rate_hz = 1000.0", "state_rate_hz = 250.0");
+    refused(
+        true,
+        &[slow],
+        "realtime.stale_state_ms",
+        "mavlink.state_rate_hz",
+    );
+    accepted(
+        true,
+        &[slow, ("stale_state_ms = 5.0", "stale_state_ms = 8.0")],
+    );
+}
+
+#[test]
+fn a_stale_command_watchdog_shorter_than_two_controller_periods_is_refused() {
+    refused(
+        false,
+        &[("stale_command_ms = 5.0", "stale_command_ms = 1.5")],
+        "realtime.stale_command_ms",
+        "controller.rate_hz",
+    );
+    accepted(
+        false,
+        &[("stale_command_ms = 5.0", "stale_command_ms = 2.0")],
+    );
+}
+
+#[test]
+fn a_compute_budget_above_the_tick_period_is_refused() {
+    refused(
+        false,
+        &[("compute_budget_us = 500.0", "compute_budget_us = 1500.0")],
+        "realtime.compute_budget_us",
+        "controller.rate_hz",
+    );
+    accepted(
+        false,
+        &[("compute_budget_us = 500.0", "compute_budget_us = 1000.0")],
+    );
+}
+
+#[test]
+fn mavlink_rates_above_the_controllers_are_refused() {
+    let rate = ("rate_hz = 1000.0", "rate_hz = 500.0");
+    let stale = ("stale_state_ms = 5.0", "stale_state_ms = 5.0");
+    refused(
+        true,
+        &[
+            rate,
+            stale,
+            ("state_rate_hz = 1000.0", "state_rate_hz = 500.0"),
+        ],
+        "mavlink.command_rate_hz",
+        "controller.rate_hz",
+    );
+    refused(
+        true,
+        &[
+            rate,
+            ("command_rate_hz = 1000.0", "command_rate_hz = 500.0"),
+        ],
+        "mavlink.state_rate_hz",
+        "controller.rate_hz",
+    );
+}
+
+#[test]
+fn mavlink_timeouts_shorter_than_two_command_periods_are_refused() {
+    let slow = ("command_rate_hz = 1000.0", "command_rate_hz = 50.0");
+    refused(
+        true,
+        &[slow],
+        "mavlink.command_timeout_ms",
+        "mavlink.command_rate_hz",
+    );
+    let timeout = ("command_timeout_ms = 20.0", "command_timeout_ms = 40.0");
+    accepted(true, &[slow, timeout]);
+    refused(
+        true,
+        &[
+            ("command_rate_hz = 1000.0", "command_rate_hz = 10.0"),
+            ("command_timeout_ms = 20.0", "command_timeout_ms = 200.0"),
+        ],
+        "mavlink.offboard_loss_timeout_ms",
+        "mavlink.command_rate_hz",
+    );
+}
+
+#[test]
+fn a_heartbeat_timeout_within_one_heartbeat_period_is_refused() {
+    let err = Scenario::from_toml(
+        &config(
+            true,
+            &[(
+                "heartbeat_timeout_ms = 1500.0",
+                "heartbeat_timeout_ms = 900.0",
+            )],
+        ),
+        Path::new("c.toml"),
+    )
+    .err()
+    .map(|e| e.to_string())
+    .unwrap_or_default();
+    assert!(err.contains("mavlink.heartbeat_timeout_ms"), "{err:?}");
+}
+
+#[test]
+fn the_older_pairs_still_name_both_keys() {
+    refused(
+        false,
+        &[("mu_kinetic = 0.4", "mu_kinetic = 0.6")],
+        "wall.mu_kinetic",
+        "wall.mu_static",
+    );
+    refused(
+        false,
+        &[("thrust_min_n = 0.0", "thrust_min_n = 30.0")],
+        "limits.thrust_max_n",
+        "limits.thrust_min_n",
+    );
+    refused(
+        false,
+        &[("enabled = false", "enabled = true\nspeed_m_s = 0.5")],
+        "planner.speed_m_s",
+        "filter.joint.max_speed_m_s",
+    );
+}
