@@ -231,6 +231,10 @@ enum Command {
     CheckConfig {
         /// The config file.
         file: PathBuf,
+        /// First print every key of every section (type, unit, default, range, meaning) with
+        /// the value FILE gives it, after its `extends`.
+        #[arg(long)]
+        explain: bool,
     },
 }
 
@@ -609,7 +613,10 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             Ok(std::process::ExitCode::SUCCESS)
         }
         Command::Sweep(args) => sweep::run(args),
-        Command::CheckConfig { file } => {
+        Command::CheckConfig { file, explain } => {
+            if explain {
+                print!("{}", gecko_config::explain(&file)?);
+            }
             let s = load(&file)?;
             if let Some(m) = &s.mavlink {
                 // What gecko-bridge checks before it opens its link: the key file, the baud budget.
