@@ -2,25 +2,61 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use gecko_config::{ConfigError, Scenario};
 
-#[test]
-fn every_shipped_config_loads() {
-    let dir = common::config_path("");
-    let mut n = 0;
-    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+/// Every `.toml` under `dir`, subdirectories included, sorted.
+fn toml_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let entries = std::fs::read_dir(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    for entry in entries {
         let path = entry.unwrap_or_else(|e| panic!("{e}")).path();
-        if path.file_name().is_some_and(|f| f == "sweep-ranges.toml") {
-            // Not a scenario: the default ranges of `gecko sweep`.
-            gecko_sweep::ranges::Ranges::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+        if path.is_dir() {
+            out.extend(toml_files(&path));
         } else if path.extension().is_some_and(|e| e == "toml") {
-            Scenario::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
-            n += 1;
+            out.push(path);
         }
     }
-    assert!(n >= 4, "found only {n} configs in {}", dir.display());
+    out.sort();
+    out
+}
+
+/// Every config under configs/ (deploy/ included) and tests/fixtures/ loads: a new file is
+/// covered without a new test.
+#[test]
+fn every_shipped_config_loads() {
+    let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures");
+    let mut files = toml_files(&common::config_path(""));
+    let n_configs = files.len();
+    files.extend(toml_files(&fixtures));
+    let mut scenarios = 0;
+    for path in &files {
+        if path.file_name().is_some_and(|f| f == "sweep-ranges.toml") {
+            // Not a scenario: the default ranges of `gecko sweep`.
+            gecko_sweep::ranges::Ranges::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+        } else {
+            let s = Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+            assert!(
+                s.warnings.is_empty() || s.name == "paper-as-printed",
+                "{}: {:?}",
+                path.display(),
+                s.warnings
+            );
+            scenarios += 1;
+        }
+    }
+    assert!(
+        n_configs >= 10,
+        "found only {n_configs} configs under configs/"
+    );
+    assert!(
+        files
+            .iter()
+            .any(|f| f.components().any(|c| c.as_os_str() == "deploy")),
+        "no deploy config found"
+    );
+    assert!(scenarios >= 9, "found only {scenarios} scenario configs");
 }
 
 #[test]
