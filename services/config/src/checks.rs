@@ -14,18 +14,23 @@ pub struct Pair {
     pub keys: &'static [&'static str],
     /// The rule, naming every key.
     pub rule: &'static str,
-    /// Given the scenario and `controller.rate_hz`: `Some((value of the first key, what the
-    /// others make its limit))` if the rule is broken.
-    check: fn(&Scenario, f64) -> Option<(f64, String)>,
+    /// Given the scenario and `controller.rate_hz`: the first key's value and the limit the
+    /// others set it (in the first key's unit), if the rule is broken.
+    check: fn(&Scenario, f64) -> Option<(f64, f64)>,
 }
 
-/// Periods of a rate [ms].
+/// `n` periods of a stream at `rate_hz` [ms].
 fn periods_ms(n: f64, rate_hz: f64) -> f64 {
     n * 1e3 / rate_hz
 }
 
 fn ms(ns: u64) -> f64 {
     ns as f64 / 1e6
+}
+
+/// `Some((value, limit))` if the rule is `broken`.
+fn broken(broken: bool, value: f64, limit: f64) -> Option<(f64, f64)> {
+    broken.then_some((value, limit))
 }
 
 /// The rate of the state the controller sees [Hz]: the MAVLink state stream in HIL and on the
@@ -42,40 +47,48 @@ pub const PAIRS: &[Pair] = &[
     Pair {
         keys: &["wall.mu_kinetic", "wall.mu_static"],
         rule: "wall.mu_kinetic <= wall.mu_static",
-        check: |s, _rate| {
-            (s.plant.mu_kinetic > s.plant.mu_static)
-                .then(|| (s.plant.mu_kinetic, format!("wall.mu_static = {}", s.plant.mu_static)))
+        check: |s, _| {
+            let (k, st) = (s.plant.mu_kinetic, s.plant.mu_static);
+            broken(k > st, k, st)
         },
     },
     Pair {
         keys: &["limits.thrust_max_n", "limits.thrust_min_n"],
         rule: "limits.thrust_max_n > limits.thrust_min_n",
-        check: |s, _rate| {
+        check: |s, _| {
             let l = &s.controller.limits;
-            (l.thrust_max_n <= l.thrust_min_n)
-                .then(|| (l.thrust_max_n, format!("limits.thrust_min_n = {}", l.thrust_min_n)))
+            broken(
+                l.thrust_max_n <= l.thrust_min_n,
+                l.thrust_max_n,
+                l.thrust_min_n,
+            )
         },
     },
     Pair {
         keys: &["planner.speed_m_s", "filter.joint.max_speed_m_s"],
-        rule: "planner.speed_m_s <= filter.joint.max_speed_m_s: faster legs, and the filter brakes every one",
-        check: |s, _rate| {
-            let (p, f) = (s.controller.planner.speed_m_s, s.controller.filter.max_speed_m_s);
-            (p > f).then(|| (p, format!("filter.joint.max_speed_m_s = {f}")))
+        rule: "planner.speed_m_s <= filter.joint.max_speed_m_s: with faster legs the filter \
+               would brake every one",
+        check: |s, _| {
+            let (p, f) = (
+                s.controller.planner.speed_m_s,
+                s.controller.filter.max_speed_m_s,
+            );
+            broken(p > f, p, f)
         },
     },
     Pair {
-        keys: &["realtime.stale_state_ms", "controller.rate_hz", "mavlink.state_rate_hz"],
+        keys: &[
+            "realtime.stale_state_ms",
+            "controller.rate_hz",
+            "mavlink.state_rate_hz",
+        ],
         rule: "realtime.stale_state_ms >= 2 periods of the state (mavlink.state_rate_hz with a \
                [mavlink] table, else controller.rate_hz): a shorter watchdog sends the \
                controller to its failsafe between two fresh states",
         check: |s, rate| {
-            let state_rate = state_rate_hz(s, rate);
-            let limit = periods_ms(2.0, state_rate);
-            let key = if s.mavlink.is_some() { "mavlink.state_rate_hz" } else { "controller.rate_hz" };
-            (ms(s.realtime.stale_state_ns) < limit).then(|| {
-                (ms(s.realtime.stale_state_ns), format!("{limit} ms at {key} = {}", state_rate))
-            })
+            let limit = periods_ms(2.0, state_rate_hz(s, rate));
+            let v = ms(s.realtime.stale_state_ns);
+            broken(v < limit, v, limit)
         },
     },
     Pair {
@@ -84,9 +97,8 @@ pub const PAIRS: &[Pair] = &[
                watchdog holds the plant between two fresh commands",
         check: |s, rate| {
             let limit = periods_ms(2.0, rate);
-            (ms(s.realtime.stale_command_ns) < limit).then(|| {
-                (ms(s.realtime.stale_command_ns), format!("{limit} ms at controller.rate_hz = {}", rate))
-            })
+            let v = ms(s.realtime.stale_command_ns);
+            broken(v < limit, v, limit)
         },
     },
     Pair {
@@ -95,51 +107,51 @@ pub const PAIRS: &[Pair] = &[
                that computes longer misses the next one, and a budget above it flags nothing",
         check: |s, rate| {
             let limit = 1e6 / rate;
-            let budget = s.realtime.compute_budget_ns as f64 / 1e3;
-            (budget > limit)
-                .then(|| (budget, format!("{limit} us at controller.rate_hz = {}", rate)))
+            let v = s.realtime.compute_budget_ns as f64 / 1e3;
+            broken(v > limit, v, limit)
         },
     },
     Pair {
         keys: &["mavlink.command_rate_hz", "controller.rate_hz"],
-        rule: "mavlink.command_rate_hz <= controller.rate_hz: the bridge has no more commands to send",
+        rule: "mavlink.command_rate_hz <= controller.rate_hz: the bridge has no more commands \
+               to send",
         check: |s, rate| {
             let m = s.mavlink.as_ref()?;
-            (m.command_rate_hz > rate)
-                .then(|| (m.command_rate_hz, format!("controller.rate_hz = {}", rate)))
+            broken(m.command_rate_hz > rate, m.command_rate_hz, rate)
         },
     },
     Pair {
         keys: &["mavlink.state_rate_hz", "controller.rate_hz"],
-        rule: "mavlink.state_rate_hz <= controller.rate_hz: the controller would not see the extra states",
+        rule: "mavlink.state_rate_hz <= controller.rate_hz: the controller would not see the \
+               extra states",
         check: |s, rate| {
             let m = s.mavlink.as_ref()?;
-            (m.state_rate_hz > rate)
-                .then(|| (m.state_rate_hz, format!("controller.rate_hz = {}", rate)))
+            broken(m.state_rate_hz > rate, m.state_rate_hz, rate)
         },
     },
     Pair {
         keys: &["mavlink.command_timeout_ms", "mavlink.command_rate_hz"],
         rule: "mavlink.command_timeout_ms >= 2 command periods (mavlink.command_rate_hz): the \
                bridge would send its hold between two fresh commands",
-        check: |s, _rate| {
+        check: |s, _| {
             let m = s.mavlink.as_ref()?;
             let limit = periods_ms(2.0, m.command_rate_hz);
-            (ms(m.command_timeout_ns) < limit).then(|| {
-                (ms(m.command_timeout_ns), format!("{limit} ms at mavlink.command_rate_hz = {}", m.command_rate_hz))
-            })
+            let v = ms(m.command_timeout_ns);
+            broken(v < limit, v, limit)
         },
     },
     Pair {
-        keys: &["mavlink.offboard_loss_timeout_ms", "mavlink.command_rate_hz"],
+        keys: &[
+            "mavlink.offboard_loss_timeout_ms",
+            "mavlink.command_rate_hz",
+        ],
         rule: "mavlink.offboard_loss_timeout_ms >= 2 command periods (mavlink.command_rate_hz): \
                the sim-autopilot would hold between two fresh commands",
-        check: |s, _rate| {
+        check: |s, _| {
             let m = s.mavlink.as_ref()?;
             let limit = periods_ms(2.0, m.command_rate_hz);
-            (ms(m.offboard_loss_timeout_ns) < limit).then(|| {
-                (ms(m.offboard_loss_timeout_ns), format!("{limit} ms at mavlink.command_rate_hz = {}", m.command_rate_hz))
-            })
+            let v = ms(m.offboard_loss_timeout_ns);
+            broken(v < limit, v, limit)
         },
     },
 ];

@@ -122,6 +122,7 @@ pub const HEARTBEAT_PERIOD_MS: f64 = 1000.0;
 const LINK_SYNTAX: R = R::Syntax("udpin:HOST:PORT, udpout:HOST:PORT, serial:PATH:BAUD or pty:PATH");
 
 /// `[mavlink]`.
+#[rustfmt::skip]
 pub const MAVLINK: SectionSpec = SectionSpec {
     name: "mavlink",
     variant: None,

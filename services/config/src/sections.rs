@@ -31,71 +31,34 @@ const fn table(
 }
 
 /// The keys outside any table.
-pub const TOP: SectionSpec = table(
-    "",
-    true,
-    "The scenario's name and the file it extends.",
-    &[
-        k("name", T, "", D::Absent, R::Any,
-          "The scenario's name in reports; none: the file's stem. Not inherited through `extends`."),
-        k("extends", T, "", D::Absent, R::Syntax("a file path, relative to this file's directory"),
-          "A base config: this file lists only what differs. Tables merge key by key, arrays \
-           replace, a table whose `kind` differs replaces; chains work, cycles are errors."),
-    ],
-);
+#[rustfmt::skip]
+pub const TOP: SectionSpec = table("", true, "The scenario's name and the file it extends.", &[
+    k("name", T, "", D::Absent, R::Any,
+      "The scenario's name in reports; none: the file's stem. Not inherited through `extends`."),
+    k("extends", T, "", D::Absent, R::Syntax("a file path, relative to this file's directory"),
+      "A base config: this file lists only what differs. Tables merge key by key, arrays \
+       replace, a table whose `kind` differs replaces; chains work, cycles are errors."),
+]);
 
 /// `[model]`.
-pub const MODEL: SectionSpec = table(
-    "model",
-    true,
-    "The drone's rigid body.",
-    &[
-        k(
-            "mass_kg",
-            F,
-            "kg",
-            D::Required,
-            R::Positive,
-            "m, the drone's mass.",
-        ),
-        k(
-            "inertia_kg_m2",
-            F3,
-            "kg m^2",
-            D::Required,
-            R::Positive,
-            "J = diag(J1, J2, J3), the principal moments of inertia.",
-        ),
-        k("gravity_m_s2", F, "m/s^2", D::Required, R::Positive, "g."),
-    ],
-);
+#[rustfmt::skip]
+pub const MODEL: SectionSpec = table("model", true, "The drone's rigid body.", &[
+    k("mass_kg", F, "kg", D::Required, R::Positive, "m, the drone's mass."),
+    k("inertia_kg_m2", F3, "kg m^2", D::Required, R::Positive,
+      "J = diag(J1, J2, J3), the principal moments of inertia."),
+    k("gravity_m_s2", F, "m/s^2", D::Required, R::Positive, "g."),
+]);
 
 /// `[wall]`.
-pub const WALL: SectionSpec = table(
-    "wall",
-    true,
-    "The wall's friction (the plant's truth; the filter assumes `filter.mu_assumed`).",
-    &[
-        k(
-            "mu_static",
-            F,
-            "",
-            D::Required,
-            R::Positive,
-            "mu, static friction of the wheels on the wall.",
-        ),
-        k(
-            "mu_kinetic",
-            F,
-            "",
-            D::Required,
-            R::NonNegative,
-            "Kinetic friction once sliding; at most `wall.mu_static`.",
-        ),
-    ],
-);
+#[rustfmt::skip]
+pub const WALL: SectionSpec = table("wall", true, "The wall's friction (the plant's truth; the filter assumes `filter.mu_assumed`).", &[
+    k("mu_static", F, "", D::Required, R::Positive, "mu, static friction of the wheels on the wall."),
+    k("mu_kinetic", F, "", D::Required, R::NonNegative,
+      "Kinetic friction once sliding; at most `wall.mu_static`."),
+]);
 
 /// `[controller]`.
+#[rustfmt::skip]
 pub const CONTROLLER: SectionSpec = table("controller", true, "The tracking controller's gains and rate.", &[
     k("k3", F, "1/s", D::Required, R::Positive, "Velocity feedback gain (paper (3.5))."),
     k("kp", F2, "", D::Required, R::Positive, "K_p on [y, z] (paper (10))."),
@@ -112,6 +75,7 @@ pub const CONTROLLER: SectionSpec = table("controller", true, "The tracking cont
 ]);
 
 /// `[filter]`.
+#[rustfmt::skip]
 pub const FILTER: SectionSpec = table("filter", false, "The safety filter between the controller and the actuators.", &[
     k("mode", T, "", D::Text("joint"), R::OneOf(&["none", "paper", "joint"]),
       "\"joint\": gecko's joint QP (Clarabel); \"paper\": the printed cascade; \"none\": no filter."),
@@ -127,6 +91,7 @@ pub const FILTER: SectionSpec = table("filter", false, "The safety filter betwee
 ]);
 
 /// `[filter.joint]`.
+#[rustfmt::skip]
 pub const JOINT: SectionSpec = table("filter.joint", false, "The joint filter's bounds and QP weights (mode = \"joint\").", &[
     k("obstacle_margin_m", F, "m", D::Float(0.02), R::NonNegative, "Kept off each obstacle (the plant's truth uses the true radius)."),
     k("max_pitch_deg", F, "deg", D::Float(60.0), R::Open(0.0, 90.0), "The pitch stays in (0, max): thrust grows as 1/cos(pitch)."),
@@ -147,39 +112,16 @@ pub const JOINT: SectionSpec = table("filter.joint", false, "The joint filter's 
 ]);
 
 /// `[limits]`.
-pub const LIMITS: SectionSpec = table(
-    "limits",
-    false,
-    "Actuator limits.",
-    &[
-        k(
-            "thrust_min_n",
-            F,
-            "N",
-            D::Float(0.0),
-            R::NonNegative,
-            "Least thrust.",
-        ),
-        k(
-            "thrust_max_n",
-            F,
-            "N",
-            D::Float(25.0),
-            R::Positive,
-            "Most thrust; above `limits.thrust_min_n`.",
-        ),
-        k(
-            "torque_max_nm",
-            F3,
-            "N m",
-            D::Floats(&[0.5, 0.5, 0.5]),
-            R::Positive,
-            "Largest |torque| about each body axis.",
-        ),
-    ],
-);
+#[rustfmt::skip]
+pub const LIMITS: SectionSpec = table("limits", false, "Actuator limits.", &[
+    k("thrust_min_n", F, "N", D::Float(0.0), R::NonNegative, "Least thrust."),
+    k("thrust_max_n", F, "N", D::Float(25.0), R::Positive, "Most thrust; above `limits.thrust_min_n`."),
+    k("torque_max_nm", F3, "N m", D::Floats(&[0.5, 0.5, 0.5]), R::Positive,
+      "Largest |torque| about each body axis."),
+]);
 
 /// `[[obstacles]]`: one table per obstacle.
+#[rustfmt::skip]
 pub const OBSTACLE: SectionSpec = SectionSpec {
     name: "obstacles",
     variant: None,
@@ -188,73 +130,25 @@ pub const OBSTACLE: SectionSpec = SectionSpec {
     meaning: "Circular obstacles on the wall, one table each (none: no obstacle; `obstacles = []` \
               removes a base's).",
     keys: &[
-        k(
-            "centre_m",
-            F2,
-            "m",
-            D::Required,
-            R::Any,
-            "[y_c, z_c], the centre on the wall.",
-        ),
+        k("centre_m", F2, "m", D::Required, R::Any, "[y_c, z_c], the centre on the wall."),
         k("radius_m", F, "m", D::Required, R::Positive, "r."),
     ],
 };
 
 /// `[initial]`.
-pub const INITIAL: SectionSpec = table(
-    "initial",
-    false,
-    "The initial state.",
-    &[
-        k(
-            "position_m",
-            F2,
-            "m",
-            D::Floats(&[0.0, 0.0]),
-            R::Any,
-            "[y, z] on the wall.",
-        ),
-        k(
-            "heading_deg",
-            F,
-            "deg",
-            D::Float(0.0),
-            R::Open(-180.0, 180.0),
-            "beta: 0 is straight up the wall.",
-        ),
-        k(
-            "pitch_deg",
-            F,
-            "deg",
-            D::Float(0.0),
-            R::Open(-90.0, 90.0),
-            "gamma: pitch into the wall.",
-        ),
-        k(
-            "speed_m_s",
-            F,
-            "m/s",
-            D::Float(0.0),
-            R::Any,
-            "V along the heading.",
-        ),
-    ],
-);
+#[rustfmt::skip]
+pub const INITIAL: SectionSpec = table("initial", false, "The initial state.", &[
+    k("position_m", F2, "m", D::Floats(&[0.0, 0.0]), R::Any, "[y, z] on the wall."),
+    k("heading_deg", F, "deg", D::Float(0.0), R::Open(-180.0, 180.0), "beta: 0 is straight up the wall."),
+    k("pitch_deg", F, "deg", D::Float(0.0), R::Open(-90.0, 90.0), "gamma: pitch into the wall."),
+    k("speed_m_s", F, "m/s", D::Float(0.0), R::Any, "V along the heading."),
+]);
 
 /// `[trajectory]`'s own key.
-pub const TRAJECTORY: SectionSpec = table(
-    "trajectory",
-    true,
-    "The target the drone tracks; its other keys depend on `kind`.",
-    &[k(
-        "kind",
-        T,
-        "",
-        D::Required,
-        R::OneOf(&["paper", "line", "waypoints"]),
-        "The target's shape.",
-    )],
-);
+#[rustfmt::skip]
+pub const TRAJECTORY: SectionSpec = table("trajectory", true, "The target the drone tracks; its other keys depend on `kind`.", &[
+    k("kind", T, "", D::Required, R::OneOf(&["paper", "line", "waypoints"]), "The target's shape."),
+]);
 
 /// A `[trajectory]` of one kind.
 const fn trajectory(
@@ -273,73 +167,31 @@ const fn trajectory(
 }
 
 /// `[trajectory] kind = "paper"`.
-pub const TRAJECTORY_PAPER: SectionSpec = trajectory(
-    "paper",
-    "y_d = A sin(omega t) until switch_s, then held; z_d = climb t.",
-    &[
-        k("amplitude_m", F, "m", D::Required, R::Any, "A."),
-        k(
-            "omega_deg_s",
-            F,
-            "deg/s",
-            D::Required,
-            R::Positive,
-            "omega.",
-        ),
-        k(
-            "switch_s",
-            F,
-            "s",
-            D::Required,
-            R::NonNegative,
-            "When y_d stops.",
-        ),
-        k(
-            "climb_m_s",
-            F,
-            "m/s",
-            D::Required,
-            R::Any,
-            "The climb rate.",
-        ),
-    ],
-);
+#[rustfmt::skip]
+pub const TRAJECTORY_PAPER: SectionSpec = trajectory("paper", "y_d = A sin(omega t) until switch_s, then held; z_d = climb t.", &[
+    k("amplitude_m", F, "m", D::Required, R::Any, "A."),
+    k("omega_deg_s", F, "deg/s", D::Required, R::Positive, "omega."),
+    k("switch_s", F, "s", D::Required, R::NonNegative, "When y_d stops."),
+    k("climb_m_s", F, "m/s", D::Required, R::Any, "The climb rate."),
+]);
 
 /// `[trajectory] kind = "line"`.
-pub const TRAJECTORY_LINE: SectionSpec = trajectory(
-    "line",
-    "A straight line at constant velocity.",
-    &[
-        k("start_m", F2, "m", D::Required, R::Any, "[y, z] at t = 0."),
-        k("velocity_m_s", F2, "m/s", D::Required, R::Any, "[y', z']."),
-    ],
-);
+#[rustfmt::skip]
+pub const TRAJECTORY_LINE: SectionSpec = trajectory("line", "A straight line at constant velocity.", &[
+    k("start_m", F2, "m", D::Required, R::Any, "[y, z] at t = 0."),
+    k("velocity_m_s", F2, "m/s", D::Required, R::Any, "[y', z']."),
+]);
 
 /// `[trajectory] kind = "waypoints"`.
-pub const TRAJECTORY_WAYPOINTS: SectionSpec = trajectory(
-    "waypoints",
-    "Straight segments through the points, at rest at each.",
-    &[
-        k(
-            "points_m",
-            Kind::Points,
-            "m",
-            D::Required,
-            R::Any,
-            "2 to MAX_WAYPOINTS points [y, z], the first the start.",
-        ),
-        k(
-            "speed_m_s",
-            F,
-            "m/s",
-            D::Required,
-            R::Positive,
-            "The peak speed of each segment.",
-        ),
-    ],
-);
+#[rustfmt::skip]
+pub const TRAJECTORY_WAYPOINTS: SectionSpec = trajectory("waypoints", "Straight segments through the points, at rest at each.", &[
+    k("points_m", Kind::Points, "m", D::Required, R::Any,
+      "2 to MAX_WAYPOINTS points [y, z], the first the start."),
+    k("speed_m_s", F, "m/s", D::Required, R::Positive, "The peak speed of each segment."),
+]);
 
 /// `[sim]`.
+#[rustfmt::skip]
 pub const SIM: SectionSpec = table("sim", false, "The simulated run: its length, the goal, divergence.", &[
     k("duration_s", F, "s", D::Float(20.0), R::Positive, "Simulated time; the target's end point at this time is the goal."),
     k("goal_time_factor", F, "", D::Float(2.0), R::Closed(1.0, 100.0),
@@ -352,89 +204,30 @@ pub const SIM: SectionSpec = table("sim", false, "The simulated run: its length,
 ]);
 
 /// `[realtime]`.
-pub const REALTIME: SectionSpec = table(
-    "realtime",
-    false,
-    "The processes' watchdogs and scheduling (`gecko run`; `gecko sim` ignores it).",
-    &[
-        k(
-            "stale_state_ms",
-            F,
-            "ms",
-            D::Float(5.0),
-            R::Positive,
-            "Controller: the newest state older than this -> failsafe hold.",
-        ),
-        k(
-            "stale_command_ms",
-            F,
-            "ms",
-            D::Float(5.0),
-            R::Positive,
-            "Plant: the newest command older than this -> hold.",
-        ),
-        k(
-            "deadline_miss_us",
-            F,
-            "us",
-            D::Float(500.0),
-            R::Positive,
-            "A tick starting later than this after its deadline is a miss.",
-        ),
-        k(
-            "compute_budget_us",
-            F,
-            "us",
-            D::Float(500.0),
-            R::Positive,
-            "A tick computing longer than this is over budget.",
-        ),
-        k(
-            "failsafe_after_misses",
-            I,
-            "",
-            D::Int(10),
-            R::Ints(1, u32::MAX as i64),
-            "This many consecutive misses -> failsafe.",
-        ),
-        k(
-            "health_hz",
-            F,
-            "Hz",
-            D::Float(10.0),
-            R::Open(0.0, 1000.0),
-            "Rate of the health messages.",
-        ),
-        k(
-            "sched_fifo_priority",
-            I,
-            "",
-            D::Int(0),
-            R::Ints(0, 99),
-            "0: the default scheduler; 1..=99: SCHED_FIFO (needs CAP_SYS_NICE).",
-        ),
-        k(
-            "cpu",
-            I,
-            "",
-            D::Absent,
-            R::Ints(0, u32::MAX as i64),
-            "Pin the loop's thread to this CPU; none: not pinned.",
-        ),
-        k(
-            "mlockall",
-            B,
-            "",
-            D::Bool(false),
-            R::Any,
-            "Lock all memory before the loop.",
-        ),
-    ],
-);
+#[rustfmt::skip]
+pub const REALTIME: SectionSpec = table("realtime", false, "The processes' watchdogs and scheduling (`gecko run`; `gecko sim` ignores it).", &[
+    k("stale_state_ms", F, "ms", D::Float(5.0), R::Positive,
+      "Controller: the newest state older than this -> failsafe hold."),
+    k("stale_command_ms", F, "ms", D::Float(5.0), R::Positive,
+      "Plant: the newest command older than this -> hold."),
+    k("deadline_miss_us", F, "us", D::Float(500.0), R::Positive,
+      "A tick starting later than this after its deadline is a miss."),
+    k("compute_budget_us", F, "us", D::Float(500.0), R::Positive,
+      "A tick computing longer than this is over budget."),
+    k("failsafe_after_misses", I, "", D::Int(10), R::Ints(1, u32::MAX as i64),
+      "This many consecutive misses -> failsafe."),
+    k("health_hz", F, "Hz", D::Float(10.0), R::Open(0.0, 1000.0), "Rate of the health messages."),
+    k("sched_fifo_priority", I, "", D::Int(0), R::Ints(0, 99),
+      "0: the default scheduler; 1..=99: SCHED_FIFO (needs CAP_SYS_NICE)."),
+    k("cpu", I, "", D::Absent, R::Ints(0, u32::MAX as i64),
+      "Pin the loop's thread to this CPU; none: not pinned."),
+    k("mlockall", B, "", D::Bool(false), R::Any, "Lock all memory before the loop."),
+]);
 
 const P: PlannerParams = PlannerParams::DEFAULT;
 
 /// `[planner]`.
+#[rustfmt::skip]
 pub const PLANNER: SectionSpec = table("planner", false, "The reference planner: detours and switchbacks to the goal.", &[
     k("enabled", B, "", D::Bool(P.enabled), R::Any, "Plan a reference (false: track the target as it is, as the paper does)."),
     k("resolution_m", F, "m", D::Float(P.resolution_m), R::Open(0.005, 1.0), "The search lattice's cell."),
