@@ -7,7 +7,7 @@ use std::path::Path;
 use toml::{Table, Value};
 
 use crate::extends::{self, Merged};
-use crate::schema::{KeySpec, SectionSpec};
+use crate::schema::{Default, KeySpec, SectionSpec};
 use crate::sections::ALL;
 use crate::{checks::PAIRS, ConfigError};
 
@@ -48,7 +48,7 @@ fn explain_merged(m: &Merged, file: &Path) -> String {
             for (i, t) in tables.iter().enumerate() {
                 for k in s.keys {
                     let key = format!("{}[{i}].{}", s.name, k.key);
-                    key_line(&mut out, &key, k, t.get(k.key), m, file);
+                    key_line(&mut out, &key, k, t.get(k.key), false, m, file);
                 }
             }
         } else {
@@ -58,15 +58,8 @@ fn explain_merged(m: &Merged, file: &Path) -> String {
             let t = table_at(&m.table, s.name);
             for k in s.keys {
                 let key = crate::schema::join(s.name, k.key);
-                let value = if other_kind {
-                    None
-                } else {
-                    t.and_then(|t| t.get(k.key))
-                };
-                key_line(&mut out, &key, k, value, m, file);
-                if other_kind {
-                    out.push_str("      (not used: another kind of trajectory)\n");
-                }
+                let value = t.and_then(|t| t.get(k.key));
+                key_line(&mut out, &key, k, value, other_kind, m, file);
             }
         }
         out.push('\n');
@@ -78,16 +71,24 @@ fn explain_merged(m: &Merged, file: &Path) -> String {
     out
 }
 
-fn key_line(out: &mut String, key: &str, k: &KeySpec, v: Option<&Value>, m: &Merged, file: &Path) {
-    let value = match v {
-        Some(v) => {
-            let from = m.origins.of(key).filter(|f| *f != file);
-            match from {
-                Some(f) => format!("{v}  (from {})", f.display()),
-                None => v.to_string(),
-            }
-        }
-        None => format!("(default: {})", k.default),
+fn key_line(
+    out: &mut String,
+    key: &str,
+    k: &KeySpec,
+    v: Option<&Value>,
+    unused: bool,
+    m: &Merged,
+    file: &Path,
+) {
+    let value = match (v, k.default) {
+        _ if unused => "(not used: another kind of trajectory)".to_string(),
+        (Some(v), _) => match m.origins.of(key).filter(|f| *f != file) {
+            Some(f) => format!("{v}  (from {})", f.display()),
+            None => v.to_string(),
+        },
+        (None, Default::Required) => "(missing: required)".to_string(),
+        (None, Default::Absent) => "(not set)".to_string(),
+        (None, d) => format!("(default: {d})"),
     };
     let unit = if k.unit.is_empty() { "-" } else { k.unit };
     let _ = writeln!(

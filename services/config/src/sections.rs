@@ -186,7 +186,7 @@ pub const TRAJECTORY_LINE: SectionSpec = trajectory("line", "A straight line at 
 #[rustfmt::skip]
 pub const TRAJECTORY_WAYPOINTS: SectionSpec = trajectory("waypoints", "Straight segments through the points, at rest at each.", &[
     k("points_m", Kind::Points, "m", D::Required, R::Any,
-      "2 to MAX_WAYPOINTS points [y, z], the first the start."),
+      "2 to 8 points [y, z] (gecko_control::trajectory::MAX_WAYPOINTS), the first the start."),
     k("speed_m_s", F, "m/s", D::Required, R::Positive, "The peak speed of each segment."),
 ]);
 

@@ -40,3 +40,11 @@ fn the_docs_list_every_key_of_every_section() {
         assert!(md.contains(&p.rule.replace('|', "\\|")), "{}", p.rule);
     }
 }
+
+#[test]
+fn the_waypoint_limit_in_the_docs_is_the_controls() {
+    let max = gecko_control::trajectory::MAX_WAYPOINTS;
+    let spec = gecko_config::sections::TRAJECTORY_WAYPOINTS.key("points_m");
+    let meaning = spec.map(|k| k.meaning).unwrap_or_default();
+    assert!(meaning.contains(&format!("2 to {max} points")), "{meaning}");
+}
