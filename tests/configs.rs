@@ -220,3 +220,58 @@ fn a_missing_file_is_a_clear_error() {
     assert!(matches!(err, ConfigError::Read { .. }));
     assert!(err.to_string().contains("does-not-exist.toml"));
 }
+
+/// `gecko check-config FILE --explain` prints every key with the value FILE gives it (here a
+/// deployment config that extends another), then checks it as before.
+#[test]
+fn check_config_explain_prints_every_key_with_its_value() {
+    let config = common::config_path("deploy/plant.toml");
+    let o = std::process::Command::new(common::gecko_exe())
+        .arg("check-config")
+        .arg(&config)
+        .arg("--explain")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for s in gecko_config::sections::ALL {
+        assert!(out.contains(&s.header()), "{} missing:\n{out}", s.header());
+    }
+    assert!(
+        out.contains("  realtime.sched_fifo_priority = 70\n"),
+        "{out}"
+    );
+    assert!(out.contains("  realtime.mlockall = true  (from "), "{out}");
+    assert!(out.contains("controller.toml"), "{out}");
+    assert!(out.contains(": ok (scenario \"plant\""), "{out}");
+}
+
+/// A config whose keys cannot work together is refused by `gecko check-config`, which names
+/// both keys (the example: 100 Hz state, a 5 ms stale-state watchdog).
+#[test]
+fn check_config_refuses_a_watchdog_shorter_than_two_state_periods() {
+    let dir = common::scratch("configs-100hz");
+    let base = common::config_path("paper.toml");
+    let file = dir.join("100hz.toml");
+    let text = format!(
+        "extends = {:?}\n[controller]\nrate_hz = 100.0\n[realtime]\nstale_command_ms = 20.0\n",
+        base.display().to_string()
+    );
+    std::fs::write(&file, text).unwrap_or_else(|e| panic!("{e}"));
+    let o = std::process::Command::new(common::gecko_exe())
+        .arg("check-config")
+        .arg(&file)
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "accepted");
+    assert!(
+        err.contains("realtime.stale_state_ms") && err.contains("controller.rate_hz"),
+        "{err}"
+    );
+    assert!(err.contains("100hz.toml"), "{err}");
+}
