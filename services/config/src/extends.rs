@@ -15,23 +15,40 @@ use toml::{Table, Value};
 
 use crate::ConfigError;
 
+/// The line of each dotted key (`obstacles[1].radius_m`, `filter.joint`) in one file.
+type Lines = BTreeMap<String, usize>;
+
 /// Which file gave each value of a merged config, by dotted key (`filter.joint.max_iter`,
-/// `obstacles` for a whole array).
+/// `obstacles` for a whole array), and the line of each key in each file.
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct Origins(BTreeMap<String, PathBuf>);
+pub struct Origins {
+    files: BTreeMap<String, PathBuf>,
+    lines: BTreeMap<PathBuf, Lines>,
+}
+
+/// The value of `key`, or of the longest prefix of it that `map` has (`obstacles[0].radius_m`
+/// comes with `obstacles`, and a missing key is placed at its table).
+fn longest<'m, V>(map: &'m BTreeMap<String, V>, key: &str) -> Option<&'m V> {
+    let mut k = key;
+    loop {
+        if let Some(v) = map.get(k) {
+            return Some(v);
+        }
+        let cut = k.rfind(['.', '['])?;
+        k = &k[..cut];
+    }
+}
 
 impl Origins {
-    /// The file that gave `key`, or gave the value it is part of (`obstacles[0].radius_m`
-    /// comes with `obstacles`).
+    /// The file that gave `key`, or gave the value it is part of.
     pub fn of(&self, key: &str) -> Option<&Path> {
-        let mut k = key;
-        loop {
-            if let Some(f) = self.0.get(k) {
-                return Some(f);
-            }
-            let cut = k.rfind(['.', '['])?;
-            k = &k[..cut];
-        }
+        longest(&self.files, key).map(PathBuf::as_path)
+    }
+
+    /// The line where `key` (or the table or array it is part of) is written in the file
+    /// that gave it.
+    pub fn line_of(&self, key: &str) -> Option<usize> {
+        longest(self.lines.get(self.of(key)?)?, key).copied()
     }
 
     fn record(&mut self, path: &str, v: &Value, file: &Path) {
@@ -40,14 +57,14 @@ impl Origins {
                 self.record(&crate::schema::join(path, k), v, file);
             }
         } else {
-            self.0.insert(path.to_string(), file.to_path_buf());
+            self.files.insert(path.to_string(), file.to_path_buf());
         }
     }
 
     fn forget(&mut self, path: &str) {
         let dot = format!("{path}.");
         let bracket = format!("{path}[");
-        self.0
+        self.files
             .retain(|k, _| k != path && !k.starts_with(&dot) && !k.starts_with(&bracket));
     }
 }
@@ -71,11 +88,44 @@ fn parse(text: &str, file: &Path) -> Result<Table, ConfigError> {
     })
 }
 
+/// The line of each key of `text` (which has parsed).
+fn lines(text: &str) -> Lines {
+    fn line(text: &str, at: usize) -> usize {
+        text.get(..at).map_or(0, |t| t.matches('\n').count()) + 1
+    }
+    fn walk(text: &str, t: &toml::de::DeTable<'_>, prefix: &str, out: &mut Lines) {
+        for (k, v) in t {
+            let path = crate::schema::join(prefix, k.get_ref());
+            out.insert(path.clone(), line(text, k.span().start));
+            match v.get_ref() {
+                toml::de::DeValue::Table(t) => walk(text, t, &path, out),
+                toml::de::DeValue::Array(items) => {
+                    for (i, item) in items.iter().enumerate() {
+                        if let toml::de::DeValue::Table(t) = item.get_ref() {
+                            let p = format!("{path}[{i}]");
+                            out.insert(p.clone(), line(text, item.span().start));
+                            walk(text, t, &p, out);
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    let mut out = Lines::new();
+    if let Ok(t) = toml::de::DeTable::parse(text) {
+        walk(text, t.get_ref(), "", &mut out);
+    }
+    out
+}
+
 /// Parses `text` (the contents of `file`) and merges it over its chain of bases.
 pub(crate) fn load(text: &str, file: &Path) -> Result<Merged, ConfigError> {
     let mut chain = vec![file.to_path_buf()];
     let mut seen = vec![canonical(file)];
     let own = parse(text, file)?;
+    let mut origins = Origins::default();
+    origins.lines.insert(file.to_path_buf(), lines(text));
     let mut layers = vec![(file.to_path_buf(), own)];
     // Read the bases, newest last, refusing cycles.
     loop {
@@ -109,11 +159,11 @@ pub(crate) fn load(text: &str, file: &Path) -> Result<Merged, ConfigError> {
         }
         seen.push(id);
         let table = parse(&text, &base)?;
+        origins.lines.insert(base.clone(), lines(&text));
         layers.push((base, table));
     }
     // Merge from the deepest base up.
     let mut merged = Table::new();
-    let mut origins = Origins::default();
     let n = layers.len();
     for (i, (from, mut table)) in layers.into_iter().rev().enumerate() {
         if i + 1 < n {

@@ -237,25 +237,36 @@ pub(crate) struct Checker<'a> {
 }
 
 impl Checker<'_> {
-    /// An [`ConfigError::Invalid`] for `key`; says which file gave the value if it was a base.
-    pub fn fail(&self, key: &str, value: impl fmt::Display, reason: &str) -> ConfigError {
-        let mut reason = reason.to_string();
-        if let Some(from) = self.origins.of(key).filter(|f| *f != self.file) {
-            reason.push_str(&format!(" (the value is from {})", from.display()));
+    /// Where `key` is written: ` (line 12)`, ` (line 12 of base.toml)` for a base's value,
+    /// ` (from base.toml)` if the line is unknown, `""` for a default.
+    fn location(&self, key: &str) -> String {
+        let Some(from) = self.origins.of(key) else {
+            return String::new();
+        };
+        match (self.origins.line_of(key), from == self.file) {
+            (Some(l), true) => format!(" (line {l})"),
+            (Some(l), false) => format!(" (line {l} of {})", from.display()),
+            (None, true) => String::new(),
+            (None, false) => format!(" (from {})", from.display()),
         }
+    }
+
+    /// An [`ConfigError::Invalid`] for `key`; the reason ends with where the value is written.
+    pub fn fail(&self, key: &str, value: impl fmt::Display, reason: &str) -> ConfigError {
         ConfigError::Invalid {
             file: self.file.to_path_buf(),
             key: key.to_string(),
             value: value.to_string(),
-            reason,
+            reason: format!("{reason}{}", self.location(key)),
         }
     }
 
-    /// A [`ConfigError::Parse`]: a type, a missing key, an unknown key.
-    pub fn parse(&self, message: String) -> ConfigError {
+    /// A [`ConfigError::Parse`] about `key` (a type, a missing key, an unknown key); the
+    /// message ends with where the key is written.
+    pub fn parse(&self, key: &str, message: String) -> ConfigError {
         ConfigError::Parse {
             file: self.file.to_path_buf(),
-            message,
+            message: format!("{message}{}", self.location(key)),
         }
     }
 
@@ -302,7 +313,7 @@ impl<'a> Section<'a> {
         extra: &[&str],
     ) -> Result<Self, ConfigError> {
         if table.is_none() && spec.required {
-            return Err(c.parse(format!("missing table `[{path}]`")));
+            return Err(c.parse(&path, format!("missing table `[{path}]`")));
         }
         if let Some(t) = table {
             let children = crate::sections::children(spec.name);
@@ -314,15 +325,18 @@ impl<'a> Section<'a> {
                     let mut expected: Vec<&str> = spec.keys.iter().map(|k| k.key).collect();
                     expected.extend(extra.iter().copied());
                     expected.extend(children.iter().copied());
-                    return Err(c.parse(format!(
-                        "unknown key `{}` (expected one of {})",
-                        join(&path, key),
-                        expected
-                            .iter()
-                            .map(|k| format!("`{k}`"))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    )));
+                    return Err(c.parse(
+                        &join(&path, key),
+                        format!(
+                            "unknown key `{}` (expected one of {})",
+                            join(&path, key),
+                            expected
+                                .iter()
+                                .map(|k| format!("`{k}`"))
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ));
                 }
             }
         }
@@ -351,15 +365,19 @@ impl<'a> Section<'a> {
     }
 
     fn wrong_type(&self, key: &str, v: &Value, expected: &str) -> ConfigError {
-        self.c.parse(format!(
-            "`{}`: expected {expected}, found {} ({v})",
-            self.dotted(key),
-            type_name(v)
-        ))
+        self.c.parse(
+            &self.dotted(key),
+            format!(
+                "`{}`: expected {expected}, found {} ({v})",
+                self.dotted(key),
+                type_name(v)
+            ),
+        )
     }
 
     fn missing(&self, key: &str) -> ConfigError {
-        self.c.parse(format!("missing key `{}`", self.dotted(key)))
+        self.c
+            .parse(&self.path, format!("missing key `{}`", self.dotted(key)))
     }
 
     fn check(&self, key: &str, spec: &KeySpec, v: f64) -> Result<f64, ConfigError> {
@@ -536,11 +554,14 @@ pub(crate) fn sub_table<'a>(
     match t.get(name) {
         None => Ok(None),
         Some(Value::Table(s)) => Ok(Some(s)),
-        Some(v) => Err(c.parse(format!(
-            "`{}`: expected a table, found {}",
-            join(path, name),
-            type_name(v)
-        ))),
+        Some(v) => Err(c.parse(
+            &join(path, name),
+            format!(
+                "`{}`: expected a table, found {}",
+                join(path, name),
+                type_name(v)
+            ),
+        )),
     }
 }
 
@@ -557,15 +578,18 @@ pub(crate) fn table_array<'a>(
             .enumerate()
             .map(|(i, v)| match v {
                 Value::Table(t) => Ok(t),
-                v => Err(c.parse(format!(
-                    "`{name}[{i}]`: expected a table, found {}",
-                    type_name(v)
-                ))),
+                v => Err(c.parse(
+                    &format!("{name}[{i}]"),
+                    format!("`{name}[{i}]`: expected a table, found {}", type_name(v)),
+                )),
             })
             .collect(),
-        Some(v) => Err(c.parse(format!(
-            "`{name}`: expected an array of tables, found {}",
-            type_name(v)
-        ))),
+        Some(v) => Err(c.parse(
+            name,
+            format!(
+                "`{name}`: expected an array of tables, found {}",
+                type_name(v)
+            ),
+        )),
     }
 }
