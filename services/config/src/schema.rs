@@ -509,7 +509,7 @@ impl<'a> Section<'a> {
         Ok(out)
     }
 
-    /// An array of `[y, z]` points, each coordinate range-checked (errors name `key[i]`).
+    /// An array of `[y, z]` points, each coordinate range-checked (errors name `key[i][j]`).
     pub fn points(&self, key: &str) -> Result<Vec<[f64; 2]>, ConfigError> {
         let spec = self.spec_of(key)?;
         let items = match self.given(key) {
@@ -526,8 +526,8 @@ impl<'a> Section<'a> {
             };
             let y = self.number(key, &pair[0])?;
             let z = self.number(key, &pair[1])?;
-            for x in [y, z] {
-                self.check(&format!("{dotted}[{i}]"), spec, x)?;
+            for (j, x) in [y, z].into_iter().enumerate() {
+                self.check(&format!("{dotted}[{i}][{j}]"), spec, x)?;
             }
             out.push([y, z]);
         }

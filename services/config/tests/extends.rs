@@ -149,6 +149,13 @@ fn a_bad_value_in_a_base_names_the_key_and_the_file_it_is_written_in() {
         "{msg}"
     );
     assert!(msg.contains("base.toml"), "{msg}");
+    // base.toml is paper.toml with k3 changed: the error has paper.toml's line of k3.
+    let paper = std::fs::read_to_string(common::configs().join("paper.toml")).unwrap_or_default();
+    let line = paper
+        .lines()
+        .position(|l| l.starts_with("k3 ="))
+        .map_or(0, |i| i + 1);
+    assert!(msg.contains(&format!("line {line} of ")), "{msg}");
 }
 
 #[test]
