@@ -14,7 +14,8 @@ use gecko_msgs::rt::RealtimeParams;
 use gecko_plant::{PlantParams, PlantState};
 
 use crate::extends::Merged;
-use crate::schema::{sub_table, table_array, Checker, Section, SectionSpec};
+use crate::read::{sub_table, table_array, Checker, Section};
+use crate::schema::SectionSpec;
 use crate::sections as s;
 use crate::{checks, mavlink, ConfigError, DivergenceLimits, Scenario};
 
@@ -32,7 +33,7 @@ pub(crate) fn open<'a>(
             Some(t) => sub_table(c, t, &path, part)?,
             None => None,
         };
-        path = crate::schema::join(&path, part);
+        path = crate::read::join(&path, part);
     }
     Section::open(c, path, table, spec, extra)
 }

@@ -5,7 +5,7 @@
 //! compute budget above the tick period flags nothing. Each pair says its rule once; the
 //! loader runs it and docs/config.md lists it.
 
-use crate::schema::Checker;
+use crate::read::Checker;
 use crate::{ConfigError, Scenario};
 
 /// A rule over several keys.

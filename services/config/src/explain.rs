@@ -57,7 +57,7 @@ fn explain_merged(m: &Merged, file: &Path) -> String {
                 .is_some_and(|v| kind.and_then(Value::as_str) != Some(v));
             let t = table_at(&m.table, s.name);
             for k in s.keys {
-                let key = crate::schema::join(s.name, k.key);
+                let key = crate::read::join(s.name, k.key);
                 let value = t.and_then(|t| t.get(k.key));
                 key_line(&mut out, &key, k, value, other_kind, m, file);
             }

@@ -54,7 +54,7 @@ impl Origins {
     fn record(&mut self, path: &str, v: &Value, file: &Path) {
         if let Value::Table(t) = v {
             for (k, v) in t {
-                self.record(&crate::schema::join(path, k), v, file);
+                self.record(&crate::read::join(path, k), v, file);
             }
         } else {
             self.files.insert(path.to_string(), file.to_path_buf());
@@ -95,7 +95,7 @@ fn lines(text: &str) -> Lines {
     }
     fn walk(text: &str, t: &toml::de::DeTable<'_>, prefix: &str, out: &mut Lines) {
         for (k, v) in t {
-            let path = crate::schema::join(prefix, k.get_ref());
+            let path = crate::read::join(prefix, k.get_ref());
             out.insert(path.clone(), line(text, k.span().start));
             match v.get_ref() {
                 toml::de::DeValue::Table(t) => walk(text, t, &path, out),
@@ -186,7 +186,7 @@ fn canonical(p: &Path) -> PathBuf {
 /// Merges `over` into `base`, recording where each value came from.
 fn merge(base: &mut Table, over: Table, prefix: &str, file: &Path, origins: &mut Origins) {
     for (k, v) in over {
-        let path = crate::schema::join(prefix, &k);
+        let path = crate::read::join(prefix, &k);
         match (base.get_mut(&k), v) {
             (Some(Value::Table(b)), Value::Table(o))
                 if b.get("kind") == o.get("kind") || !o.contains_key("kind") =>

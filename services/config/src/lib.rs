@@ -14,6 +14,10 @@
 //! ```
 //! let s = gecko_config::Scenario::from_file("../../configs/paper.toml").unwrap();
 //! assert_eq!(s.controller.obstacles.len(), 1);
+//! // no-obstacle.toml extends paper.toml with `obstacles = []`.
+//! let n = gecko_config::Scenario::from_file("../../configs/no-obstacle.toml").unwrap();
+//! assert!(n.controller.obstacles.is_empty());
+//! assert_eq!(n.controller.gains, s.controller.gains);
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -23,6 +27,7 @@ mod checks;
 mod explain;
 pub mod extends;
 pub mod mavlink;
+mod read;
 pub mod schema;
 pub mod sections;
 

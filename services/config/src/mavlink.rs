@@ -3,7 +3,8 @@
 
 use std::path::PathBuf;
 
-use crate::schema::{k, Checker, Default as D, Kind, Range as R, Section, SectionSpec};
+use crate::read::{Checker, Section};
+use crate::schema::{k, Default as D, Kind, Range as R, SectionSpec};
 use crate::ConfigError;
 
 /// Where one end of the MAVLink link is.
