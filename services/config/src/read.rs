@@ -228,7 +228,7 @@ impl<'a> Section<'a> {
     }
 
     fn fit<T: TryFrom<i64>>(&self, key: &str, v: i64) -> Result<T, ConfigError> {
-        T::try_from(v).map_err(|_| self.c.fail(&self.dotted(key), v, "out of range"))
+        T::try_from(v).map_err(|_| self.c.fail(&self.dotted(key), v, "too large"))
     }
 
     /// A bool.

@@ -92,6 +92,8 @@ pub enum Range {
     OpenClosed(f64, f64),
     /// An integer in [lo, hi].
     Ints(i64, i64),
+    /// An integer >= lo (and small enough for the field it fills).
+    IntsFrom(i64),
     /// One of these strings.
     OneOf(&'static [&'static str]),
     /// A string whose syntax the loader checks; the text says which.
@@ -110,6 +112,7 @@ impl Range {
             Range::ClosedOpen(lo, hi) => v >= lo && v < hi,
             Range::OpenClosed(lo, hi) => v > lo && v <= hi,
             Range::Ints(lo, hi) => v >= lo as f64 && v <= hi as f64,
+            Range::IntsFrom(lo) => v >= lo as f64,
             Range::Any | Range::OneOf(_) | Range::Syntax(_) => true,
         }
     }
@@ -119,7 +122,9 @@ impl Range {
     /// The error's reason for a value outside the range.
     pub fn must(&self) -> String {
         match self {
-            Range::Positive | Range::NonNegative | Range::Above(_) => format!("must be {self}"),
+            Range::Positive | Range::NonNegative | Range::Above(_) | Range::IntsFrom(_) => {
+                format!("must be {self}")
+            }
             Range::OneOf(_) => format!("must be one of {self}"),
             _ => format!("must be in {self}"),
         }
@@ -138,6 +143,7 @@ impl fmt::Display for Range {
             Range::ClosedOpen(lo, hi) => write!(f, "[{lo}, {hi})"),
             Range::OpenClosed(lo, hi) => write!(f, "({lo}, {hi}]"),
             Range::Ints(lo, hi) => write!(f, "{lo}..={hi}"),
+            Range::IntsFrom(lo) => write!(f, ">= {lo}"),
             Range::OneOf(names) => {
                 let quoted: Vec<String> = names.iter().map(|n| format!("{n:?}")).collect();
                 write!(f, "{}", quoted.join(", "))

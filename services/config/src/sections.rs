@@ -108,7 +108,7 @@ pub const JOINT: SectionSpec = table("filter.joint", false, "The joint filter's 
     k("weight_accel", F, "", D::Float(3e4), R::Positive, "QP weight of the thrust's change: it leaves the nominal only where a barrier needs it."),
     k("slack_weight", F, "", D::Float(1e6), R::Positive, "Quadratic penalty of each row's slack."),
     k("slack_linear_weight", F, "", D::Float(1e6), R::NonNegative, "Linear (exact) penalty of each row's slack: no slack while the barriers can hold."),
-    k("max_iter", I, "", D::Int(50), R::Ints(1, u32::MAX as i64), "The QP solver's iteration limit."),
+    k("max_iter", I, "", D::Int(50), R::IntsFrom(1), "The QP solver's iteration limit."),
 ]);
 
 /// `[limits]`.
@@ -197,7 +197,7 @@ pub const SIM: SectionSpec = table("sim", false, "The simulated run: its length,
     k("goal_time_factor", F, "", D::Float(2.0), R::Closed(1.0, 100.0),
       "A run that has not reached the goal by duration_s goes on to this factor times it (1: it ends at duration_s, goal or not)."),
     k("goal_tolerance_m", F, "m", D::Float(0.05), R::Positive, "Within this of the goal it counts as reached."),
-    k("substeps", I, "", D::Int(1), R::Ints(1, u32::MAX as i64), "Plant integration steps per controller tick."),
+    k("substeps", I, "", D::Int(1), R::IntsFrom(1), "Plant integration steps per controller tick."),
     k("max_speed_m_s", F, "m/s", D::Float(20.0), R::Positive, "Faster than this: diverged."),
     k("max_rate_rad_s", F, "rad/s", D::Float(100.0), R::Positive, "A body rate above this: diverged."),
     k("max_distance_m", F, "m", D::Float(100.0), R::Positive, "Farther than this from the start: diverged."),
@@ -214,12 +214,12 @@ pub const REALTIME: SectionSpec = table("realtime", false, "The processes' watch
       "A tick starting later than this after its deadline is a miss."),
     k("compute_budget_us", F, "us", D::Float(500.0), R::Positive,
       "A tick computing longer than this is over budget."),
-    k("failsafe_after_misses", I, "", D::Int(10), R::Ints(1, u32::MAX as i64),
+    k("failsafe_after_misses", I, "", D::Int(10), R::IntsFrom(1),
       "This many consecutive misses -> failsafe."),
     k("health_hz", F, "Hz", D::Float(10.0), R::Open(0.0, 1000.0), "Rate of the health messages."),
     k("sched_fifo_priority", I, "", D::Int(0), R::Ints(0, 99),
       "0: the default scheduler; 1..=99: SCHED_FIFO (needs CAP_SYS_NICE)."),
-    k("cpu", I, "", D::Absent, R::Ints(0, u32::MAX as i64),
+    k("cpu", I, "", D::Absent, R::IntsFrom(0),
       "Pin the loop's thread to this CPU; none: not pinned."),
     k("mlockall", B, "", D::Bool(false), R::Any, "Lock all memory before the loop."),
 ]);
@@ -240,7 +240,7 @@ pub const PLANNER: SectionSpec = table("planner", false, "The reference planner:
     k("cusp_dwell_s", F, "s", D::Float(P.cusp_dwell_s), R::NonNegative, "Rest at a reversal while the heading turns."),
     k("stall_s", F, "s", D::Float(P.stall_s), R::Positive, "At rest this long away from goal and reference: re-plan."),
     k("off_reference_m", F, "m", D::Float(P.off_reference_m), R::Positive, "This far off the reference: re-plan."),
-    k("adopt_after_ticks", I, "", D::Int(P.adopt_after_ticks as i64), R::Ints(0, u32::MAX as i64),
+    k("adopt_after_ticks", I, "", D::Int(P.adopt_after_ticks as i64), R::IntsFrom(0),
       "A plan is adopted this many ticks after it was asked for (lockstep: exactly)."),
 ]);
 

@@ -48,3 +48,23 @@ fn the_waypoint_limit_in_the_docs_is_the_controls() {
     let meaning = spec.map(|k| k.meaning).unwrap_or_default();
     assert!(meaning.contains(&format!("2 to {max} points")), "{meaning}");
 }
+
+#[test]
+fn every_default_is_in_its_own_range() {
+    use gecko_config::schema::Default as D;
+    for s in gecko_config::sections::ALL {
+        for k in s.keys {
+            let ok = match k.default {
+                D::Float(v) => k.range.contains(v),
+                D::Int(v) => k.range.contains(v as f64),
+                D::Floats(v) => v.iter().all(|x| k.range.contains(*x)),
+                D::Required | D::Absent | D::Bool(_) | D::Text(_) => true,
+            };
+            assert!(
+                ok,
+                "{}.{}: default {} outside {}",
+                s.name, k.key, k.default, k.range
+            );
+        }
+    }
+}
