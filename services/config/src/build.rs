@@ -38,6 +38,7 @@ pub(crate) fn open<'a>(
     Section::open(c, path, table, spec, extra)
 }
 
+/// The validated scenario of `merged`, the contents of `file` over its bases.
 pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigError> {
     let c = Checker {
         file,
