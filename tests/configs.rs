@@ -2,25 +2,61 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use gecko_config::{ConfigError, Scenario};
 
-#[test]
-fn every_shipped_config_loads() {
-    let dir = common::config_path("");
-    let mut n = 0;
-    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+/// Every `.toml` under `dir`, subdirectories included, sorted.
+fn toml_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let entries = std::fs::read_dir(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    for entry in entries {
         let path = entry.unwrap_or_else(|e| panic!("{e}")).path();
-        if path.file_name().is_some_and(|f| f == "sweep-ranges.toml") {
-            // Not a scenario: the default ranges of `gecko sweep`.
-            gecko_sweep::ranges::Ranges::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+        if path.is_dir() {
+            out.extend(toml_files(&path));
         } else if path.extension().is_some_and(|e| e == "toml") {
-            Scenario::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
-            n += 1;
+            out.push(path);
         }
     }
-    assert!(n >= 4, "found only {n} configs in {}", dir.display());
+    out.sort();
+    out
+}
+
+/// Every config under configs/ (deploy/ included) and tests/fixtures/ loads: a new file is
+/// covered without a new test.
+#[test]
+fn every_shipped_config_loads() {
+    let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures");
+    let mut files = toml_files(&common::config_path(""));
+    let n_configs = files.len();
+    files.extend(toml_files(&fixtures));
+    let mut scenarios = 0;
+    for path in &files {
+        if path.file_name().is_some_and(|f| f == "sweep-ranges.toml") {
+            // Not a scenario: the default ranges of `gecko sweep`.
+            gecko_sweep::ranges::Ranges::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+        } else {
+            let s = Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+            assert!(
+                s.warnings.is_empty() || s.name == "paper-as-printed",
+                "{}: {:?}",
+                path.display(),
+                s.warnings
+            );
+            scenarios += 1;
+        }
+    }
+    assert!(
+        n_configs >= 10,
+        "found only {n_configs} configs under configs/"
+    );
+    assert!(
+        files
+            .iter()
+            .any(|f| f.components().any(|c| c.as_os_str() == "deploy")),
+        "no deploy config found"
+    );
+    assert!(scenarios >= 9, "found only {scenarios} scenario configs");
 }
 
 #[test]
@@ -183,4 +219,59 @@ fn a_missing_file_is_a_clear_error() {
         .unwrap_or_else(|| panic!("loaded"));
     assert!(matches!(err, ConfigError::Read { .. }));
     assert!(err.to_string().contains("does-not-exist.toml"));
+}
+
+/// `gecko check-config FILE --explain` prints every key with the value FILE gives it (here a
+/// deployment config that extends another), then checks it as before.
+#[test]
+fn check_config_explain_prints_every_key_with_its_value() {
+    let config = common::config_path("deploy/plant.toml");
+    let o = std::process::Command::new(common::gecko_exe())
+        .arg("check-config")
+        .arg(&config)
+        .arg("--explain")
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for s in gecko_config::sections::ALL {
+        assert!(out.contains(&s.header()), "{} missing:\n{out}", s.header());
+    }
+    assert!(
+        out.contains("  realtime.sched_fifo_priority = 70\n"),
+        "{out}"
+    );
+    assert!(out.contains("  realtime.mlockall = true  (from "), "{out}");
+    assert!(out.contains("controller.toml"), "{out}");
+    assert!(out.contains(": ok (scenario \"plant\""), "{out}");
+}
+
+/// A config whose keys cannot work together is refused by `gecko check-config`, which names
+/// both keys (the example: 100 Hz state, a 5 ms stale-state watchdog).
+#[test]
+fn check_config_refuses_a_watchdog_shorter_than_two_state_periods() {
+    let dir = common::scratch("configs-100hz");
+    let base = common::config_path("paper.toml");
+    let file = dir.join("100hz.toml");
+    let text = format!(
+        "extends = {:?}\n[controller]\nrate_hz = 100.0\n[realtime]\nstale_command_ms = 20.0\n",
+        base.display().to_string()
+    );
+    std::fs::write(&file, text).unwrap_or_else(|e| panic!("{e}"));
+    let o = std::process::Command::new(common::gecko_exe())
+        .arg("check-config")
+        .arg(&file)
+        .output()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "accepted");
+    assert!(
+        err.contains("realtime.stale_state_ms") && err.contains("controller.rate_hz"),
+        "{err}"
+    );
+    assert!(err.contains("100hz.toml"), "{err}");
 }
