@@ -1,7 +1,9 @@
 //! `gecko bench ipc` without the gecko CLI: `ipc_bench [--n N] [--sizes 64,4096] [--pin TX,RX]`
-//! prints p50/p99 per transport; `ipc_bench bench-peer <args>` is the sending peer.
+//! prints p50/p99 per transport; `ipc_bench bench-peer ipc <args>` is the sending peer.
 
 use std::process::ExitCode;
+
+use clap::Parser;
 
 fn percentile(sorted: &[u64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -14,7 +16,9 @@ fn percentile(sorted: &[u64], q: f64) -> f64 {
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.first().map(String::as_str) == Some("bench-peer") {
-        return match gecko_bench::ipc::peer(args.get(1..).unwrap_or_default()) {
+        // `bench-peer` stands where clap expects the program's name.
+        let peer = gecko_bench::PeerArgs::parse_from(&args);
+        return match peer.run() {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("bench-peer: {e}");

@@ -267,6 +267,43 @@ impl Report {
     }
 }
 
+/// `gecko bench-peer <role>`: the second process of a benchmark, which the benchmark starts
+/// itself (`gecko bench loop` for its load, `gecko bench ipc` for each sender).
+#[derive(Debug, Clone, PartialEq, clap::Parser)]
+pub struct PeerArgs {
+    /// What this process does.
+    #[command(subcommand)]
+    pub role: PeerRole,
+}
+
+/// The roles of a benchmark's second process.
+#[derive(Debug, Clone, PartialEq, clap::Subcommand)]
+pub enum PeerRole {
+    /// Spin on one CPU for a while: the competing load of `gecko bench loop`.
+    Busy {
+        /// How long [s].
+        #[arg(default_value_t = 1.0)]
+        seconds: f64,
+        /// The CPU to spin on (default: the scheduler's choice).
+        cpu: Option<usize>,
+    },
+    /// Send one measurement's messages: the sending process of `gecko bench ipc`.
+    Ipc(ipc::SenderArgs),
+}
+
+impl PeerArgs {
+    /// Plays the role; returns when it is done.
+    pub fn run(&self) -> Result<(), BenchError> {
+        match &self.role {
+            PeerRole::Busy { seconds, cpu } => {
+                rtloop::busy(*seconds, *cpu);
+                Ok(())
+            }
+            PeerRole::Ipc(args) => Ok(ipc::peer(args)?),
+        }
+    }
+}
+
 /// Where the benchmark processes and plots find things.
 #[derive(Debug, Clone)]
 pub struct Context {

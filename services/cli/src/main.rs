@@ -176,11 +176,7 @@ enum Command {
     },
     /// (internal) the second process of a benchmark.
     #[command(hide = true)]
-    BenchPeer {
-        /// Arguments from the parent benchmark.
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
-        args: Vec<String>,
-    },
+    BenchPeer(gecko_bench::PeerArgs),
     /// Randomised safety campaign: N scenarios drawn from ranges (obstacles, friction, pitch,
     /// target shape and speed, start), run in-process in parallel; writes sweep.json (counts,
     /// rates, worst case of each failure and the command that reruns it: `--only SEED`),
@@ -422,17 +418,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     pin: if no_pin { None } else { Some((1, 0)) },
                 };
                 let samples = gecko_bench::ipc::run(&opts, &exe)?;
-                let mut r = gecko_bench::Report::new("ipc");
-                r.settings.push(("n".into(), n.to_string()));
-                r.settings.push(("pinned".into(), (!no_pin).to_string()));
-                for s in samples {
-                    let mut row = gecko_bench::row(s.name, s.latencies_ns);
-                    row.extra
-                        .push(("payload [B]".into(), s.payload_bytes as f64));
-                    r.rows.push(row);
-                }
-                r.ratios_to("iceoryx2 (polling)");
-                reports.push(r);
+                reports.push(gecko_bench::ipc::report(&opts, samples));
             }
             if what == BenchWhat::Tick || all {
                 reports.push(gecko_bench::tick::run(&load(&config)?, n)?);
@@ -468,14 +454,8 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             println!("wrote {}", out.display());
             Ok(std::process::ExitCode::SUCCESS)
         }
-        Command::BenchPeer { args } => {
-            if args.first().map(String::as_str) == Some("busy") {
-                let seconds = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1.0);
-                let cpu = args.get(2).and_then(|s| s.parse().ok());
-                gecko_bench::rtloop::busy(seconds, cpu);
-            } else {
-                gecko_bench::ipc::peer(&args)?;
-            }
+        Command::BenchPeer(peer) => {
+            peer.run()?;
             Ok(std::process::ExitCode::SUCCESS)
         }
         Command::Sweep(args) => sweep::run(args),
