@@ -2,9 +2,175 @@
 //! SET_ACTUATOR_CONTROL_TARGET (#139) frames to the autopilot, and the autopilot's
 //! ATTITUDE_QUATERNION (#31) and LOCAL_POSITION_NED (#32) become gecko's state sample.
 //!
-//! The link, the framing, the frames and the messages are gecko-mavlink's (shared with
+//! Inputs: `<prefix>/command` (newest sample) and the link. Outputs: `<prefix>/state` (one
+//! sample per complete #31/#32 pair), #139 at `mavlink.command_rate_hz`, HEARTBEAT at 1 Hz,
+//! TIMESYNC at 2 Hz, `<prefix>/link` and `<prefix>/health` at the health period. The link,
+//! the framing, the frames and the messages are gecko-mavlink's (shared with
 //! `gecko-sim-autopilot`, the far end of the link in HIL); this crate is the process.
+//!
+//! The bridge is event-driven, not periodic: the executor's real-time loop polls every 50 us
+//! ([`POLL_NS`]), each update takes whatever arrived (frames, commands) and the node acts on
+//! it and on its own clocks (the command slot, the heartbeat, TIMESYNC, health). The
+//! decisions are [`BridgeNode`]'s, with time injected; [`BridgePorts`] hold the I/O:
+//! * **command stale** (none for `mavlink.command_timeout_ms`): the bridge sends the hold law
+//!   of [`gecko_control::Controller::hold_command`] from the newest state, counts and logs it;
+//! * **heartbeat**: sent at 1 Hz only while the controller's commands are fresh, so a hung
+//!   controller is not hidden behind a healthy bridge;
+//! * **link lost** (no autopilot HEARTBEAT for `mavlink.heartbeat_timeout_ms`, or an I/O
+//!   error on the link): said on the health and link topics, and the bridge stops publishing
+//!   state, so the controller's own stale-state watchdog puts it in its failsafe; state flows
+//!   again with the next heartbeat; a failed link is reopened every second;
+//! * **whose frames**: only the autopilot's (`mavlink.system_id`,
+//!   `mavlink.autopilot_component_id`) HEARTBEAT and state messages count; TIMESYNC requests
+//!   are answered whoever sends them.
+//!
+//! ```
+//! use gecko_bridge::{BridgeInputs, BridgeNode};
+//! use gecko_mavlink::{codec::Frame, frames::WallFrame, messages};
+//! use gecko_runtime::executor::{Node, Step, Tick};
+//!
+//! let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/hil-udp.toml");
+//! let scenario = gecko_config::Scenario::from_file(path)?;
+//! let mut node = BridgeNode::new(&scenario)?;
+//! let autopilot = |message| Frame {
+//!     header: mavlink::MavHeader { system_id: 1, component_id: 1, sequence: 0 },
+//!     signed: false,
+//!     message,
+//! };
+//! let wall = WallFrame::new(90f64.to_radians());
+//! let (att, pos) = messages::state_messages(&wall, &Default::default(), 7);
+//! let mut inputs = BridgeInputs { link_open: true, ..Default::default() };
+//! for m in [messages::autopilot_heartbeat(false), att, pos] {
+//!     inputs.frames.push(autopilot(m), 1_000);
+//! }
+//! let tick = Tick { now_ns: 1_000, lateness_ns: 0 };
+//! let Ok(Step::Publish(out)) = node.update(tick, &mut inputs) else {
+//!     panic!("the bridge always publishes");
+//! };
+//! // The heartbeat brought the link up: the pair is published, stamped on arrival.
+//! assert_eq!(out.states.as_slice()[0].stamp_ns, 1_000);
+//! assert!((out.states.as_slice()[0].sim_time_s - 0.007).abs() < 1e-12);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
-pub mod bridge;
+mod node;
+mod ports;
 
-pub use bridge::{preflight, run, BridgeError, BridgeReport};
+pub use node::{
+    ActuatorCommand, Arrived, BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox, TimesyncAnswer,
+    TimesyncRequest, FRAMES_PER_UPDATE, HEARTBEAT_PERIOD_NS, STATES_PER_UPDATE, TIMESYNC_PERIOD_NS,
+};
+pub use ports::BridgePorts;
+
+use gecko_config::Scenario;
+use gecko_mavlink::{load_key, mavlink_params, SetupError};
+use gecko_msgs::LinkSample;
+use gecko_runtime::executor::{self, Clocking, LoopFaults, Schedule};
+use gecko_runtime::{now_ns, PortError};
+
+/// How often the loop reads the link and the command topic, and updates the node [ns].
+pub const POLL_NS: u64 = 50_000;
+
+/// Why the bridge stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    /// No `[mavlink]` table, or an unusable signing key.
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// The serial link cannot carry the configured rate.
+    #[error("serial link {link}: {reason}")]
+    Budget {
+        /// The link.
+        link: String,
+        /// Why.
+        reason: String,
+    },
+    /// The link could not be opened.
+    #[error(transparent)]
+    Link(#[from] gecko_mavlink::transport::LinkError),
+    /// The link failed (while running the bridge closes and reopens it instead).
+    #[error("link I/O: {0}")]
+    Io(#[from] std::io::Error),
+    /// A node, topic or port failed.
+    #[error(transparent)]
+    Port(#[from] PortError),
+    /// The hold law could not be built.
+    #[error(transparent)]
+    Control(#[from] gecko_control::ControlError),
+}
+
+impl From<std::convert::Infallible> for BridgeError {
+    fn from(never: std::convert::Infallible) -> Self {
+        match never {}
+    }
+}
+
+/// What the bridge counted.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BridgeReport {
+    /// The link topic's figures at the end.
+    pub link: LinkSample,
+}
+
+/// Checks what the bridge checks before it opens anything: the `[mavlink]` table, the
+/// signing key file, and that a serial link can carry the command rate. Returns the key.
+pub fn preflight(scenario: &Scenario) -> Result<Option<[u8; 32]>, BridgeError> {
+    let m = mavlink_params(scenario)?;
+    let key = m.signing_key_file.as_deref().map(load_key).transpose()?;
+    if let Some(baud) = m.bridge_link.baud() {
+        let bytes = gecko_mavlink::codec::actuator_frame_bytes(key.is_some());
+        gecko_mavlink::codec::check_serial_budget(
+            baud,
+            m.command_rate_hz,
+            bytes,
+            "SET_ACTUATOR_CONTROL_TARGET",
+        )
+        .map_err(|reason| BridgeError::Budget {
+            link: m.bridge_link.to_string(),
+            reason,
+        })?;
+    }
+    Ok(key)
+}
+
+/// Runs the bridge until SIGTERM/SIGINT.
+pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeError> {
+    let key = preflight(scenario)?;
+    let m = mavlink_params(scenario)?;
+    let mut node = BridgeNode::new(scenario)?;
+    let mut ports = BridgePorts::open(m, key, prefix)?;
+    let rt = scenario.realtime;
+    let got = gecko_runtime::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
+    tracing::info!(
+        prefix,
+        link = %m.bridge_link,
+        signing = key.is_some(),
+        command_rate_hz = m.command_rate_hz,
+        policy = got.policy,
+        "bridge running"
+    );
+    let schedule = Schedule {
+        clocking: Clocking::RealTime,
+        period_ns: POLL_NS,
+        poll_ns: 0,
+        idle_ns: 0,
+    };
+    let mut inputs = BridgeInputs::default();
+    executor::run(
+        &mut node,
+        &mut ports,
+        &mut inputs,
+        schedule,
+        LoopFaults::default(),
+        now_ns,
+    )?;
+    let link = ports.with_link_counters(node.link_sample());
+    tracing::info!(
+        counters = ?ports.rx_counters(),
+        link = ?link,
+        dropped = ports.send_dropped(),
+        frames_dropped = node.frames_dropped(),
+        "bridge stopped"
+    );
+    Ok(BridgeReport { link })
+}

@@ -1,0 +1,617 @@
+//! The bridge's decisions with stepped time: frames and commands fed in, no link, no ports,
+//! no sleeps. configs/hil-udp.toml: command_timeout_ms 20, heartbeat_timeout_ms 1500,
+//! command_rate_hz 1000, health_hz 10.
+
+use super::*;
+use mavlink::MavHeader;
+
+const US: u64 = 1_000;
+const MS: u64 = 1_000_000;
+const T0: u64 = 1_000 * MS;
+/// The executor's poll period.
+const POLL: u64 = 50 * US;
+
+fn scenario() -> Scenario {
+    match Scenario::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../configs/hil-udp.toml"
+    )) {
+        Ok(s) => s,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn node() -> BridgeNode {
+    match BridgeNode::new(&scenario()) {
+        Ok(n) => n,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn from(system_id: u8, component_id: u8, message: MavMessage) -> Frame {
+    Frame {
+        header: MavHeader {
+            system_id: system_id.into(),
+            component_id,
+            sequence: 0,
+        },
+        signed: false,
+        message,
+    }
+}
+
+/// A frame of the autopilot (system 1, component 1 in the config).
+fn autopilot(message: MavMessage) -> Frame {
+    from(1, 1, message)
+}
+
+fn heartbeat() -> Frame {
+    autopilot(messages::autopilot_heartbeat(false))
+}
+
+fn wall_state(k: u32) -> WallState {
+    WallState {
+        y: 0.001 * f64::from(k),
+        z: 0.5,
+        y_dot: 0.01,
+        z_dot: -0.02,
+        beta: 0.3,
+        gamma: 0.2,
+        beta_dot: 0.05,
+        gamma_dot: -0.01,
+    }
+}
+
+/// The autopilot's #31 and #32 of its sample at `time_boot_ms`.
+fn pair(time_boot_ms: u32) -> [Frame; 2] {
+    let frame = WallFrame::new(90f64.to_radians());
+    let (att, pos) = messages::state_messages(&frame, &wall_state(time_boot_ms), time_boot_ms);
+    [autopilot(att), autopilot(pos)]
+}
+
+fn command(publish_ns: u64, state_seq: u64) -> Received<CommandSample> {
+    Received {
+        payload: CommandSample {
+            seq: publish_ns / MS,
+            state_seq,
+            publish_ns,
+            thrust_n: 9.0,
+            torque_nm: [0.01, -0.02, 0.03],
+            ..Default::default()
+        },
+        origin: 7,
+        received_ns: publish_ns,
+    }
+}
+
+/// One update at `now` with the link open, these commands and these frames (read at `now`).
+fn step(
+    n: &mut BridgeNode,
+    now: u64,
+    commands: &[Received<CommandSample>],
+    frames: &[Frame],
+) -> BridgeOutputs {
+    let mut inputs = BridgeInputs {
+        link_open: true,
+        ..Default::default()
+    };
+    update(n, now, commands, frames, &mut inputs)
+}
+
+fn update(
+    n: &mut BridgeNode,
+    now: u64,
+    commands: &[Received<CommandSample>],
+    frames: &[Frame],
+    inputs: &mut BridgeInputs,
+) -> BridgeOutputs {
+    for c in commands {
+        inputs.commands.push(*c);
+    }
+    for f in frames {
+        inputs.frames.push(f.clone(), now);
+    }
+    let tick = Tick {
+        now_ns: now,
+        lateness_ns: 0,
+    };
+    match n.update(tick, inputs) {
+        Ok(Step::Publish(out)) => out,
+        Ok(other) => panic!("the bridge always publishes, got {other:?}"),
+        Err(e) => match e {},
+    }
+}
+
+/// Brings the link up at `T0` with one state (seq 1, autopilot time 0 ms).
+fn link_up(n: &mut BridgeNode) -> BridgeOutputs {
+    let [att, pos] = pair(0);
+    let out = step(n, T0, &[], &[heartbeat(), att, pos]);
+    assert_eq!(n.link_sample().link, link_state::UP);
+    assert_eq!(out.states.len(), 1);
+    out
+}
+
+#[test]
+fn a_stale_command_gives_the_hold_from_the_first_slot_past_command_timeout_and_a_fresh_one_ends_it()
+{
+    let mut n = node();
+    link_up(&mut n);
+    // The controller answers state 1 (autopilot time 0) at T0 and then goes silent.
+    let mut holds = Vec::new();
+    let mut forwarded = Vec::new();
+    for k in 1..=(40 * MS / POLL) {
+        let now = T0 + k * POLL;
+        let commands = match k {
+            1 => vec![command(now, 1)],
+            // Fresh again 30 ms after the first one.
+            k if k == 30 * MS / POLL => vec![command(now, 1)],
+            _ => vec![],
+        };
+        if let Some(c) = step(&mut n, now, &commands, &[]).command {
+            if c.hold {
+                holds.push((now - T0) / US);
+                assert_eq!(c.time_usec, 0);
+            } else {
+                forwarded.push((now - T0) / US);
+                assert_eq!(c.time_usec, 0, "state 1 is autopilot time 0");
+            }
+        }
+    }
+    // Slots every 1 ms from T0 + 1 ms; the command of T0 + 50 us is 19.95 ms old (fresh) at
+    // the slot of T0 + 20 ms and 20.95 ms old (stale) at the one of T0 + 21 ms.
+    assert_eq!(
+        forwarded[..20],
+        (1..=20).map(|k| k * 1000).collect::<Vec<_>>()
+    );
+    assert_eq!(holds, (21..30).map(|k| k * 1000).collect::<Vec<_>>());
+    assert_eq!(
+        forwarded[20..],
+        (30..=40).map(|k| k * 1000).collect::<Vec<_>>()
+    );
+    let ls = n.link_sample();
+    assert_eq!(ls.command_stale_events, 1);
+    assert_eq!(ls.command_stale_since_ns, T0 + 21 * MS);
+    assert_eq!(ls.hold_sent, 9);
+    assert_eq!(ls.rejected, 0);
+}
+
+#[test]
+fn the_hold_is_the_hold_law_from_the_newest_state() {
+    let s = scenario();
+    let mut n = node();
+    link_up(&mut n);
+    let [att, pos] = pair(40);
+    step(&mut n, T0 + POLL, &[], &[att, pos]);
+    let Some(c) = step(&mut n, T0 + MS, &[], &[]).command else {
+        panic!("no command in the first slot");
+    };
+    assert!(c.hold);
+    let mut params = s.controller.clone();
+    params.filter.mode = FilterMode::None;
+    let law = match Controller::new(params) {
+        Ok(l) => l,
+        Err(e) => panic!("{e}"),
+    };
+    let Some(MavMessage::ATTITUDE_QUATERNION(a)) = pair(40).first().map(|f| f.message.clone())
+    else {
+        panic!()
+    };
+    let Some(MavMessage::LOCAL_POSITION_NED(p)) = pair(40).last().map(|f| f.message.clone()) else {
+        panic!()
+    };
+    let Some(x) = messages::wall_state(&WallFrame::new(90f64.to_radians()), &a, &p) else {
+        panic!("not a state")
+    };
+    let h = law.hold_command(&x);
+    let expected = messages::normalise(h.thrust_n, h.torque_nm, &s.controller.limits);
+    assert_eq!(Some(c.controls), expected);
+    assert_eq!((c.target_system, c.target_component), (1, 1));
+}
+
+#[test]
+fn before_any_state_a_stale_command_sends_nothing_and_is_no_event() {
+    let mut n = node();
+    for k in 0..=(50 * MS / POLL) {
+        let out = step(&mut n, T0 + k * POLL, &[], &[]);
+        assert_eq!(out.command, None);
+    }
+    let ls = n.link_sample();
+    assert_eq!((ls.hold_sent, ls.command_stale_events), (0, 0));
+}
+
+#[test]
+fn a_forwarded_command_carries_the_autopilot_time_of_the_state_it_answers() {
+    let mut n = node();
+    link_up(&mut n);
+    let [att, pos] = pair(1234);
+    step(&mut n, T0 + POLL, &[], &[att, pos]); // state seq 2
+    let out = step(&mut n, T0 + MS, &[command(T0 + MS, 2)], &[]);
+    let Some(c) = out.command else {
+        panic!("no command")
+    };
+    assert!(!c.hold);
+    assert_eq!(c.time_usec, 1_234_000);
+    let expected = messages::normalise(9.0, [0.01, -0.02, 0.03], &scenario().controller.limits);
+    assert_eq!(Some(c.controls), expected);
+    // A command for a state the bridge never published (or too old to know) carries 0.
+    let out = step(&mut n, T0 + 2 * MS, &[command(T0 + 2 * MS, 0)], &[]);
+    assert_eq!(out.command.map(|c| c.time_usec), Some(0));
+}
+
+#[test]
+fn the_heartbeat_goes_out_at_1_hz_only_while_the_commands_are_fresh() {
+    let mut n = node();
+    let mut beats = Vec::new();
+    let mut on = Vec::new();
+    for k in 0..=5_000u64 {
+        let now = T0 + k * MS;
+        // Fresh commands every 1 ms, except from 2.5 s to 3.5 s.
+        let silent = (2_500..3_500).contains(&k);
+        let commands = if silent {
+            vec![]
+        } else {
+            vec![command(now, 0)]
+        };
+        let out = step(&mut n, now, &commands, &[]);
+        if out.heartbeat {
+            beats.push(k);
+        }
+        if let Some(l) = out.link {
+            on.push((k, l.heartbeat_on));
+        }
+    }
+    // The job runs at 0, 1, 2, 3, 4 and 5 s; at 3 s the newest command is 501 ms old.
+    assert_eq!(beats, vec![0, 1_000, 2_000, 4_000, 5_000]);
+    let off: Vec<u64> = on
+        .iter()
+        .filter(|(_, h)| *h == 0)
+        .map(|(k, _)| *k)
+        .collect();
+    assert_eq!(off, (30..40).map(|k| k * 100).collect::<Vec<_>>());
+}
+
+#[test]
+fn the_link_is_lost_after_exactly_heartbeat_timeout_and_the_state_is_withheld_until_the_next_heartbeat(
+) {
+    let mut n = node();
+    let mut published = Vec::new();
+    let mut lost_at = None;
+    for k in 0..=3_000u32 {
+        let now = T0 + u64::from(k) * MS;
+        let mut frames = Vec::new();
+        // One heartbeat at T0, the next at T0 + 2.5 s; a state pair every 1 ms.
+        if k == 0 || k == 2_500 {
+            frames.push(heartbeat());
+        }
+        frames.extend(pair(k));
+        let out = step(&mut n, now, &[command(now, 0)], &frames);
+        for s in out.states.as_slice() {
+            published.push(s.sim_time_s);
+            assert_eq!(s.stamp_ns, now);
+        }
+        if lost_at.is_none() && n.link_sample().link == link_state::LOST {
+            lost_at = Some(k);
+        }
+        if let (Some(h), Some(l)) = (out.health, out.link) {
+            let expected = if (1_501..2_500).contains(&k) {
+                (run_state::FAILSAFE, link_state::LOST)
+            } else if k == 0 {
+                // No command forwarded before the first slot.
+                (run_state::FAILSAFE, link_state::UP)
+            } else {
+                (run_state::RUNNING, link_state::UP)
+            };
+            assert_eq!((h.state, l.link), expected, "at {k} ms");
+        }
+    }
+    // 1500 ms after the heartbeat is still in time; 1501 ms is not.
+    assert_eq!(lost_at, Some(1_501));
+    let ls = n.link_sample();
+    assert_eq!(ls.link, link_state::UP);
+    assert_eq!(ls.link_lost_events, 1);
+    // States 0..=1500 ms, then none until the heartbeat at 2500 ms, which comes first in its
+    // update: its own pair is published.
+    assert_eq!(published.len(), 1_501 + 501);
+    assert!((published[1_500] - 1.5).abs() < 1e-9);
+    assert!((published[1_501] - 2.5).abs() < 1e-9);
+    assert_eq!(ls.states_published, 1_501 + 501);
+    assert_eq!(n.health_sample().last_seq, 1_501 + 501);
+    assert_eq!(n.health_sample().stale_events, 1);
+}
+
+#[test]
+fn frames_from_another_system_or_component_are_ignored_but_their_timesync_is_answered() {
+    let mut n = node();
+    let frame = WallFrame::new(90f64.to_radians());
+    let (att, pos) = messages::state_messages(&frame, &wall_state(1), 1);
+    let strangers = [(2, 1), (1, 2), (1, BRIDGE_COMPONENT)];
+    for (k, (sys, comp)) in strangers.into_iter().enumerate() {
+        let now = T0 + k as u64 * MS;
+        let request = MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 0,
+            ts1: 42,
+            ..Default::default()
+        });
+        let frames = [
+            from(sys, comp, messages::autopilot_heartbeat(false)),
+            from(sys, comp, att.clone()),
+            from(sys, comp, pos.clone()),
+            from(sys, comp, request),
+        ];
+        let out = step(&mut n, now, &[], &frames);
+        assert!(out.states.is_empty());
+        assert_eq!(
+            out.timesync_answers.as_slice(),
+            &[TimesyncAnswer {
+                request_ts1: 42,
+                now_ns: now as i64,
+                target_system: sys,
+                target_component: comp,
+            }]
+        );
+    }
+    assert_eq!(n.link_sample().link, link_state::WAITING);
+    // Nothing to hold from: their state was not taken either.
+    assert_eq!(step(&mut n, T0 + 10 * MS, &[], &[]).command, None);
+    // The autopilot's own frames count.
+    let out = step(
+        &mut n,
+        T0 + 11 * MS,
+        &[],
+        &[heartbeat(), autopilot(att), autopilot(pos)],
+    );
+    assert_eq!(out.states.len(), 1);
+    assert_eq!(n.link_sample().link, link_state::UP);
+}
+
+const BRIDGE_COMPONENT: u8 = gecko_mavlink::BRIDGE_COMPONENT_ID;
+
+#[test]
+fn a_state_pair_not_finite_or_not_a_rotation_is_rejected_and_counted_and_halves_of_two_samples_never_pair(
+) {
+    let mut n = node();
+    link_up(&mut n);
+    let frame = WallFrame::new(90f64.to_radians());
+    let (att, pos) = messages::state_messages(&frame, &wall_state(5), 5);
+    let (MavMessage::ATTITUDE_QUATERNION(a), MavMessage::LOCAL_POSITION_NED(p)) = (att, pos) else {
+        panic!("wrong messages");
+    };
+    let mut not_rotation = a.clone();
+    not_rotation.q1 = 2.0;
+    let mut nan = p.clone();
+    nan.vx = f32::NAN;
+    let mut other_time = p.clone();
+    other_time.time_boot_ms = 6;
+    let frames = [
+        autopilot(MavMessage::ATTITUDE_QUATERNION(not_rotation)),
+        autopilot(MavMessage::LOCAL_POSITION_NED(p.clone())),
+        autopilot(MavMessage::ATTITUDE_QUATERNION(a.clone())),
+        autopilot(MavMessage::LOCAL_POSITION_NED(nan)),
+        autopilot(MavMessage::ATTITUDE_QUATERNION(a.clone())),
+        autopilot(MavMessage::LOCAL_POSITION_NED(other_time)),
+    ];
+    let out = step(&mut n, T0 + POLL, &[], &frames);
+    assert!(out.states.is_empty());
+    assert_eq!(n.link_sample().rejected, 2);
+    // The kept #31 of time 5 pairs with its own #32.
+    let out = step(
+        &mut n,
+        T0 + 2 * POLL,
+        &[],
+        &[autopilot(MavMessage::LOCAL_POSITION_NED(p))],
+    );
+    let s = out.states.as_slice();
+    assert_eq!(s.len(), 1);
+    assert_eq!(s[0].seq, 2);
+    let x = wall_state(5);
+    for (u, v) in [
+        (x.y, s[0].y),
+        (x.z, s[0].z),
+        (x.y_dot, s[0].y_dot),
+        (x.z_dot, s[0].z_dot),
+        (x.beta, s[0].beta),
+        (x.gamma, s[0].gamma),
+        (x.beta_dot, s[0].beta_dot),
+        (x.gamma_dot, s[0].gamma_dot),
+    ] {
+        assert!((u - v).abs() < 1e-6, "{u} {v}");
+    }
+    assert!((s[0].sim_time_s - 0.005).abs() < 1e-12);
+    assert_eq!(s[0].stamp_ns, T0 + 2 * POLL);
+    assert_eq!(n.link_sample().states_published, 2);
+}
+
+#[test]
+fn commands_not_finite_or_not_newer_are_rejected_and_counted() {
+    let mut n = node();
+    link_up(&mut n);
+    let good = command(T0 + 500 * US, 1);
+    let mut nan = command(T0 + 600 * US, 1);
+    nan.payload.thrust_n = f64::NAN;
+    let mut inf = command(T0 + 700 * US, 1);
+    inf.payload.torque_nm[2] = f64::INFINITY;
+    let older = command(T0 + 400 * US, 1);
+    let same = good;
+    let out = step(&mut n, T0 + MS, &[good, nan, inf, older, same], &[]);
+    assert_eq!(n.health_sample().rejected, 4);
+    let Some(c) = out.command else {
+        panic!("no command")
+    };
+    assert!(!c.hold);
+    let expected = messages::normalise(9.0, [0.01, -0.02, 0.03], &scenario().controller.limits);
+    assert_eq!(Some(c.controls), expected);
+    // A restarted controller (seq from 1 again) is followed: it is ordered by publish time.
+    let mut restarted = command(T0 + 1500 * US, 1);
+    restarted.payload.seq = 1;
+    restarted.payload.thrust_n = 4.0;
+    let out = step(&mut n, T0 + 2 * MS, &[restarted], &[]);
+    let expected = messages::normalise(4.0, [0.01, -0.02, 0.03], &scenario().controller.limits);
+    assert_eq!(out.command.map(|c| c.controls), expected);
+    assert_eq!(n.health_sample().rejected, 4);
+}
+
+#[test]
+fn timesync_requests_go_out_every_500_ms_and_their_answers_give_round_trip_and_offset() {
+    let mut n = node();
+    let mut requests = Vec::new();
+    for k in 0..=(1_000 * MS / POLL) {
+        let now = T0 + k * POLL;
+        let frames = if k == 4 {
+            // Our request of T0 answered at their clock T0 + 5 ms, back at T0 + 200 us.
+            vec![autopilot(MavMessage::TIMESYNC(TIMESYNC_DATA {
+                tc1: (T0 + 5 * MS) as i64,
+                ts1: T0 as i64,
+                ..Default::default()
+            }))]
+        } else {
+            vec![]
+        };
+        if let Some(r) = step(&mut n, now, &[], &frames).timesync_request {
+            requests.push(r);
+            assert_eq!(r.now_ns, now as i64);
+            assert_eq!((r.target_system, r.target_component), (1, 1));
+        }
+    }
+    let at: Vec<i64> = requests.iter().map(|r| r.now_ns - T0 as i64).collect();
+    assert_eq!(at, vec![0, 500 * MS as i64, 1_000 * MS as i64]);
+    let ls = n.link_sample();
+    assert_eq!(ls.timesync_rtt_ns, 200 * US);
+    // Their T0 + 5 ms at our T0 + 100 us.
+    assert_eq!(ls.timesync_offset_ns, (5 * MS - 100 * US) as i64);
+    // An answer to an older request is not ours any more.
+    let stale = autopilot(MavMessage::TIMESYNC(TIMESYNC_DATA {
+        tc1: 1,
+        ts1: T0 as i64,
+        ..Default::default()
+    }));
+    step(&mut n, T0 + 1_001 * MS, &[], &[stale]);
+    assert_eq!(n.link_sample().timesync_rtt_ns, 200 * US);
+}
+
+#[test]
+fn a_link_failure_loses_the_link_and_stops_the_link_jobs_until_it_is_open_again() {
+    let mut n = node();
+    link_up(&mut n);
+    let mut inputs = BridgeInputs {
+        link_open: false,
+        link_failed: true,
+        ..Default::default()
+    };
+    let out = update(
+        &mut n,
+        T0 + 2 * MS,
+        &[command(T0 + 2 * MS, 1)],
+        &[],
+        &mut inputs,
+    );
+    assert!(!inputs.link_failed, "the update consumes the failure");
+    assert_eq!(n.link_sample().link, link_state::LOST);
+    assert_eq!(n.link_sample().link_lost_events, 1);
+    assert_eq!(
+        (out.command, out.heartbeat, out.timesync_request),
+        (None, false, None)
+    );
+    // Closed for a second: no link jobs, but health at its period.
+    let mut health = 0;
+    for k in 3..1_000 {
+        let out = update(
+            &mut n,
+            T0 + k * MS,
+            &[command(T0 + k * MS, 1)],
+            &[],
+            &mut inputs,
+        );
+        assert_eq!((out.command, out.heartbeat), (None, false));
+        health += usize::from(out.health.is_some());
+    }
+    assert_eq!(health, 9);
+    // Reopened: the slot, the heartbeat and TIMESYNC are overdue and run at once; the state
+    // stays withheld until the autopilot's heartbeat.
+    inputs.link_open = true;
+    let [att, pos] = pair(1_000);
+    let out = update(
+        &mut n,
+        T0 + 1_000 * MS,
+        &[command(T0 + 1_000 * MS, 1)],
+        &[att, pos],
+        &mut inputs,
+    );
+    assert!(out.command.is_some_and(|c| !c.hold));
+    assert!(out.heartbeat);
+    assert!(out.timesync_request.is_some());
+    assert!(out.states.is_empty());
+    let [att, pos] = pair(1_001);
+    let out = update(
+        &mut n,
+        T0 + 1_001 * MS,
+        &[],
+        &[heartbeat(), att, pos],
+        &mut inputs,
+    );
+    assert_eq!(out.states.len(), 1);
+    assert_eq!(n.link_sample().link_lost_events, 1);
+}
+
+#[test]
+fn link_and_health_go_out_at_their_period_and_a_stopping_health_at_the_end() {
+    let mut n = node();
+    link_up(&mut n);
+    let mut at = Vec::new();
+    for k in 1..=250u64 {
+        let now = T0 + k * MS;
+        let out = step(&mut n, now, &[command(now, 0)], &[]);
+        assert_eq!(out.link.is_some(), out.health.is_some());
+        if let Some(h) = out.health {
+            at.push(k);
+            assert_eq!(h.stamp_ns, now);
+            assert_eq!(h.node, node_kind::BRIDGE);
+            assert_eq!(h.state, run_state::RUNNING);
+            assert_eq!(h.ticks, k + 1);
+        }
+    }
+    // The first update (T0) sent the first pair.
+    assert_eq!(at, vec![100, 200]);
+    let last = n.finish(T0 + 251 * MS).and_then(|o| o.health);
+    assert_eq!(
+        last.map(|h| (h.state, h.ticks)),
+        Some((run_state::STOPPING, 251))
+    );
+}
+
+#[test]
+fn one_update_publishes_every_state_of_a_full_inbox() {
+    let mut n = node();
+    link_up(&mut n);
+    // A #31 kept from the update before, then a full inbox of pairs: its #32 first.
+    let [att, pos] = pair(1);
+    step(&mut n, T0 + POLL, &[], &[att]);
+    let mut frames = vec![pos];
+    for k in 2.. {
+        if frames.len() + 2 > FRAMES_PER_UPDATE {
+            break;
+        }
+        frames.extend(pair(k));
+    }
+    let mut inputs = BridgeInputs {
+        link_open: true,
+        ..Default::default()
+    };
+    let out = update(&mut n, T0 + 2 * POLL, &[], &frames, &mut inputs);
+    assert_eq!(inputs.frames.dropped, 0);
+    assert_eq!(out.states.len(), 1 + (FRAMES_PER_UPDATE - 1) / 2);
+    assert_eq!(out.states.dropped, 0);
+    assert!(out.states.len() <= STATES_PER_UPDATE);
+}
+
+#[test]
+fn the_frame_inbox_keeps_its_room_and_counts_what_it_drops() {
+    let mut b = FrameInbox::default();
+    for k in 0..FRAMES_PER_UPDATE as u64 + 3 {
+        b.push(heartbeat(), k);
+    }
+    assert_eq!((b.len(), b.room(), b.dropped), (FRAMES_PER_UPDATE, 0, 3));
+    assert_eq!(b.as_slice()[0].at_ns, 0);
+    b.clear();
+    assert!(b.is_empty());
+    assert_eq!(b.room(), FRAMES_PER_UPDATE);
+}

@@ -1,0 +1,220 @@
+//! The bridge's I/O: the MAVLink link (UDP or serial, non-blocking) with its framing, and the
+//! iceoryx2 ports. No decisions beyond keeping the link open: an I/O error closes it, it is
+//! reopened every second, and the node is told.
+
+use gecko_config::{LinkAddress, MavlinkParams};
+use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::messages;
+use gecko_mavlink::transport::{Link, Sent};
+use gecko_mavlink::BRIDGE_COMPONENT_ID;
+use gecko_msgs::LinkSample;
+use gecko_runtime::executor::Ports;
+use gecko_runtime::{make_node, publisher, subscriber, topic, IpcNode, Publisher, Subscriber};
+use mavlink::dialects::common::MavMessage;
+
+use crate::node::{BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox};
+use crate::BridgeError;
+
+/// The receive buffer: one datagram, or one read of a stream [bytes].
+const RECV_BYTES: usize = 4096;
+/// A stream link (serial, pty) is read this much at a time [bytes]: 2.5 MB/s at the 50 us
+/// poll, far above any baud rate.
+const STREAM_CHUNK: usize = 256;
+/// The smallest MAVLink 2 frame: header, empty payload, CRC [bytes].
+const MIN_FRAME: usize = 12;
+/// The frames one stream read can complete: the chunk plus a frame's worth left from the
+/// read before.
+const FRAMES_PER_STREAM_READ: usize = (STREAM_CHUNK + MAX_FRAME) / MIN_FRAME + 1;
+/// How long a failed link waits before it is opened again [ns].
+const REOPEN_NS: u64 = 1_000_000_000;
+
+/// The bridge's link and iceoryx2 ports.
+pub struct BridgePorts {
+    node: IpcNode,
+    commands: Subscriber<topic::Command>,
+    state: Publisher<topic::State>,
+    health: Publisher<topic::Health>,
+    link_topic: Publisher<topic::Link>,
+    address: LinkAddress,
+    link: Option<Link>,
+    reopen_at_ns: u64,
+    failed: bool,
+    decoder: Decoder,
+    encoder: Encoder,
+    buf: Box<[u8]>,
+    commands_sent: u64,
+    send_dropped: u64,
+}
+
+impl BridgePorts {
+    /// Opens the link of `m` (first: a UDP port is bound before any topic exists), then the
+    /// bridge's topics under `prefix`. With `key`, frames are signed and only frames signed
+    /// with it are accepted.
+    pub fn open(
+        m: &MavlinkParams,
+        key: Option<[u8; 32]>,
+        prefix: &str,
+    ) -> Result<Self, BridgeError> {
+        let link = Link::open(&m.bridge_link)?;
+        let node = make_node("gecko-bridge")?;
+        Ok(BridgePorts {
+            commands: subscriber::<topic::Command>(&node, prefix, 1)?,
+            state: publisher::<topic::State>(&node, prefix)?,
+            health: publisher::<topic::Health>(&node, prefix)?,
+            link_topic: publisher::<topic::Link>(&node, prefix)?,
+            node,
+            address: m.bridge_link.clone(),
+            link: Some(link),
+            reopen_at_ns: 0,
+            failed: false,
+            decoder: Decoder::new(key),
+            encoder: Encoder::new(m.system_id, BRIDGE_COMPONENT_ID, key, m.signing_link_id),
+            buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
+            commands_sent: 0,
+            send_dropped: 0,
+        })
+    }
+
+    /// What the receive path counted.
+    pub fn rx_counters(&self) -> RxCounters {
+        self.decoder.counters
+    }
+
+    /// Frames the link refused for want of room (a full buffer, or udpin before a peer).
+    pub fn send_dropped(&self) -> u64 {
+        self.send_dropped
+    }
+
+    /// `ls` with the link's own counters filled in.
+    pub fn with_link_counters(&self, mut ls: LinkSample) -> LinkSample {
+        let c = self.decoder.counters;
+        ls.frames_ok = c.frames_ok;
+        ls.crc_errors = c.crc_errors + c.truncated + c.bad_flags + c.decode_errors;
+        ls.unknown_ids = c.unknown_ids;
+        ls.seq_lost = c.seq_lost;
+        ls.signature_failures = c.signature_failures;
+        ls.commands_sent = self.commands_sent;
+        ls
+    }
+
+    /// Closes the failed link; it is reopened after [`REOPEN_NS`].
+    fn fail(&mut self, now: u64, e: &std::io::Error) {
+        tracing::error!(link = %self.address, "link I/O error: {e}; reopening every second");
+        self.link = None;
+        self.reopen_at_ns = now + REOPEN_NS;
+        self.failed = true;
+    }
+
+    fn reopen(&mut self, now: u64) {
+        if self.link.is_some() || now < self.reopen_at_ns {
+            return;
+        }
+        match Link::open(&self.address) {
+            Ok(l) => {
+                tracing::info!(link = %self.address, "link reopened");
+                self.link = Some(l);
+            }
+            Err(e) => {
+                tracing::debug!("cannot reopen the link yet: {e}");
+                self.reopen_at_ns = now + REOPEN_NS;
+            }
+        }
+    }
+
+    /// Decodes what the link has into `frames`, until it has nothing more or the inbox has
+    /// no room for what one more read can complete.
+    fn receive(&mut self, now: u64, frames: &mut FrameInbox) -> std::io::Result<()> {
+        let Some(link) = self.link.as_mut() else {
+            return Ok(());
+        };
+        let datagram = link.is_datagram();
+        let (len, room) = if datagram {
+            // Each datagram of gecko's peers carries one frame; a datagram with more than
+            // the room has its extra frames dropped and counted.
+            (RECV_BYTES, 1)
+        } else {
+            (STREAM_CHUNK, FRAMES_PER_STREAM_READ)
+        };
+        while frames.room() >= room {
+            let Some(n) = link.recv(&mut self.buf[..len])? else {
+                break;
+            };
+            let mut handle = |f: Frame| {
+                // Only frames that passed CRC and signature choose the peer.
+                link.follow_last_sender();
+                frames.push(f, now);
+            };
+            if datagram {
+                self.decoder.push_datagram(&self.buf[..n], &mut handle);
+            } else {
+                self.decoder.push_stream(&self.buf[..n], &mut handle);
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends one message if the link is open; `None` if it is closed or just failed.
+    fn send(&mut self, now: u64, msg: &MavMessage) -> Option<Sent> {
+        let link = self.link.as_mut()?;
+        match link.send(self.encoder.encode(msg)) {
+            Ok(sent) => {
+                if sent == Sent::Dropped {
+                    self.send_dropped += 1;
+                }
+                Some(sent)
+            }
+            Err(e) => {
+                self.fail(now, &e);
+                None
+            }
+        }
+    }
+}
+
+impl Ports<BridgeNode> for BridgePorts {
+    type Error = BridgeError;
+
+    fn read(&mut self, now_ns: u64, inputs: &mut BridgeInputs) -> Result<(), BridgeError> {
+        while let Some(r) = self.commands.receive()? {
+            inputs.commands.push(r);
+        }
+        self.reopen(now_ns);
+        if let Err(e) = self.receive(now_ns, &mut inputs.frames) {
+            self.fail(now_ns, &e);
+        }
+        inputs.link_failed |= std::mem::take(&mut self.failed);
+        inputs.link_open = self.link.is_some();
+        Ok(())
+    }
+
+    fn write(&mut self, now_ns: u64, out: &BridgeOutputs) -> Result<(), BridgeError> {
+        for s in out.states.as_slice() {
+            self.state.publish(*s)?;
+        }
+        for a in out.timesync_answers.as_slice() {
+            self.send(now_ns, &a.message());
+        }
+        if let Some(c) = &out.command {
+            if self.send(now_ns, &c.message()) == Some(Sent::Ok) {
+                self.commands_sent += 1;
+            }
+        }
+        if out.heartbeat {
+            self.send(now_ns, &messages::bridge_heartbeat());
+        }
+        if let Some(r) = &out.timesync_request {
+            self.send(now_ns, &r.message());
+        }
+        if let Some(ls) = out.link {
+            self.link_topic.publish(self.with_link_counters(ls))?;
+        }
+        if let Some(h) = out.health {
+            self.health.publish(h)?;
+        }
+        Ok(())
+    }
+
+    fn interrupted(&self) -> bool {
+        self.node.wait(std::time::Duration::ZERO).is_err()
+    }
+}
