@@ -50,12 +50,10 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-mod common;
-
 /// Runs the paper's scenario by hand, counting allocations inside `step`s only.
 /// Returns (allocations in controller ticks, ticks that called Clarabel, allocations in plant steps).
 fn count(mode: FilterMode) -> (u64, u64, u64) {
-    let s = gecko_sim::with_filter(common::load("paper.toml"), mode);
+    let s = gecko_sim::with_filter(gecko_testkit::load("paper.toml"), mode);
     let mut controller = Controller::new(s.controller.clone()).unwrap_or_else(|e| panic!("{e}"));
     let mut plant = Plant::new(s.plant, s.initial);
     let dt = s.controller.dt_s;
@@ -108,7 +106,7 @@ fn joint_ticks_allocate_only_clarabels_one_per_solve() {
 fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
     // The planner plans on its own thread (and may allocate there); the ticks that ask for a
     // plan, adopt it and follow it allocate nothing of ours. The counter is per thread.
-    let s = common::load("switchback.toml");
+    let s = gecko_testkit::load("switchback.toml");
     assert!(s.controller.planner.enabled);
     let mut pilot = gecko_planner::Pilot::new(
         s.controller.clone(),

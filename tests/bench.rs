@@ -4,17 +4,15 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-mod common;
-
 fn gecko() -> Command {
-    let mut c = Command::new(common::gecko_exe());
+    let mut c = Command::new(gecko_testkit::gecko_exe());
     c.current_dir(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".."));
     c
 }
 
 #[test]
 fn every_benchmark_runs_with_a_tiny_n() {
-    let out = common::scratch("bench");
+    let out = gecko_testkit::scratch("bench");
     let o = gecko()
         .args([
             "bench",

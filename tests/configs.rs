@@ -1,7 +1,5 @@
 //! Every shipped config loads; bad configs are refused with an error naming the key and file.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
 use gecko_config::{ConfigError, Scenario};
@@ -27,7 +25,7 @@ fn toml_files(dir: &Path) -> Vec<PathBuf> {
 #[test]
 fn every_shipped_config_loads() {
     let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures");
-    let mut files = toml_files(&common::config_path(""));
+    let mut files = toml_files(&gecko_testkit::config_path(""));
     let n_configs = files.len();
     files.extend(toml_files(&fixtures));
     let mut scenarios = 0;
@@ -61,18 +59,18 @@ fn every_shipped_config_loads() {
 
 #[test]
 fn paper_as_printed_loads_with_a_hurwitz_warning_and_paper_does_not_warn() {
-    let printed = common::load("paper-as-printed.toml");
+    let printed = gecko_testkit::load("paper-as-printed.toml");
     assert!(
         printed.warnings.iter().any(|w| w.contains("not Hurwitz")),
         "{:?}",
         printed.warnings
     );
-    assert!(common::load("paper.toml").warnings.is_empty());
+    assert!(gecko_testkit::load("paper.toml").warnings.is_empty());
 }
 
 #[test]
 fn paper_toml_has_the_papers_numbers() {
-    let s = common::load("paper.toml");
+    let s = gecko_testkit::load("paper.toml");
     let c = &s.controller;
     assert_eq!(c.model.mass_kg, 0.938);
     assert_eq!(c.model.inertia_kg_m2, [0.00933, 0.00285, 0.01130]);
@@ -84,14 +82,14 @@ fn paper_toml_has_the_papers_numbers() {
     assert_eq!(c.obstacles[0].radius_m, 0.5);
     assert_eq!(c.filter.slip_alphas, [20.0, 10.0]);
     assert_eq!(s.plant.mu_static, 0.5);
-    let printed = common::load("paper-as-printed.toml");
+    let printed = gecko_testkit::load("paper-as-printed.toml");
     assert_eq!(printed.controller.filter.obstacle_alphas, [0.4, 0.3, 0.3]);
     assert_eq!(printed.controller.startup_press_s, 0.0);
 }
 
 /// paper.toml with one line replaced (or appended under its table).
 fn variant(find: &str, replace: &str) -> String {
-    let text = std::fs::read_to_string(common::config_path("paper.toml"))
+    let text = std::fs::read_to_string(gecko_testkit::config_path("paper.toml"))
         .unwrap_or_else(|e| panic!("{e}"));
     assert!(text.contains(find), "paper.toml has no {find:?}");
     text.replacen(find, replace, 1)
@@ -225,8 +223,8 @@ fn a_missing_file_is_a_clear_error() {
 /// deployment config that extends another), then checks it as before.
 #[test]
 fn check_config_explain_prints_every_key_with_its_value() {
-    let config = common::config_path("deploy/plant.toml");
-    let o = std::process::Command::new(common::gecko_exe())
+    let config = gecko_testkit::config_path("deploy/plant.toml");
+    let o = std::process::Command::new(gecko_testkit::gecko_exe())
         .arg("check-config")
         .arg(&config)
         .arg("--explain")
@@ -254,15 +252,15 @@ fn check_config_explain_prints_every_key_with_its_value() {
 /// both keys (the example: 100 Hz state, a 5 ms stale-state watchdog).
 #[test]
 fn check_config_refuses_a_watchdog_shorter_than_two_state_periods() {
-    let dir = common::scratch("configs-100hz");
-    let base = common::config_path("paper.toml");
+    let dir = gecko_testkit::scratch("configs-100hz");
+    let base = gecko_testkit::config_path("paper.toml");
     let file = dir.join("100hz.toml");
     let text = format!(
         "extends = {:?}\n[controller]\nrate_hz = 100.0\n[realtime]\nstale_command_ms = 20.0\n",
         base.display().to_string()
     );
     std::fs::write(&file, text).unwrap_or_else(|e| panic!("{e}"));
-    let o = std::process::Command::new(common::gecko_exe())
+    let o = std::process::Command::new(gecko_testkit::gecko_exe())
         .arg("check-config")
         .arg(&file)
         .output()

@@ -1,8 +1,6 @@
 //! Deployment: the systemd units verify, the notify protocol (READY=1, WATCHDOG=1, and the
 //! pings stop when the loop hangs), and SCHED_FIFO as the process really runs it.
 
-mod common;
-
 use std::io::Read;
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
@@ -10,15 +8,15 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn gecko_path() -> PathBuf {
-    common::gecko_exe()
+    gecko_testkit::gecko_exe()
 }
 
 fn repo(p: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(p)
 }
 
-fn scratch(name: &str) -> common::Scratch {
-    common::scratch(&format!("deploy-{name}"))
+fn scratch(name: &str) -> gecko_testkit::Scratch {
+    gecko_testkit::scratch(&format!("deploy-{name}"))
 }
 
 #[test]
@@ -75,7 +73,7 @@ fn controller_speaks_sd_notify_and_its_pings_stop_when_the_loop_hangs() {
         .args(["controller", "--fault-hang-after-ticks", "400", "--prefix"])
         .arg(format!("gecko-test-{}-notify", std::process::id()))
         .arg("--config")
-        .arg(common::config_path("paper.toml"))
+        .arg(gecko_testkit::config_path("paper.toml"))
         .env("NOTIFY_SOCKET", &path)
         .env("WATCHDOG_USEC", "100000")
         .stdout(Stdio::null())
@@ -123,23 +121,18 @@ fn policy_of(pid: u32) -> Option<u32> {
 }
 
 fn with_realtime(config: &Path, dir: &Path, priority: u8) -> PathBuf {
-    let text = std::fs::read_to_string(config).unwrap_or_else(|e| panic!("{e}"));
-    let out = dir.join("fifo.toml");
-    std::fs::write(
-        &out,
-        text.replace(
-            "sched_fifo_priority = 0",
-            &format!("sched_fifo_priority = {priority}"),
-        ),
+    gecko_testkit::extending(
+        dir,
+        "fifo.toml",
+        config,
+        &format!("[realtime]\nsched_fifo_priority = {priority}"),
     )
-    .unwrap_or_else(|e| panic!("{e}"));
-    out
 }
 
 #[test]
 fn controller_runs_with_the_scheduling_policy_its_config_asks_for() {
     let dir = scratch("fifo");
-    let config = with_realtime(&common::config_path("paper.toml"), &dir, 50);
+    let config = with_realtime(&gecko_testkit::config_path("paper.toml"), &dir, 50);
     let log = dir.join("stderr.log");
     let mut child = Command::new(gecko_path())
         .args(["controller", "--prefix"])

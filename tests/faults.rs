@@ -1,4 +1,4 @@
-//! Issue 7's fault matrix, one test per row (docs/realtime.md's fault table lists them with the
+//! The fault matrix through the processes, one test per row (docs/realtime.md's fault table lists them with the
 //! detection times these tests print; run with `-- --nocapture --test-threads 1` to see them):
 //!
 //! * bad state samples: a test publisher takes the plant's place and sends bad samples; the
@@ -11,17 +11,18 @@
 //! * latency added on the state stream (the plant's hidden `--fault-state-delay-us`), below
 //!   and above the controller's stale-state watchdog;
 //! * a joint QP that Clarabel does not solve (`filter.joint.max_iter = 1`): the braking paper-cascade
-//!   fallback, counted, in the process and through the stack;
-//! * a full /dev/shm and services of another user: a clear error at start-up, not a hang.
+//!   fallback, counted, in the process and through the stack.
+//!
+//! The decisions themselves (which state is rejected, when a watchdog trips, to the tick) are
+//! unit tests of the nodes with stepped time; these measure the rows through the processes,
+//! with generous bounds. Start-up faults are in tests/startup.rs.
 
-mod common;
-
-use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gecko_msgs::{command_flags, node_kind, CommandSample, StateSample, TruthSample};
+use gecko_msgs::{command_flags, node_kind, CommandSample, StateSample};
 use gecko_runtime::{make_node, now_ns, publisher, subscriber, topic, Subscriber};
+use gecko_testkit::{exits_within, fixture, ms, quantile, scratch, signal, spawn, Observer, Stack};
 
 /// The bound on every detection time here: the watchdogs trip at 5 ms, this machine (2 shared
 /// cores) has been seen to deschedule a process for up to 0.1 s; the times are printed.
@@ -35,9 +36,9 @@ fn bad_states_are_rejected_counted_and_lead_to_failsafe_then_recovery() {
     let states = publisher::<topic::State>(&node, &p).unwrap_or_else(|e| panic!("{e}"));
     let commands = subscriber::<topic::Command>(&node, &p, 4096).unwrap_or_else(|e| panic!("{e}"));
     let health = subscriber::<topic::Health>(&node, &p, 256).unwrap_or_else(|e| panic!("{e}"));
-    let mut controller = Command::new(common::gecko_exe())
+    let mut controller = Command::new(gecko_testkit::gecko_exe())
         .args(["controller", "--prefix", &p, "--config"])
-        .arg(common::config_path("paper.toml"))
+        .arg(gecko_testkit::config_path("paper.toml"))
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -183,212 +184,12 @@ fn rejected_by(health: &Subscriber<topic::Health>, node: u8) -> u64 {
     rejected
 }
 
-/// A fresh scratch directory of this file's tests.
-fn scratch(name: &str) -> common::Scratch {
-    common::scratch(&format!("faults-{name}"))
-}
-
-/// Starts `gecko <role>`; its log goes to `<config's directory>/<role>.log` (appended).
-fn spawn(role: &str, config: &Path, prefix: &str, extra: &[&str]) -> Child {
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(config.with_file_name(format!("{role}.log")))
-        .unwrap_or_else(|e| panic!("{e}"));
-    Command::new(common::gecko_exe())
-        .args([role, "--prefix", prefix, "--config"])
-        .arg(config)
-        .args(extra)
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap_or_else(|e| panic!("{e}"))
-}
-
-fn signal(child: &Child, sig: nix::sys::signal::Signal) -> u64 {
-    let t = now_ns();
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), sig)
-        .unwrap_or_else(|e| panic!("{e}"));
-    t
-}
-
-/// Everything of one stack, recorded by a test node.
-struct Observer {
-    /// Kept alive for the subscribers.
-    _node: Box<dyn std::any::Any>,
-    truth_sub: Subscriber<topic::Truth>,
-    state_sub: Subscriber<topic::State>,
-    command_sub: Subscriber<topic::Command>,
-    truths: Vec<TruthSample>,
-    /// States in arrival order, with their arrival time.
-    states: Vec<(StateSample, u64)>,
-    commands: Vec<CommandSample>,
-}
-
-impl Observer {
-    fn new(prefix: &str) -> Self {
-        gecko_runtime::quiet_iceoryx2();
-        let node = make_node("gecko-test-observer").unwrap_or_else(|e| panic!("{e}"));
-        let big = gecko_runtime::MAX_BUFFER;
-        Observer {
-            truth_sub: subscriber::<topic::Truth>(&node, prefix, big)
-                .unwrap_or_else(|e| panic!("{e}")),
-            state_sub: subscriber::<topic::State>(&node, prefix, big)
-                .unwrap_or_else(|e| panic!("{e}")),
-            command_sub: subscriber::<topic::Command>(&node, prefix, big)
-                .unwrap_or_else(|e| panic!("{e}")),
-            _node: Box::new(node),
-            truths: Vec::new(),
-            states: Vec::new(),
-            commands: Vec::new(),
-        }
-    }
-
-    fn drain(&mut self) {
-        while let Ok(Some(t)) = self.truth_sub.receive() {
-            self.truths.push(t.payload);
-        }
-        while let Ok(Some(s)) = self.state_sub.receive() {
-            self.states.push((s.payload, now_ns()));
-        }
-        while let Ok(Some(c)) = self.command_sub.receive() {
-            self.commands.push(c.payload);
-        }
-    }
-
-    /// Records until `done` holds (then true) or `timeout` passes (false).
-    fn until(&mut self, timeout: Duration, mut done: impl FnMut(&Observer) -> bool) -> bool {
-        let until = Instant::now() + timeout;
-        while Instant::now() < until {
-            self.drain();
-            if done(self) {
-                return true;
-            }
-            std::thread::sleep(Duration::from_micros(200));
-        }
-        false
-    }
-
-    /// The first command published after `t` [ns] with (or without) the failsafe flag.
-    fn command_after(&self, t: u64, failsafe: bool) -> Option<CommandSample> {
-        self.commands
-            .iter()
-            .find(|c| c.publish_ns > t && (c.flags & command_flags::FAILSAFE != 0) == failsafe)
-            .copied()
-    }
-
-    /// The stamp of the state published right after plant step `seq` (the step that chose
-    /// whether to hold): an upper bound on when the plant decided.
-    fn decided_at(&self, seq: u64) -> Option<u64> {
-        self.states
-            .iter()
-            .find(|(s, _)| s.seq == seq + 1)
-            .map(|(s, _)| s.stamp_ns)
-    }
-
-    /// The first plant step after `t` [ns] that held (or followed), and when it was decided.
-    fn step_after(&self, t: u64, holding: bool) -> Option<(TruthSample, u64)> {
-        self.truths
-            .iter()
-            .filter(|tr| (tr.holding != 0) == holding)
-            .filter_map(|tr| Some((*tr, self.decided_at(tr.seq)?)))
-            .find(|(_, at)| *at > t)
-    }
-}
-
-fn ms(ns: u64) -> f64 {
-    ns as f64 / 1e6
-}
-
-/// A controller and a plant (paper.toml lasting 60 s, so that the plant outlives every phase
-/// of a test) on their own prefix, with an observer.
-struct Stack {
-    dir: common::Scratch,
-    config: PathBuf,
-    prefix: String,
-    o: Observer,
-    controller: Child,
-    plant: Child,
-}
-
-impl Stack {
-    fn start(name: &str, plant_args: &[&str]) -> Stack {
-        let dir = scratch(name);
-        let config = common::paper_lasting(&dir, 60.0);
-        let prefix = format!("gecko-test-{}-{name}", std::process::id());
-        let o = Observer::new(&prefix);
-        let controller = spawn("controller", &config, &prefix, &[]);
-        let plant = spawn("plant", &config, &prefix, plant_args);
-        Stack {
-            dir,
-            config,
-            prefix,
-            o,
-            controller,
-            plant,
-        }
-    }
-
-    /// The last lines of a process's log, for a failure message.
-    fn log_tail(&self, role: &str) -> String {
-        let text =
-            std::fs::read_to_string(self.dir.join(format!("{role}.log"))).unwrap_or_default();
-        let lines: Vec<&str> = text.lines().collect();
-        lines[lines.len().saturating_sub(15)..].join("\n")
-    }
-
-    /// Stops both processes and removes the directory (what dropping it does).
-    fn stop(self) {}
-}
-
-impl Drop for Stack {
-    /// Also on a failed assertion: no process of a test outlives it.
-    fn drop(&mut self) {
-        for c in [&mut self.plant, &mut self.controller] {
-            if let Ok(None) = c.try_wait() {
-                // A stopped process would not see SIGTERM.
-                let _ = nix::sys::signal::kill(
-                    nix::unistd::Pid::from_raw(c.id() as i32),
-                    nix::sys::signal::Signal::SIGCONT,
-                );
-            }
-            gecko_runtime::process::terminate(c, Duration::from_secs(5));
-        }
-        // Then the fields drop: the scratch directory goes unless the test failed.
-    }
-}
-
-/// The controller's first failsafe command after `t` [ns] (waits up to 2 s for it).
-fn failsafe_after(o: &mut Observer, t: u64, what: &str) -> CommandSample {
-    o.until(Duration::from_secs(2), |o| {
-        o.command_after(t, true).is_some()
-    });
-    o.command_after(t, true)
-        .unwrap_or_else(|| panic!("{what}: no failsafe command"))
-}
-
-/// Waits until the plant follows the controller's law (not its failsafe) for a while.
-fn wait_following(o: &mut Observer, what: &str) {
-    let ok = o.until(Duration::from_secs(15), |o| {
-        o.commands.len() > 1500
-            && o.commands
-                .iter()
-                .rev()
-                .take(200)
-                .all(|c| c.flags & command_flags::FAILSAFE == 0)
-            && o.truths.iter().rev().take(200).all(|t| t.holding == 0)
-    });
-    assert!(ok, "{what}: the plant never followed the controller");
-}
-
 #[test]
 fn sigstop_of_the_controller_makes_the_plant_hold_and_it_follows_again_on_sigcont() {
     use nix::sys::signal::Signal;
-    let mut stack = Stack::start("ctl-stop", &[]);
+    let mut stack = Stack::start("ctl-stop", &fixture("paper-60s.toml"), &[]);
     let o = &mut stack.o;
-    wait_following(o, "start");
+    o.wait_following("start");
 
     let stopped = signal(&stack.controller, Signal::SIGSTOP);
     let held = o.until(Duration::from_secs(2), |o| {
@@ -435,13 +236,13 @@ fn sigstop_of_the_controller_makes_the_plant_hold_and_it_follows_again_on_sigcon
 #[test]
 fn sigstop_and_sigkill_of_the_plant_make_the_controller_hold_and_a_new_plant_is_followed() {
     use nix::sys::signal::Signal;
-    let mut stack = Stack::start("plant-stop", &[]);
+    let mut stack = Stack::start("plant-stop", &fixture("paper-60s.toml"), &[]);
     let o = &mut stack.o;
-    wait_following(o, "start");
+    o.wait_following("start");
 
     // SIGSTOP: the state stops; the controller's stale-state watchdog trips.
     let stopped = signal(&stack.plant, Signal::SIGSTOP);
-    let failsafe = failsafe_after(o, stopped, "plant stopped");
+    let failsafe = o.failsafe_after(stopped, "plant stopped");
     let continued = signal(&stack.plant, Signal::SIGCONT);
     let stop_detection = ms(failsafe.publish_ns.saturating_sub(stopped));
     let back = o.until(Duration::from_secs(5), |o| {
@@ -454,13 +255,13 @@ fn sigstop_and_sigkill_of_the_plant_make_the_controller_hold_and_a_new_plant_is_
     let stop_resume = ms(o
         .command_after(continued, false)
         .map_or(u64::MAX, |c| c.publish_ns.saturating_sub(continued)));
-    wait_following(o, "after SIGCONT");
+    o.wait_following("after SIGCONT");
 
     // SIGKILL: the same watchdog; then a new plant (seq and time from 0 again) is followed.
     let last_seq = o.states.last().map_or(0, |(s, _)| s.seq);
     let killed = signal(&stack.plant, Signal::SIGKILL);
     let _ = stack.plant.wait();
-    let failsafe = failsafe_after(o, killed, "plant killed");
+    let failsafe = o.failsafe_after(killed, "plant killed");
     let kill_detection = ms(failsafe.publish_ns.saturating_sub(killed));
     std::thread::sleep(Duration::from_millis(200));
     o.drain();
@@ -493,7 +294,7 @@ fn sigstop_and_sigkill_of_the_plant_make_the_controller_hold_and_a_new_plant_is_
         stack.log_tail("controller"),
         stack.log_tail("plant")
     );
-    wait_following(o, "the new plant");
+    o.wait_following("the new plant");
     for (what, v) in [("SIGSTOP", stop_detection), ("SIGKILL", kill_detection)] {
         assert!(
             v <= DETECTED_WITHIN_MS,
@@ -524,7 +325,13 @@ fn a_new_plant_does_not_apply_commands_that_answer_another_plants_states() {
     // drone pitched into the wall, pitching it down. Applied to the new plant at pitch 0, the
     // first step tips it off the wall. A test publisher takes the controller's place.
     let dir = scratch("foreign-commands");
-    let config = common::paper_lasting(&dir, 60.0);
+    let config = dir.join("paper-60s.toml");
+    let text = std::fs::read_to_string(fixture("paper-60s.toml")).unwrap_or_default();
+    std::fs::write(
+        &config,
+        gecko_testkit::rebase_extends(&text, &fixture("paper-60s.toml")),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
     let prefix = format!("gecko-test-{}-foreign", std::process::id());
     let mut o = Observer::new(&prefix);
     let node = make_node("gecko-test-old-controller").unwrap_or_else(|e| panic!("{e}"));
@@ -614,7 +421,11 @@ fn with_state_delay(delay_us: u64) -> (Stack, u64) {
         "--fault-state-delay-from-s",
         "3",
     ];
-    let mut stack = Stack::start(&format!("delay-{delay_us}"), &plant_args);
+    let mut stack = Stack::start(
+        &format!("delay-{delay_us}"),
+        &fixture("paper-60s.toml"),
+        &plant_args,
+    );
     let onset_seq = 3000;
     let ran = stack.o.until(Duration::from_secs(20), |o| {
         o.states.iter().any(|(s, _)| s.seq > onset_seq + 2000)
@@ -650,7 +461,7 @@ fn with_state_delay(delay_us: u64) -> (Stack, u64) {
 
 #[test]
 fn state_latency_is_tolerated_below_the_stale_state_watchdog_and_trips_it_above() {
-    let stale_ms = common::load("paper.toml").realtime.stale_state_ns as f64 / 1e6;
+    let stale_ms = gecko_testkit::load("paper.toml").realtime.stale_state_ns as f64 / 1e6;
     // 2 ms: below the 5 ms watchdog (the state also waits up to one 1 ms tick).
     let (stack, onset) = with_state_delay(2000);
     let o = &stack.o;
@@ -729,7 +540,7 @@ fn state_latency_is_tolerated_below_the_stale_state_watchdog_and_trips_it_above(
 #[test]
 fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_counted() {
     use gecko_control::{Controller, FilterStatus};
-    let mut s = common::load("paper.toml");
+    let mut s = gecko_testkit::load("paper.toml");
     s.controller.filter.joint_max_iter = 1;
     // In the process: every tick that calls Clarabel ends at max_iter (MaxIterations, not
     // Solved) and gets the braking paper cascade's answer within the same tick.
@@ -773,18 +584,9 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
     // Through the processes (lockstep: deterministic), from the config key: the same ticks
     // fall back, the commands say so, and the controller logs the count.
     let dir = scratch("qp");
-    let text = std::fs::read_to_string(common::config_path("paper.toml")).unwrap_or_default();
-    assert!(text.contains("max_iter = 50"));
-    let config = dir.join("qp-fails.toml");
-    // The run ends at the duration, goal or not, to compare with the 20 s in-process run.
-    let text = text.replace(
-        "duration_s = 20.0",
-        "duration_s = 20.0\ngoal_time_factor = 1.0",
-    );
-    std::fs::write(&config, text.replace("max_iter = 50", "max_iter = 1"))
-        .unwrap_or_else(|e| panic!("{e}"));
+    let config = fixture("qp-fails.toml");
     let p = format!("gecko-test-{}-qp", std::process::id());
-    let mut run = Command::new(common::gecko_exe());
+    let mut run = Command::new(gecko_testkit::gecko_exe());
     run.args([
         "run",
         "--lockstep",
@@ -817,191 +619,4 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
         quantile(&mut other_us, 0.5),
         quantile(&mut other_us, 0.99),
     );
-}
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(((v.len() as f64 - 1.0) * q).round() as usize)
-        .copied()
-        .unwrap_or(f64::NAN)
-}
-
-/// Runs `cmd` and waits at most `limit`; returns (exit code, stderr, elapsed).
-fn exits_within(mut cmd: Command, limit: Duration) -> (Option<i32>, String, Duration) {
-    let started = Instant::now();
-    let mut child = cmd
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
-    loop {
-        if let Some(status) = child.try_wait().unwrap_or(None) {
-            let mut err = String::new();
-            if let Some(mut e) = child.stderr.take() {
-                let _ = std::io::Read::read_to_string(&mut e, &mut err);
-            }
-            return (status.code(), err, started.elapsed());
-        }
-        if started.elapsed() > limit {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{cmd:?} still running after {limit:?}: a hang");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-fn is_root() -> bool {
-    std::fs::read_to_string("/proc/self/status")
-        .unwrap_or_default()
-        .lines()
-        .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(2) == Some("0"))
-}
-
-#[test]
-fn a_full_dev_shm_is_a_clear_error_at_start_up() {
-    assert!(
-        is_root(),
-        "this test mounts a 16 KiB tmpfs over /dev/shm in a private mount namespace: run as root"
-    );
-    let exe = common::gecko_exe();
-    let config = common::config_path("paper.toml");
-    let p = format!("gecko-test-{}-shm", std::process::id());
-    let out = scratch("shm");
-    for role in ["controller", "plant", "run", "soak"] {
-        let mut cmd = Command::new("unshare");
-        cmd.args([
-            "-m",
-            "sh",
-            "-c",
-            "mount -t tmpfs -o size=16k tmpfs /dev/shm && exec \"$@\"",
-            "sh",
-        ])
-        .arg(&exe)
-        .arg(role)
-        .arg("--config")
-        .arg(&config);
-        match role {
-            "soak" => cmd.args(["--minutes", "1", "--out"]).arg(out.join("soak")),
-            "run" => cmd.args(["--prefix", &p, "--out"]).arg(out.join("run")),
-            _ => cmd.args(["--prefix", &p]),
-        };
-        let (code, err, took) = exits_within(cmd, Duration::from_secs(10));
-        assert_eq!(code, Some(2), "{role}: {err}");
-        assert!(
-            err.contains("/dev/shm has less than"),
-            "{role}: no clear error: {err}"
-        );
-        eprintln!(
-            "full /dev/shm, gecko {role}: exit 2 after {:.0} ms: {}",
-            took.as_secs_f64() * 1e3,
-            err.lines().last().unwrap_or_default()
-        );
-    }
-}
-
-/// `cmd` run as `user` (setpriv, no supplementary groups) in `cwd`.
-fn as_user(user: &str, group: &str, cwd: &Path, args: &[&str], config: &Path) -> Command {
-    let mut cmd = Command::new("setpriv");
-    cmd.args([
-        &format!("--reuid={user}"),
-        &format!("--regid={group}"),
-        "--clear-groups",
-    ])
-    .arg(common::gecko_exe())
-    .args(args)
-    .arg("--config")
-    .arg(config)
-    .current_dir(cwd);
-    cmd
-}
-
-fn chmod(p: &Path, mode: u32) {
-    use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(p, std::fs::Permissions::from_mode(mode))
-        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-}
-
-#[test]
-fn services_of_another_user_are_a_clear_error_at_start_up() {
-    assert!(
-        is_root(),
-        "this test runs gecko as the users nobody and daemon (setpriv): run as root"
-    );
-    // A stack of its own: an iceoryx2 root and a config/iceoryx2.toml in the working directory
-    // that points there (the default /tmp/iceoryx2 is shared with every other test).
-    let dir = scratch("users");
-    chmod(&dir, 0o755);
-    let config = common::config_path("paper.toml");
-    let p = format!("gecko-test-{}-users", std::process::id());
-    for (case, shared) in [("shared", true), ("private", false)] {
-        let root = dir.join(format!("iox2-{case}"));
-        let cwd = dir.join(format!("cwd-{case}"));
-        std::fs::create_dir_all(cwd.join("config")).unwrap_or_else(|e| panic!("{e}"));
-        chmod(&cwd, 0o755);
-        chmod(&cwd.join("config"), 0o755);
-        std::fs::write(
-            cwd.join("config/iceoryx2.toml"),
-            format!(
-                "[global]\nroot-path = \"{}/\"\nprefix = \"gx{}{case}_\"\n",
-                root.display(),
-                std::process::id()
-            ),
-        )
-        .unwrap_or_else(|e| panic!("{e}"));
-        if shared {
-            // Directories every user may write (as an administrator might prepare them):
-            // the service files themselves are then what belongs to the other user.
-            for d in [root.clone(), root.join("nodes"), root.join("services")] {
-                std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("{e}"));
-                chmod(&d, 0o1777);
-            }
-        } else {
-            // iceoryx2 creates its directories itself, 0750 for the first user.
-            chmod(&dir, 0o1777);
-        }
-        let mut first = as_user(
-            "nobody",
-            "nogroup",
-            &cwd,
-            &["controller", "--prefix", &p],
-            &config,
-        )
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{e}"));
-        let services = root.join("services");
-        let until = Instant::now() + Duration::from_secs(10);
-        while std::fs::read_dir(&services).map_or(0, |d| d.count()) < 3 {
-            assert!(
-                Instant::now() < until,
-                "{case}: the controller of user nobody did not create its services"
-            );
-            assert!(
-                first.try_wait().unwrap_or(None).is_none(),
-                "{case}: the controller of user nobody exited"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        for role in ["plant", "controller"] {
-            let cmd = as_user("daemon", "daemon", &cwd, &[role, "--prefix", &p], &config);
-            let (code, err, took) = exits_within(cmd, Duration::from_secs(10));
-            assert_eq!(code, Some(2), "{case} {role}: {err}");
-            let clear = if shared {
-                err.contains("InsufficientPermissions") && err.contains(&p)
-            } else {
-                err.contains("belongs to uid 65534") && err.contains("cannot write to it")
-            };
-            assert!(clear, "{case} {role}: no clear error: {err}");
-            eprintln!(
-                "services of user nobody ({case} directories), gecko {role} as daemon: exit 2 \
-                 after {:.0} ms: {}",
-                took.as_secs_f64() * 1e3,
-                err.lines().last().unwrap_or_default()
-            );
-        }
-        gecko_runtime::process::terminate(&mut first, Duration::from_secs(5));
-        chmod(&dir, 0o755);
-    }
 }

@@ -17,8 +17,6 @@
 // Tests may unwrap (clippy.toml allows it inside #[test] only; the helpers here too).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod common;
-
 use std::collections::HashMap;
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
@@ -29,6 +27,7 @@ use std::time::{Duration, Instant};
 use gecko_control::ActuatorLimits;
 use gecko_msgs::{link_state, CommandSample, LinkSample, StateSample};
 use gecko_runtime::{make_node, now_ns, publisher, subscriber, topic};
+use gecko_testkit::scratch;
 use serde_json::Value;
 
 /// The tests that run a link take turns.
@@ -99,10 +98,6 @@ fn crate_common_xml() -> PathBuf {
         .unwrap_or_else(|| panic!("no {rel} under {}", src.display()))
 }
 
-fn scratch(name: &str) -> common::Scratch {
-    common::scratch(&format!("interop-{name}"))
-}
-
 fn prefix(name: &str) -> String {
     format!("gecko-interop-{}-{name}", std::process::id())
 }
@@ -124,15 +119,6 @@ fn free_udp_port() -> u16 {
     }
 }
 
-fn replace_once(text: &str, from: &str, to: &str) -> String {
-    assert_eq!(
-        text.matches(from).count(),
-        1,
-        "configs/hil-udp.toml changed: {from:?} is not there exactly once"
-    );
-    text.replace(from, to)
-}
-
 /// Writes a 32-byte key with the given mode.
 fn write_key(path: &Path, key: &[u8; 32], mode: u32) {
     use std::os::unix::fs::PermissionsExt;
@@ -147,7 +133,7 @@ fn key(seed: u8) -> [u8; 32] {
 /// One link test's setup.
 struct Setup {
     name: &'static str,
-    dir: common::Scratch,
+    dir: gecko_testkit::Scratch,
     config: PathBuf,
     port: u16,
     prefix: String,
@@ -161,45 +147,20 @@ struct Setup {
 fn setup(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>) -> Setup {
     let dir = scratch(name);
     let port = free_udp_port();
-    let text = std::fs::read_to_string(common::config_path("hil-udp.toml")).unwrap();
-    let mut text = replace_once(
-        &text,
-        "bridge_link = \"udpin:127.0.0.1:14540\"",
-        &format!("bridge_link = \"udpin:127.0.0.1:{port}\""),
+    let signing = key_file.map_or(String::new(), |k| {
+        format!("signing_key_file = {:?}\n", k.display().to_string())
+    });
+    let config = gecko_testkit::extending(
+        &dir,
+        "interop.toml",
+        &gecko_testkit::config_path("hil-udp.toml"),
+        &format!(
+            "[limits]\ntorque_max_nm = [0.6, 0.5, 0.4]\n\n[mavlink]\n\
+             bridge_link = \"udpin:127.0.0.1:{port}\"\n\
+             autopilot_link = \"udpout:127.0.0.1:{port}\"\n\
+             command_timeout_ms = 250.0\nwall_azimuth_deg = {azimuth_deg:?}\n{signing}"
+        ),
     );
-    text = replace_once(
-        &text,
-        "autopilot_link = \"udpout:127.0.0.1:14540\"",
-        &format!("autopilot_link = \"udpout:127.0.0.1:{port}\""),
-    );
-    text = replace_once(
-        &text,
-        "torque_max_nm = [0.5, 0.5, 0.5]",
-        "torque_max_nm = [0.6, 0.5, 0.4]",
-    );
-    text = replace_once(
-        &text,
-        "command_timeout_ms = 20.0",
-        "command_timeout_ms = 250.0",
-    );
-    text = replace_once(
-        &text,
-        "wall_azimuth_deg = 90.0",
-        &format!("wall_azimuth_deg = {azimuth_deg:?}"),
-    );
-    let last_table = text.rfind("\n[").unwrap();
-    assert!(
-        text[last_table..].starts_with("\n[mavlink]"),
-        "[mavlink] is no longer the last table of configs/hil-udp.toml"
-    );
-    if let Some(k) = key_file {
-        text.push_str(&format!(
-            "\nsigning_key_file = {:?}\n",
-            k.display().to_string()
-        ));
-    }
-    let config = dir.join("interop.toml");
-    std::fs::write(&config, text).unwrap();
     let scenario = gecko_config::Scenario::from_file(&config).unwrap_or_else(|e| panic!("{e}"));
     let m = scenario.mavlink.as_ref().unwrap();
     assert_eq!(m.system_id, 1);
@@ -310,7 +271,7 @@ fn read_log(path: &Path) -> String {
 
 fn spawn_bridge(s: &Setup) -> (Child, PathBuf) {
     let log = s.dir.join("bridge.log");
-    let child = Command::new(common::bridge_exe())
+    let child = Command::new(gecko_testkit::exe("gecko-bridge"))
         .arg("--config")
         .arg(&s.config)
         .args(["--prefix", &s.prefix])
@@ -478,216 +439,9 @@ fn run_link(s: &Setup, peer_key: Option<&Path>, other_key: Option<&[u8; 32]>) ->
     }
 }
 
-fn num(v: &Value) -> f64 {
-    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
-}
-
-/// Every #139 the peer decoded carries a published command (or is one of the bridge's own
-/// holds, which it counts): controls, time_usec, targets; in order; at a plausible rate.
-fn check_commands(s: &Setup, o: &Outcome) {
-    let frames = o.report["actuator"].as_array().unwrap();
-    let n_cmd = o.command_state_seq.len() as u64;
-    // Commands sorted by their normalised thrust, to find the one a frame carries.
-    let mut by_thrust: Vec<(f64, u64)> = (1..=n_cmd)
-        .map(|k| (expected_controls(k, &s.limits)[3], k))
-        .collect();
-    by_thrust.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut matched = Vec::new();
-    let mut unmatched = 0u64;
-    for f in frames {
-        assert_eq!(f["group_mlx"], 0, "{f}");
-        assert_eq!(f["target_system"], 1, "{f}");
-        assert_eq!(f["target_component"], 1, "{f}");
-        assert_eq!(f["src_system"], 1, "{f}");
-        assert_eq!(f["src_component"], 191, "{f}");
-        let c: Vec<f64> = f["controls"].as_array().unwrap().iter().map(num).collect();
-        assert_eq!(c.len(), 8, "{f}");
-        assert!(
-            c[4..].iter().all(|&v| v == 0.0),
-            "controls 4..8 not zero: {f}"
-        );
-        let i = by_thrust.partition_point(|&(t, _)| t < c[3] - CONTROL_TOL);
-        let hit = by_thrust[i..]
-            .iter()
-            .take_while(|&&(t, _)| t <= c[3] + CONTROL_TOL)
-            .map(|&(_, k)| k)
-            .find(|&k| {
-                let e = expected_controls(k, &s.limits);
-                (0..4).all(|j| (c[j] - e[j]).abs() <= CONTROL_TOL)
-            });
-        let Some(k) = hit else {
-            unmatched += 1;
-            continue;
-        };
-        // time_usec: the autopilot time of the state the command answered.
-        let state_seq = o.command_state_seq[(k - 1) as usize];
-        let expect_usec = if state_seq == 0 {
-            0
-        } else {
-            let t = o.state_time[&state_seq];
-            (t * 1000.0).round() as u64 * 1000
-        };
-        assert_eq!(
-            f["time_usec"].as_u64().unwrap(),
-            expect_usec,
-            "command {k} answered state {state_seq}: {f}"
-        );
-        matched.push(k);
-    }
-    let distinct = {
-        let mut d = matched.clone();
-        d.dedup();
-        d.len()
-    };
-    eprintln!(
-        "{}: {} #139 frames, {} carry one of {n_cmd} commands ({distinct} distinct), {unmatched} \
-         others; bridge: {} sent, {} holds",
-        s.name,
-        frames.len(),
-        matched.len(),
-        o.link.commands_sent,
-        o.link.hold_sent
-    );
-    assert!(
-        unmatched <= o.link.hold_sent,
-        "{unmatched} frames carry no published command, but the bridge sent only {} holds",
-        o.link.hold_sent
-    );
-    assert!(
-        matched.windows(2).all(|w| w[0] <= w[1]),
-        "frames went back to older commands"
-    );
-    // 1 kHz for PEER_SECONDS, less start-up; a loaded machine may lose much of it.
-    let nominal = 1000.0 * PEER_SECONDS;
-    assert!(
-        matched.len() as f64 >= 0.25 * nominal && distinct as f64 >= 0.1 * nominal,
-        "{} frames carried commands ({distinct} distinct), expected about {nominal}",
-        matched.len()
-    );
-    assert!(o.link.commands_sent >= frames.len() as u64);
-    assert_eq!(o.link.clamped, 0, "the commands are inside the limits");
-}
-
-/// Every state the bridge republished is the wall state the peer sent with its time_boot_ms,
-/// within f32 precision; none is lost, none repeated.
-fn check_states(s: &Setup, o: &Outcome) {
-    let states = wall_states();
-    let sent = o.report["sent"]["state_pairs"].as_u64().unwrap();
-    assert!(
-        sent as f64 >= 0.5 * PEER_SECONDS * 1000.0 / PERIOD_MS as f64,
-        "{sent}"
-    );
-    let mut seen = Vec::new();
-    for (i, x) in o.states.iter().enumerate() {
-        assert_eq!(x.seq, i as u64 + 1, "state seqs not consecutive");
-        let ms = (x.sim_time_s * 1000.0).round() as u64;
-        assert!(
-            (x.sim_time_s * 1000.0 - ms as f64).abs() < 1e-6
-                && ms >= ORIGIN_MS
-                && (ms - ORIGIN_MS).is_multiple_of(PERIOD_MS),
-            "sim_time_s {} is no time_boot_ms the peer sent",
-            x.sim_time_s
-        );
-        let k = (ms - ORIGIN_MS) / PERIOD_MS;
-        assert!(k < sent, "state pair {k} was never sent ({sent} were)");
-        let want = states[(k as usize) % states.len()];
-        let got = [
-            x.y,
-            x.z,
-            x.y_dot,
-            x.z_dot,
-            x.beta,
-            x.gamma,
-            x.beta_dot,
-            x.gamma_dot,
-        ];
-        for j in 0..8 {
-            assert!(
-                (got[j] - want[j]).abs() <= STATE_TOL,
-                "{}: state pair {k} {}: bridge {} peer sent {} (azimuth {} deg)",
-                s.name,
-                STATE_FIELDS[j],
-                got[j],
-                want[j],
-                s.azimuth_deg
-            );
-        }
-        seen.push(k);
-    }
-    assert!(
-        seen.windows(2).all(|w| w[0] < w[1]),
-        "states repeated or reordered"
-    );
-    eprintln!(
-        "{}: the peer sent {sent} state pairs, the bridge republished {}",
-        s.name,
-        o.states.len()
-    );
-    assert_eq!(o.link.states_published, o.states.len() as u64);
-    assert!(
-        o.states.len() as u64 >= sent * 95 / 100,
-        "only {} of {sent} states republished:\n{}",
-        o.states.len(),
-        o.bridge_log
-    );
-    assert_eq!(o.link.rejected, 0);
-}
-
-/// The link's figures of a peer the bridge accepts: every frame good, TIMESYNC both ways.
-fn check_clean_link(o: &Outcome) {
-    let l = &o.link;
-    let sent = o.report["sent"]["frames"].as_u64().unwrap();
-    assert_eq!(l.signature_failures, 0, "{l:?}");
-    assert_eq!(l.crc_errors, 0, "{l:?}");
-    assert_eq!(l.unknown_ids, 0, "{l:?}");
-    assert_eq!(
-        l.seq_lost, 0,
-        "pymavlink's sequence numbers have gaps: {l:?}"
-    );
-    assert!(
-        l.frames_ok >= sent * 95 / 100 && l.frames_ok <= sent,
-        "the peer sent {sent} frames, the bridge took {}",
-        l.frames_ok
-    );
-    assert_eq!(l.link, link_state::UP, "{l:?}");
-    // The bridge's TIMESYNC requests reached pymavlink with their targets, and the answers
-    // came back.
-    let req = o.report["timesync_requests"].as_array().unwrap();
-    assert!(!req.is_empty(), "no TIMESYNC request reached the peer");
-    for r in req {
-        assert_eq!(r["target_system"], 1, "{r}");
-        assert_eq!(r["target_component"], 1, "{r}");
-        assert_eq!(r["src_component"], 191, "{r}");
-    }
-    assert!(
-        l.timesync_rtt_ns > 0 && l.timesync_rtt_ns < 500_000_000,
-        "TIMESYNC round trip {} ns",
-        l.timesync_rtt_ns
-    );
-}
-
-/// A peer the bridge must refuse: nothing it sent passed, nothing was republished, every
-/// frame counted as a signature failure.
-fn check_refused(o: &Outcome) {
-    let l = &o.link;
-    let sent = o.report["sent"]["frames"].as_u64().unwrap();
-    assert!(sent > 0);
-    assert!(o.states.is_empty(), "{} states republished", o.states.len());
-    assert_eq!(l.states_published, 0, "{l:?}");
-    assert_eq!(l.frames_ok, 0, "{l:?}");
-    assert_eq!(l.link, link_state::WAITING, "{l:?}");
-    assert!(
-        l.signature_failures >= sent * 95 / 100 && l.signature_failures <= sent,
-        "the peer sent {sent} frames, the bridge counted {} signature failures",
-        l.signature_failures
-    );
-}
-
-fn actuator_frames(o: &Outcome) -> &Vec<Value> {
-    let f = o.report["actuator"].as_array().unwrap();
-    assert!(!f.is_empty(), "the peer decoded no #139");
-    f
-}
+#[path = "interop/checks.rs"]
+mod checks;
+use checks::*;
 
 #[test]
 fn pymavlink_decodes_the_commands_and_the_bridge_republishes_its_states() {

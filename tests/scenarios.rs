@@ -1,10 +1,8 @@
 //! The paper's scenario and its variants, closed loop, with the figures taken from the
 //! plant's truth.
 
-mod common;
-
-use common::run;
 use gecko_control::FilterMode;
+use gecko_testkit::run;
 
 #[test]
 fn joint_filter_avoids_the_obstacle_never_slides_and_reaches_the_target() {
@@ -67,7 +65,7 @@ fn the_slip_barrier_is_what_keeps_the_drone_from_sliding() {
     let on = run("slip-demo.toml", FilterMode::Joint).summary;
     assert_eq!(on.slip_distance_m, 0.0, "with the slip barrier: {on:?}");
     assert!(on.min_h_slip >= 0.0 && !on.detached && !on.diverged);
-    let mut off = common::load("slip-demo.toml");
+    let mut off = gecko_testkit::load("slip-demo.toml");
     off.controller.filter.slip_barrier = false;
     let off = gecko_sim::simulate(&off)
         .unwrap_or_else(|e| panic!("{e}"))

@@ -2,19 +2,17 @@
 //! `gecko soak --minutes 10`): the stack runs the looping scenario, the report has every
 //! figure, memory does not grow after the warm-up; and a process dying fails the soak.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// paper.toml with a 5 s pass, so that 30 s loop the scenario several times.
-fn short_pass(dir: &Path) -> PathBuf {
-    common::paper_lasting(dir, 5.0)
+fn short_pass() -> PathBuf {
+    gecko_testkit::fixture("paper-5s.toml")
 }
 
 fn soak(config: &Path, minutes: &str, out: &Path) -> Command {
-    let mut cmd = Command::new(common::gecko_exe());
+    let mut cmd = Command::new(gecko_testkit::gecko_exe());
     cmd.args(["soak", "--minutes", minutes, "--config"])
         .arg(config)
         .arg("--out")
@@ -31,8 +29,8 @@ fn f(v: &serde_json::Value, path: &[&str]) -> f64 {
 
 #[test]
 fn a_30_s_soak_loops_the_scenario_and_its_memory_does_not_grow() {
-    let dir = common::scratch("soak-30s");
-    let config = short_pass(&dir);
+    let dir = gecko_testkit::scratch("soak-30s");
+    let config = short_pass();
     let out = soak(&config, "0.5", &dir)
         .output()
         .unwrap_or_else(|e| panic!("{e}"));
@@ -99,8 +97,8 @@ fn plant_of(prefix: &str) -> Option<i32> {
 
 #[test]
 fn a_soak_whose_plant_dies_fails() {
-    let dir = common::scratch("soak-dies");
-    let config = short_pass(&dir);
+    let dir = gecko_testkit::scratch("soak-dies");
+    let config = short_pass();
     let child = soak(&config, "0.5", &dir)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())

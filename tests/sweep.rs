@@ -1,8 +1,6 @@
 //! `gecko sweep`: scenario generation, classification, outputs, reruns of one seed, the CLI,
 //! and the ranges' and waypoint targets' validation.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -10,12 +8,12 @@ use gecko_control::{FilterMode, Obstacle};
 use gecko_sweep::output::{csv_row, CSV_HEADER};
 use gecko_sweep::{Class, Ranges};
 
-fn tmp(name: &str) -> common::Scratch {
-    common::scratch(&format!("sweep-{name}"))
+fn tmp(name: &str) -> gecko_testkit::Scratch {
+    gecko_testkit::scratch(&format!("sweep-{name}"))
 }
 
 fn gecko(args: &[&str]) -> std::process::Output {
-    Command::new(common::gecko_exe())
+    Command::new(gecko_testkit::gecko_exe())
         .args(args)
         .env("RUST_LOG", "warn")
         .output()
@@ -23,12 +21,12 @@ fn gecko(args: &[&str]) -> std::process::Output {
 }
 
 fn paper() -> PathBuf {
-    common::config_path("paper.toml")
+    gecko_testkit::config_path("paper.toml")
 }
 
 #[test]
 fn a_small_sweep_in_process_and_through_the_cli_agree_and_reruns_reproduce_rows() {
-    let base = common::load("paper.toml");
+    let base = gecko_testkit::load("paper.toml");
     let ranges = Ranges::defaults().unwrap();
     let seeds = gecko_sweep::seeds(5, 24);
     let mut done = 0;
@@ -142,7 +140,7 @@ fn a_small_sweep_in_process_and_through_the_cli_agree_and_reruns_reproduce_rows(
 
 #[test]
 fn an_obstacle_over_the_goal_is_unreachable_and_the_joint_filter_keeps_it_safe() {
-    let mut s = common::load("paper.toml");
+    let mut s = gecko_testkit::load("paper.toml");
     let goal = gecko_sweep::scenario::goal(&s);
     s.controller.obstacles.push(Obstacle {
         centre: goal,
@@ -154,7 +152,7 @@ fn an_obstacle_over_the_goal_is_unreachable_and_the_joint_filter_keeps_it_safe()
     assert_eq!(o.class, Class::Unreachable, "{o:?}");
     assert!(o.summary.min_h_obst >= -1e-6 && o.summary.slip_distance_m == 0.0);
     // The paper's own goal, without the extra obstacle, is reachable and reached.
-    let plain = common::load("paper.toml");
+    let plain = gecko_testkit::load("paper.toml");
     let (o, _) = gecko_sweep::evaluate(&plain).unwrap();
     assert!(o.summary.reachable && o.reached && !o.stalled, "{o:?}");
     assert_eq!(o.class, Class::Safe, "{o:?}");
@@ -162,7 +160,7 @@ fn an_obstacle_over_the_goal_is_unreachable_and_the_joint_filter_keeps_it_safe()
 
 #[test]
 fn the_none_filter_on_the_paper_scenario_is_an_obstacle_violation() {
-    let s = gecko_sim::with_filter(common::load("paper.toml"), FilterMode::None);
+    let s = gecko_sim::with_filter(gecko_testkit::load("paper.toml"), FilterMode::None);
     let (o, _) = gecko_sweep::evaluate(&s).unwrap();
     assert_eq!(o.class, Class::ObstacleViolation, "{o:?}");
     assert!(o.obstacle_violation && o.slide, "it also slides: {o:?}");
@@ -170,7 +168,7 @@ fn the_none_filter_on_the_paper_scenario_is_an_obstacle_violation() {
 
 #[test]
 fn classification_priority_and_the_goal() {
-    let base = common::run("paper.toml", FilterMode::Joint).summary;
+    let base = gecko_testkit::run("paper.toml", FilterMode::Joint).summary;
     let mut s = base.clone();
     assert_eq!(gecko_sweep::classify(&s).class, Class::Safe);
     s.goal_reached = false;
@@ -200,7 +198,7 @@ fn classification_priority_and_the_goal() {
 
 #[test]
 fn scenarios_are_a_function_of_their_seed() {
-    let base = common::load("paper.toml");
+    let base = gecko_testkit::load("paper.toml");
     let ranges = Ranges::defaults().unwrap();
     let (a, da) = gecko_sweep::generate(&base, &ranges, 42);
     let (b, db) = gecko_sweep::generate(&base, &ranges, 42);
@@ -267,7 +265,7 @@ fn bad_ranges_give_clear_errors_through_the_cli() {
         );
     }
     // The shipped file is the built-in default.
-    let shipped = common::config_path("sweep-ranges.toml");
+    let shipped = gecko_testkit::config_path("sweep-ranges.toml");
     assert_eq!(std::fs::read_to_string(shipped).unwrap(), defaults);
 }
 
@@ -320,7 +318,7 @@ fn seeds_that_broke_the_joint_filter_during_its_development_are_safe() {
     // the pitch held at the grip's edge, 4809600067565071618 the fallback at the nominal a;
     // 9385570717127186241 and 12131264315488062630 (from the seed-2 sweep) the fallback's
     // pitch torque outside the pitch range (5.97e4 rad/s^2 on one tick, pitch to 72 deg).
-    let base = common::load("paper.toml");
+    let base = gecko_testkit::load("paper.toml");
     let ranges = Ranges::defaults().unwrap();
     for seed in [
         388827238194993751,
@@ -341,9 +339,9 @@ fn the_speed_limit_keeps_the_held_out_sweeps_turns_from_sliding() {
     // The two slides of the held-out seed-3 sweep at filter.joint.max_speed_m_s = 0.5: the drone
     // ran at 0.46-0.48 m/s, turned past its heading bound with the pitch at 60 deg, and
     // m V beta' needed more grip than the wall gave. At the shipped 0.35 both stay on the wall.
-    let shipped = common::load("paper.toml");
+    let shipped = gecko_testkit::load("paper.toml");
     assert!(shipped.controller.filter.max_speed_m_s <= 0.35);
-    let mut fast = common::load("paper.toml");
+    let mut fast = gecko_testkit::load("paper.toml");
     fast.controller.filter.max_speed_m_s = 0.5;
     let ranges = Ranges::defaults().unwrap();
     for seed in [14018639855258606446, 15143773506365346502] {
@@ -362,7 +360,7 @@ fn the_speed_limit_keeps_the_held_out_sweeps_turns_from_sliding() {
 fn a_target_sideways_on_the_wall_is_followed_only_as_far_as_the_heading_range_allows() {
     // A line at 90 deg (towards -y): at that heading the drone can neither stand nor brake at
     // any pitch it may take. The joint filter keeps |beta| within its bound and the wheels grip.
-    let mut s = common::load("paper.toml");
+    let mut s = gecko_testkit::load("paper.toml");
     s.controller.obstacles.clear();
     s.controller.trajectory = gecko_control::Trajectory::Line {
         start: [0.0, 0.0],

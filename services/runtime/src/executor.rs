@@ -101,8 +101,8 @@ pub trait Ports<N: Node> {
 /// Test-only faults of the loop.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LoopFaults {
-    /// After this many published updates the loop hangs (sleeps for ever without updating or
-    /// pinging the systemd watchdog), to test that a hung loop is noticed.
+    /// After this many updates (published or not) the loop hangs (sleeps for ever without
+    /// updating or pinging the systemd watchdog), to test that a hung loop is noticed.
     pub hang_after_updates: Option<u64>,
 }
 
@@ -147,6 +147,7 @@ fn run_loop<N: Node, P: Ports<N>>(
     notifier: &mut Notifier,
 ) -> Result<Ended, P::Error> {
     let mut ended = Ended::default();
+    let mut calls = 0u64;
     let period = schedule.period_ns.max(1);
     let mut deadline = clock() + period;
     loop {
@@ -175,11 +176,8 @@ fn run_loop<N: Node, P: Ports<N>>(
         };
         let now = clock();
         notifier.watchdog(now);
-        if faults
-            .hang_after_updates
-            .is_some_and(|n| ended.updates >= n)
-        {
-            tracing::error!(updates = ended.updates, "test fault: the loop hangs");
+        if faults.hang_after_updates.is_some_and(|n| calls >= n) {
+            tracing::error!(updates = calls, "test fault: the loop hangs");
             loop {
                 std::thread::sleep(Duration::from_secs(3600));
             }
@@ -190,6 +188,7 @@ fn run_loop<N: Node, P: Ports<N>>(
             lateness_ns,
         };
         let step = node.update(tick, inputs)?;
+        calls += 1;
         match &step {
             Step::Wait => {
                 if schedule.clocking == Clocking::Lockstep {
