@@ -6,11 +6,11 @@ use std::path::Path;
 
 use toml::Table;
 
+use crate::RealtimeParams;
 use gecko_control::{
     ActuatorLimits, ControllerParams, FilterMode, FilterParams, JointWeights, ModelParams,
     Obstacle, PlannerParams, TrackingGains, Trajectory,
 };
-use crate::RealtimeParams;
 use gecko_plant::{PlantParams, PlantState};
 
 use crate::extends::Merged;
