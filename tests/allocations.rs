@@ -1,5 +1,7 @@
 //! The hot path allocates nothing of ours: a counting global allocator around controller
-//! ticks and plant steps, after start-up.
+//! ticks and plant steps, after start-up, and around the bridge's updates and its framing
+//! (decoding the autopilot's bytes, encoding what the node sends) over two seconds of
+//! stepped time with every job and watchdog firing.
 //!
 //! Clarabel's `solve()` allocates once per call (its timers, as of 0.11.1); its first solve
 //! allocates more, and `JointQp::new` does that one at start-up (a warm-up). The joint QP
@@ -9,8 +11,16 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+use gecko_bridge::{BridgeInputs, BridgeNode, BridgeOutputs};
+use gecko_control::WallState;
 use gecko_control::{Controller, FilterMode};
+use gecko_mavlink::codec::{Decoder, Encoder};
+use gecko_mavlink::frames::WallFrame;
+use gecko_mavlink::messages;
+use gecko_msgs::CommandSample;
 use gecko_plant::Plant;
+use gecko_runtime::executor::{Node, Step, Tick};
+use gecko_runtime::Received;
 
 struct Counting;
 
@@ -132,4 +142,177 @@ fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
     }
     assert!(pilot.report().adopted >= 1, "the plan was adopted");
     assert!(solves > 0);
+}
+
+// ---- the bridge
+
+const MS: u64 = 1_000_000;
+const POLL: u64 = 50_000;
+
+/// Encodes every message `out` asks for, as the ports do before sending.
+fn encode_all(encoder: &mut Encoder, out: &BridgeOutputs) -> usize {
+    let mut bytes = 0;
+    for a in out.timesync_answers.as_slice() {
+        bytes += encoder.encode(&a.message()).len();
+    }
+    if let Some(c) = &out.command {
+        bytes += encoder.encode(&c.message()).len();
+    }
+    if out.heartbeat {
+        bytes += encoder.encode(&messages::bridge_heartbeat()).len();
+    }
+    if let Some(r) = &out.timesync_request {
+        bytes += encoder.encode(&r.message()).len();
+    }
+    bytes
+}
+
+#[test]
+fn updates_and_framing_allocate_nothing_after_start_up() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/hil-udp.toml");
+    let scenario = gecko_config::Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+    let mut node = BridgeNode::new(&scenario).unwrap_or_else(|e| panic!("{e}"));
+    let mut inputs = BridgeInputs {
+        link_open: true,
+        ..Default::default()
+    };
+    let mut autopilot = Encoder::new(1, 1, None, 0);
+    let mut decoder = Decoder::new(None);
+    let mut bridge = Encoder::new(1, 191, None, 0);
+    let frame = WallFrame::new(90f64.to_radians());
+    let t0 = 1_000 * MS;
+    let (mut counted, mut states, mut holds, mut bytes) = (0, 0, 0, 0);
+    for k in 0..(2_000 * MS / POLL) {
+        let now = t0 + k * POLL;
+        // Outside the count: what the autopilot and the controller send this tick.
+        let mut wire: Vec<Vec<u8>> = Vec::new();
+        if k % (500 * MS / POLL) == 0 {
+            wire.push(
+                autopilot
+                    .encode(&messages::autopilot_heartbeat(false))
+                    .to_vec(),
+            );
+            let request = messages::timesync_request(now as i64, 1, 191);
+            wire.push(autopilot.encode(&request).to_vec());
+        }
+        if k % (MS / POLL) == 0 {
+            let ms = (k * POLL / MS) as u32;
+            let x = WallState {
+                y: 0.001 * f64::from(ms),
+                z: 0.5,
+                gamma: 0.2,
+                ..Default::default()
+            };
+            let (att, pos) = messages::state_messages(&frame, &x, ms);
+            wire.push(autopilot.encode(&att).to_vec());
+            wire.push(autopilot.encode(&pos).to_vec());
+        }
+        // The controller is silent from 1.0 s to 1.2 s: the bridge holds.
+        let silent = (1_000 * MS..1_200 * MS).contains(&(k * POLL));
+        if k % (MS / POLL) == 0 && !silent {
+            inputs.commands.push(Received {
+                payload: CommandSample {
+                    publish_ns: now,
+                    state_seq: states,
+                    thrust_n: 9.0,
+                    ..Default::default()
+                },
+                origin: 1,
+                received_ns: now,
+            });
+        }
+        let before = allocations();
+        for datagram in &wire {
+            decoder.push_datagram(datagram, &mut |f| inputs.frames.push(f, now));
+        }
+        let tick = Tick {
+            now_ns: now,
+            lateness_ns: 0,
+        };
+        let out = match node.update(tick, &mut inputs) {
+            Ok(Step::Publish(out)) => out,
+            Ok(_) => panic!("the bridge always publishes"),
+            Err(e) => match e {},
+        };
+        bytes += encode_all(&mut bridge, &out);
+        counted += allocations() - before;
+        states += out.states.len() as u64;
+        holds += u64::from(out.command.is_some_and(|c| c.hold));
+    }
+    assert_eq!(counted, 0, "allocations in the bridge's hot path");
+    // Every job ran: states, holds, and bytes for the autopilot.
+    assert_eq!(states, 2_000);
+    // Slots at 1 ms; the command of 999 ms is stale from the slot of 1020 ms to 1199 ms.
+    assert_eq!(holds, 180);
+    assert!(bytes > 100_000, "{bytes} bytes sent");
+    assert_eq!(node.link_sample().command_stale_events, 1);
+}
+
+// ---- the controller and the loopback plant, as nodes
+
+/// The controller node and the loopback plant node answering each other in lockstep for 5 s
+/// of the paper's scenario (paper cascade: no Clarabel), counting allocations inside their
+/// updates only (the inboxes are filled outside, as the ports do).
+#[test]
+fn controller_and_plant_node_updates_allocate_nothing() {
+    use gecko_controller::{ControllerInputs, ControllerNode};
+    use gecko_loopback::{LoopbackInputs, LoopbackNode, LoopbackParams};
+    use gecko_runtime::executor::Clocking;
+
+    let s = gecko_sim::with_filter(gecko_testkit::load("paper.toml"), FilterMode::Paper);
+    let params = LoopbackParams {
+        controller: s.controller.clone(),
+        plant: s.plant,
+        initial: s.initial,
+        duration_s: 5.0,
+        realtime: s.realtime,
+    };
+    let mut plant =
+        LoopbackNode::new(&params, Clocking::Lockstep, false).unwrap_or_else(|e| panic!("{e}"));
+    let mut controller =
+        ControllerNode::new(&s, Clocking::Lockstep).unwrap_or_else(|e| panic!("{e}"));
+    let (mut plant_in, mut controller_in) =
+        (LoopbackInputs::default(), ControllerInputs::default());
+    let mut now = 1_000_000_000u64;
+    let mut state = plant.start(now).state;
+    let (mut counted_allocs, mut steps) = (0u64, 0u64);
+    while let Some(st) = state.take() {
+        now += 1_000_000;
+        let tick = Tick {
+            now_ns: now,
+            lateness_ns: 0,
+        };
+        controller_in.push(Received {
+            payload: st,
+            origin: 1,
+            received_ns: now,
+        });
+        let before = allocations();
+        let out = controller.update(tick, &mut controller_in);
+        counted_allocs += allocations() - before;
+        let Ok(Step::Publish(out)) = out else {
+            panic!("the controller did not answer state {}", st.seq);
+        };
+        let mut command = out.command.unwrap_or_else(|| panic!("no command"));
+        command.publish_ns = now;
+        plant_in.push(Received {
+            payload: command,
+            origin: 2,
+            received_ns: now,
+        });
+        let before = allocations();
+        let step = plant.update(tick, &mut plant_in);
+        counted_allocs += allocations() - before;
+        steps += 1;
+        match step {
+            Ok(Step::Publish(o)) => state = o.state,
+            Ok(Step::Last(_)) => break,
+            other => panic!("plant step {steps}: {other:?}"),
+        }
+    }
+    assert!(steps >= 4999, "only {steps} steps");
+    assert_eq!(
+        counted_allocs, 0,
+        "allocations in {steps} controller and plant updates"
+    );
 }

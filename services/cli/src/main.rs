@@ -214,20 +214,7 @@ enum BenchWhat {
 use gecko_controller::cli::{Filter, OnOff};
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    match run(Cli::parse()) {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::from(2)
-        }
-    }
+    gecko_runtime::main_loop::main(|| run(Cli::parse()))
 }
 
 /// Prints a finished run's figures and where they went; exit 1 if a barrier broke in the

@@ -18,18 +18,8 @@ struct Cli {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    match gecko_controller::cli::run(&Cli::parse().args) {
-        Ok(_) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::from(2)
-        }
-    }
+    gecko_runtime::main_loop::main(|| {
+        gecko_controller::cli::run(&Cli::parse().args)?;
+        Ok(std::process::ExitCode::SUCCESS)
+    })
 }

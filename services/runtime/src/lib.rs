@@ -7,12 +7,14 @@
 //! * [`rt`]: absolute-deadline sleep, SCHED_FIFO, CPU pinning, mlockall;
 //! * [`notify`]: systemd's sd_notify (ready, watchdog, stopping);
 //! * [`preflight`]: the start-up checks every node runs when it is created ([`make_node`]);
-//! * [`process`]: stopping child processes.
+//! * [`process`]: stopping child processes; [`main_loop::main`]: logging and exit codes of
+//!   every binary.
 //!
 //! The decisions (watchdogs, failsafe, holds) are not here: they are the nodes', with time
 //! injected, so that they are unit-tested without a clock.
 
 pub mod executor;
+pub mod main_loop;
 pub mod notify;
 pub mod ports;
 pub mod preflight;
