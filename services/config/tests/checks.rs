@@ -6,11 +6,21 @@ use std::path::Path;
 
 use gecko_config::{ConfigError, Scenario};
 
-/// paper.toml (or hil-udp.toml with `hil`) with these replacements.
+/// paper.toml (with `hil`: and hil-udp.toml's `[mavlink]` table, which is what hil-udp.toml
+/// adds to it) with these replacements, as one text.
 fn config(hil: bool, edits: &[(&str, &str)]) -> String {
+    let read = |name: &str| {
+        std::fs::read_to_string(common::configs().join(name)).unwrap_or_else(|e| panic!("{e}"))
+    };
     let name = if hil { "hil-udp.toml" } else { "paper.toml" };
-    let mut text =
-        std::fs::read_to_string(common::configs().join(name)).unwrap_or_else(|e| panic!("{e}"));
+    let mut text = read("paper.toml");
+    if hil {
+        let hil_udp = read("hil-udp.toml");
+        let at = hil_udp
+            .find("\n[mavlink]")
+            .unwrap_or_else(|| panic!("hil-udp.toml has no [mavlink] table"));
+        text.push_str(&hil_udp[at..]);
+    }
     for (find, replace) in edits {
         assert!(text.contains(find), "{name} has no {find:?}");
         text = text.replacen(find, replace, 1);

@@ -182,10 +182,10 @@ fn unknown_keys_in_an_extending_file_are_errors() {
 #[test]
 fn a_relative_signing_key_is_resolved_against_the_file_that_names_it() {
     let d = common::scratch("key");
-    let hil = std::fs::read_to_string(common::configs().join("hil-udp.toml")).unwrap_or_default();
-    let hil = hil.replace(
-        "# signing_key_file = \"hil.key\"",
-        "signing_key_file = \"hil.key\"",
+    let hil_udp = common::configs().join("hil-udp.toml");
+    let hil = format!(
+        "extends = {:?}\n\n[mavlink]\nsigning_key_file = \"hil.key\"\n",
+        hil_udp.display().to_string()
     );
     common::write(&d, "base/hil.toml", &hil);
     let s = load(&common::write(
