@@ -103,8 +103,8 @@ pub fn run(exe: &Path, config: &Path, seconds: f64) -> Result<Report, BenchError
         .push(row("command publish -> at the plant (iceoryx2)", ipc));
     report.notes.push(
         "The plant polls for commands every 50 us between its 1 ms steps, so arrival is timed to 50 us; \
-         state -> command also waits for the controller's next tick (up to one period). Through MAVLink: \
-         not yet (the bridge is issue 4)."
+         state -> command also waits for the controller's next tick (up to one period). The MAVLink hop \
+         is measured by `gecko hil` (summary.json `mavlink_state_to_command_us`)."
             .into(),
     );
     Ok(report)
