@@ -46,6 +46,11 @@ pub struct Lattice {
     /// Per cell: [`BLOCKED`], [`SOFT`] or 0.
     flags: Vec<u8>,
     up: Vec<Primitive>,
+    /// Per (cell, sense), filled when a search first expands it and shared by every later
+    /// search of the plan: bit i of the low word set when primitive i stays in the grid and
+    /// crosses no blocked cell (the start's relief aside), of the high word when it crosses
+    /// the clearance band; [`MASK_DONE`] once computed.
+    moves: Vec<std::cell::Cell<u128>>,
     cusp_cost: u32,
     /// sin of the cone's half-angle (for the search's heuristic).
     sin_cone: f64,
@@ -65,6 +70,9 @@ const BLOCKED: u8 = 1;
 const SOFT: u8 = 2;
 /// Around the start, margin cells no closer than the start may be crossed [m].
 const START_RELIEF_M: f64 = 0.25;
+
+/// Marks a computed entry of [`Lattice::moves`].
+const MASK_DONE: u64 = 1 << 63;
 
 fn gcd(a: i32, b: i32) -> i32 {
     if b == 0 {
@@ -125,7 +133,7 @@ impl Lattice {
                 });
             }
         }
-        let flags = clear
+        let flags: Vec<u8> = clear
             .iter()
             .map(|&d| {
                 let d = f64::from(d);
@@ -138,6 +146,9 @@ impl Lattice {
                 }
             })
             .collect();
+        // At most 5 x 11 primitives (|di| <= MAX_STEP, dj in 1..=MAX_STEP): bits 0..55.
+        debug_assert!(up.len() < 63);
+        let moves = vec![std::cell::Cell::new(0u128); cols * rows * 2];
         Lattice {
             origin: lo,
             h,
@@ -146,6 +157,7 @@ impl Lattice {
             clear,
             flags,
             up,
+            moves,
             cusp_cost: (cusp_cost_m / COST_UNIT_M).round() as u32,
             sin_cone: (tan_cone / (1.0 + tan_cone * tan_cone).sqrt()).max(1e-6),
         }
@@ -182,6 +194,50 @@ impl Lattice {
 
     /// Blocked for a search from `start`: inside the margin, except near the start at no
     /// less clearance than the start's own (a drone stalled on the margin can leave it).
+    /// The free and soft moves of `node` (a cell and a sense), ignoring the start's relief.
+    fn move_mask(&self, node: usize) -> (u64, u64) {
+        let v = self.moves[node].get();
+        if v as u64 & MASK_DONE != 0 {
+            return (v as u64, (v >> 64) as u64);
+        }
+        let (cell, sense) = (node / 2, node % 2);
+        let (ci, ri) = (self.cols as i32, self.rows as i32);
+        let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
+        let flip = if sense == Sense::Up as usize { 1 } else { -1 };
+        let (mut free, mut soft) = (MASK_DONE, 0u64);
+        'moves: for (i, m) in self.up.iter().enumerate() {
+            let (tc, tr) = (c + m.di, r + flip * m.dj);
+            if tc < 0 || tr < 0 || tc >= ci || tr >= ri {
+                continue;
+            }
+            let mut is_soft = false;
+            for &(oc, or) in &m.cells {
+                match self.flags[((r + flip * or) * ci + (c + oc)) as usize] {
+                    BLOCKED => continue 'moves,
+                    SOFT => is_soft = true,
+                    _ => {}
+                }
+            }
+            free |= 1 << i;
+            if is_soft {
+                soft |= 1 << i;
+            }
+        }
+        self.moves[node].set(u128::from(free) | (u128::from(soft) << 64));
+        (free, soft)
+    }
+
+    /// Whether a move from `cell` may touch a cell of the start's relief (then the search
+    /// checks the move cell by cell instead of by the masks).
+    fn near(&self, cell: usize, start: usize) -> bool {
+        let (dc, dr) = (
+            (cell % self.cols).abs_diff(start % self.cols),
+            (cell / self.cols).abs_diff(start / self.cols),
+        );
+        let reach = START_RELIEF_M + self.h * f64::from(MAX_STEP) * std::f64::consts::SQRT_2;
+        ((dc * dc + dr * dr) as f64).sqrt() * self.h < reach + self.h
+    }
+
     fn blocked(&self, cell: usize, start: usize) -> bool {
         if self.flags[cell] != BLOCKED {
             return false;
@@ -199,6 +255,12 @@ impl Lattice {
     /// consistent, and every cell settled before the goal has its exact cost). The search
     /// stops when the goal is settled; cells not settled by then have no cost.
     pub fn search(&self, start: usize, goal: usize) -> Field {
+        self.search_with(start, goal, true)
+    }
+
+    /// [`Lattice::search`], checking every move cell by cell when `masks` is false (the
+    /// reference the masks are tested against).
+    fn search_with(&self, start: usize, goal: usize, masks: bool) -> Field {
         let n = self.cells() * 2;
         let mut dist = vec![NONE; n];
         let mut parent = vec![NONE; n];
@@ -209,12 +271,16 @@ impl Lattice {
         // theta is at least |dy| / sin(theta) long, and at least as long as the straight line.
         // It is a norm (its unit ball is the disc cut to |dy| <= sin(theta)), no move costs
         // less than the norm of its step, so the heuristic is consistent.
-        let heuristic = |cell: usize| {
-            let p = self.centre(cell);
-            let (dy, dz) = (p[0] - g[0], p[1] - g[1]);
-            let d = (dy * dy + dz * dz).sqrt().max(dy.abs() / self.sin_cone);
-            (d / COST_UNIT_M) as u32
-        };
+        // Once per cell, not once per push.
+        let to_goal: Vec<u32> = (0..self.cells())
+            .map(|cell| {
+                let p = self.centre(cell);
+                let (dy, dz) = (p[0] - g[0], p[1] - g[1]);
+                let d = (dy * dy + dz * dz).sqrt().max(dy.abs() / self.sin_cone);
+                (d / COST_UNIT_M) as u32
+            })
+            .collect();
+        let heuristic = |cell: usize| to_goal[cell];
         for s in 0..2 {
             dist[start * 2 + s] = 0;
             heap.push(Reverse((heuristic(start), (start * 2 + s) as u32)));
@@ -241,6 +307,29 @@ impl Lattice {
             }
             let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
             let flip = if sense == Sense::Up as usize { 1 } else { -1 };
+            if masks && !self.near(cell, start) {
+                // Away from the start the precomputed masks say which moves are free.
+                let (free, soft) = self.move_mask(node);
+                for (i, m) in self.up.iter().enumerate() {
+                    if free & (1 << i) == 0 {
+                        continue;
+                    }
+                    let step = if soft & (1 << i) != 0 {
+                        (f64::from(m.cost) * SOFT_FACTOR) as u32
+                    } else {
+                        m.cost
+                    };
+                    let to_cell = ((r + flip * m.dj) * cols + c + m.di) as usize;
+                    let to = to_cell * 2 + sense;
+                    let nd = d.saturating_add(step);
+                    if nd < dist[to] {
+                        dist[to] = nd;
+                        parent[to] = node as u32;
+                        heap.push(Reverse((nd.saturating_add(heuristic(to_cell)), to as u32)));
+                    }
+                }
+                continue;
+            }
             'moves: for m in &self.up {
                 let (tc, tr) = (c + m.di, r + flip * m.dj);
                 if tc < 0 || tr < 0 || tc >= cols || tr >= rows {
@@ -345,5 +434,61 @@ impl Field {
         }
         out.reverse();
         Some(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gecko_control::Obstacle;
+
+    /// The move masks change nothing: over a cluttered wall, searches from several starts
+    /// (some inside the margin, where the start's relief applies) give the same costs and
+    /// the same tree as checking every move cell by cell.
+    #[test]
+    fn the_move_masks_give_the_searches_of_the_cell_by_cell_checks() {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let obstacles: Vec<Obstacle> = (0..60)
+            .map(|_| Obstacle {
+                centre: [rnd() * 6.0 - 3.0, rnd() * 8.0],
+                radius_m: 0.1 + rnd() * 0.4,
+            })
+            .collect();
+        let index = ObstacleIndex::new(&obstacles, 0.5);
+        let tan_cone = 0.45;
+        let lattice = Lattice::new(
+            &index,
+            [-3.0, -1.0],
+            [3.0, 9.0],
+            0.05,
+            tan_cone,
+            0.02,
+            0.1,
+            0.5,
+        );
+        let mut compared = 0;
+        for k in 0..12 {
+            // Every other start 1 cm from an obstacle's edge: inside the margin, relieved.
+            let o = obstacles[k];
+            let a = if k % 2 == 0 {
+                lattice.cell_of([o.centre[0] + o.radius_m + 0.01, o.centre[1]])
+            } else {
+                lattice.cell_of([rnd() * 5.0 - 2.5, rnd() * 3.0])
+            };
+            let b = lattice.cell_of([rnd() * 5.0 - 2.5, 5.0 + rnd() * 3.0]);
+            let (Some(a), Some(b)) = (a, b) else { continue };
+            let fast = lattice.search(a, b);
+            let slow = lattice.search_with(a, b, false);
+            assert_eq!(fast.dist, slow.dist);
+            assert_eq!(fast.parent, slow.parent);
+            compared += 1;
+        }
+        assert!(compared >= 8);
     }
 }
