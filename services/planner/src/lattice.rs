@@ -473,9 +473,8 @@ mod tests {
             0.5,
         );
         let mut compared = 0;
-        for k in 0..12 {
+        for (k, o) in obstacles.iter().take(12).enumerate() {
             // Every other start 1 cm from an obstacle's edge: inside the margin, relieved.
-            let o = obstacles[k];
             let a = if k % 2 == 0 {
                 lattice.cell_of([o.centre[0] + o.radius_m + 0.01, o.centre[1]])
             } else {
