@@ -265,7 +265,10 @@ impl Lattice {
         let mut dist = vec![NONE; n];
         let mut parent = vec![NONE; n];
         let mut settled = vec![false; n];
-        let mut heap = BinaryHeap::new();
+        // Keys (f, node) packed into one u64, f in the high word: the same order as the pair,
+        // one comparison instead of two.
+        let mut heap: BinaryHeap<Reverse<u64>> = BinaryHeap::new();
+        let key = |f: u32, node: usize| Reverse((u64::from(f) << 32) | node as u64);
         let g = self.centre(goal);
         // The cone's own distance: a path that moves dy sideways inside a cone of half-angle
         // theta is at least |dy| / sin(theta) long, and at least as long as the straight line.
@@ -283,11 +286,11 @@ impl Lattice {
         let heuristic = |cell: usize| to_goal[cell];
         for s in 0..2 {
             dist[start * 2 + s] = 0;
-            heap.push(Reverse((heuristic(start), (start * 2 + s) as u32)));
+            heap.push(key(heuristic(start), start * 2 + s));
         }
         let (cols, rows) = (self.cols as i32, self.rows as i32);
-        while let Some(Reverse((_, node))) = heap.pop() {
-            let node = node as usize;
+        while let Some(Reverse(k)) = heap.pop() {
+            let node = (k & 0xffff_ffff) as usize;
             if settled[node] {
                 continue;
             }
@@ -303,7 +306,7 @@ impl Lattice {
             if nd < dist[other] {
                 dist[other] = nd;
                 parent[other] = node as u32;
-                heap.push(Reverse((nd.saturating_add(heuristic(cell)), other as u32)));
+                heap.push(key(nd.saturating_add(heuristic(cell)), other));
             }
             let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
             let flip = if sense == Sense::Up as usize { 1 } else { -1 };
@@ -325,7 +328,7 @@ impl Lattice {
                     if nd < dist[to] {
                         dist[to] = nd;
                         parent[to] = node as u32;
-                        heap.push(Reverse((nd.saturating_add(heuristic(to_cell)), to as u32)));
+                        heap.push(key(nd.saturating_add(heuristic(to_cell)), to));
                     }
                 }
                 continue;
@@ -355,7 +358,7 @@ impl Lattice {
                 if nd < dist[to] {
                     dist[to] = nd;
                     parent[to] = node as u32;
-                    heap.push(Reverse((nd.saturating_add(heuristic(to_cell)), to as u32)));
+                    heap.push(key(nd.saturating_add(heuristic(to_cell)), to));
                 }
             }
         }
