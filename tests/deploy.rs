@@ -69,17 +69,19 @@ fn controller_speaks_sd_notify_and_its_pings_stop_when_the_loop_hangs() {
     let dir = scratch("notify");
     let path = dir.join("notify.sock");
     let sock = UnixDatagram::bind(&path).unwrap_or_else(|e| panic!("{e}"));
-    let mut child = Command::new(gecko_path())
-        .args(["controller", "--fault-hang-after-ticks", "400", "--prefix"])
-        .arg(format!("gecko-test-{}-notify", std::process::id()))
-        .arg("--config")
-        .arg(gecko_testkit::config_path("paper.toml"))
-        .env("NOTIFY_SOCKET", &path)
-        .env("WATCHDOG_USEC", "100000")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{e}"));
+    let mut child = gecko_testkit::KillOnDrop(
+        Command::new(gecko_path())
+            .args(["controller", "--fault-hang-after-ticks", "400", "--prefix"])
+            .arg(format!("gecko-test-{}-notify", std::process::id()))
+            .arg("--config")
+            .arg(gecko_testkit::config_path("paper.toml"))
+            .env("NOTIFY_SOCKET", &path)
+            .env("WATCHDOG_USEC", "100000")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("{e}")),
+    );
     assert_eq!(
         recv_within(&sock, Duration::from_secs(10)).as_deref(),
         Some("READY=1")
@@ -105,8 +107,7 @@ fn controller_speaks_sd_notify_and_its_pings_stop_when_the_loop_hangs() {
         child.try_wait().unwrap_or(None).is_none(),
         "the hung controller should still be there"
     );
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(child);
 }
 
 /// The scheduling policy of a process, from /proc/<pid>/stat (field 41).
