@@ -174,15 +174,19 @@ fn run_loop<N: Node, P: Ports<N>>(
             }
             Clocking::Lockstep => 0,
         };
-        let now = clock();
-        notifier.watchdog(now);
+        let started = clock();
+        notifier.watchdog(started);
         if faults.hang_after_updates.is_some_and(|n| calls >= n) {
             tracing::error!(updates = calls, "test fault: the loop hangs");
             loop {
                 std::thread::sleep(Duration::from_secs(3600));
             }
         }
-        ports.read(now, inputs)?;
+        ports.read(started, inputs)?;
+        // The tick's time is taken after the read, so that no input is stamped after it: a
+        // process descheduled between a clock read and a port read would otherwise see a
+        // fresh sample as stamped in the future.
+        let now = clock();
         let tick = Tick {
             now_ns: now,
             lateness_ns,
@@ -196,7 +200,7 @@ fn run_loop<N: Node, P: Ports<N>>(
                 }
             }
             Step::Publish(out) | Step::Last(out) => {
-                node.computed(clock().saturating_sub(now));
+                node.computed(clock().saturating_sub(started));
                 ports.write(now, out)?;
                 ended.updates += 1;
             }
@@ -334,6 +338,84 @@ mod tests {
         fn interrupted(&self) -> bool {
             false
         }
+    }
+
+    /// Records the clock at each read; the node checks that its tick is not earlier.
+    struct Check {
+        read_at: std::rc::Rc<Cell<u64>>,
+        ok: bool,
+    }
+    impl Node for Check {
+        type Inputs = Option<u32>;
+        type Outputs = u32;
+        type Error = std::convert::Infallible;
+        fn update(
+            &mut self,
+            tick: Tick,
+            inputs: &mut Option<u32>,
+        ) -> Result<Step<u32>, Self::Error> {
+            self.ok &= tick.now_ns > self.read_at.get();
+            Ok(match inputs.take() {
+                Some(v) if v >= 5 => Step::Last(v),
+                Some(v) => Step::Publish(v),
+                None => Step::Wait,
+            })
+        }
+        fn finish(&mut self, _: u64) -> Option<u32> {
+            None
+        }
+    }
+
+    struct Stamped {
+        read_at: std::rc::Rc<Cell<u64>>,
+        reads: u32,
+    }
+
+    impl Ports<Check> for Stamped {
+        type Error = std::convert::Infallible;
+        fn read(&mut self, now: u64, inputs: &mut Option<u32>) -> Result<(), Self::Error> {
+            self.read_at.set(now);
+            self.reads += 1;
+            *inputs = Some(self.reads);
+            Ok(())
+        }
+        fn write(&mut self, _: u64, _: &u32) -> Result<(), Self::Error> {
+            Ok(())
+        }
+        fn interrupted(&self) -> bool {
+            false
+        }
+    }
+
+    #[test]
+    fn the_tick_is_taken_after_the_inputs_are_read() {
+        let t = Cell::new(0u64);
+        let clock = || {
+            t.set(t.get() + 10);
+            t.get()
+        };
+        let read_at = std::rc::Rc::new(Cell::new(0));
+        let mut ports = Stamped {
+            read_at: read_at.clone(),
+            reads: 0,
+        };
+        let mut node = Check { read_at, ok: true };
+        let schedule = Schedule {
+            clocking: Clocking::Lockstep,
+            period_ns: 1,
+            poll_ns: 0,
+            idle_ns: 0,
+        };
+        let Ok(ended) = run(
+            &mut node,
+            &mut ports,
+            &mut None,
+            schedule,
+            LoopFaults::default(),
+            clock,
+        );
+        assert_eq!(ended.updates, 5);
+        assert!(node.ok, "a tick was earlier than the read before it");
     }
 
     #[test]
