@@ -223,7 +223,7 @@ fn write_states(path: &Path, states: &[[f64; 8]]) {
     std::fs::write(path, serde_json::to_string(&list).unwrap()).unwrap();
 }
 
-/// Command k's thrust [N] and body torque [N m], all inside the limits of [`setup`]: the
+/// Command k's thrust \[N\] and body torque [N m], all inside the limits of [`setup`]: the
 /// thrusts of different k differ by far more than f32 precision (k times the golden ratio,
 /// modulo 1, is spread evenly), so a frame tells which command it carries.
 fn command(k: u64) -> (f64, [f64; 3]) {

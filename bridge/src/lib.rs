@@ -68,7 +68,7 @@ use gecko_msgs::LinkSample;
 use gecko_runtime::executor::{self, Clocking, LoopFaults, Schedule};
 use gecko_runtime::{now_ns, PortError};
 
-/// How often the loop reads the link and the command topic, and updates the node [ns].
+/// How often the loop reads the link and the command topic, and updates the node \[ns\].
 pub const POLL_NS: u64 = 50_000;
 
 /// Why the bridge stopped with an error.

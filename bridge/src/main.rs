@@ -1,5 +1,9 @@
 //! `gecko-bridge`: the MAVLink bridge process (see the gecko_bridge library).
 
+// clap shows these doc comments as --help text, where a unit in brackets ("[s]") is meant
+// literally, not as a rustdoc link.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 use std::path::PathBuf;
 
 use anyhow::Result;

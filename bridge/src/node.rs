@@ -27,21 +27,21 @@ pub const FRAMES_PER_UPDATE: usize = 64;
 /// The most state samples one update can publish: each needs both of a pair, and only the
 /// first can complete a half kept from the update before.
 pub const STATES_PER_UPDATE: usize = FRAMES_PER_UPDATE / 2 + 1;
-/// The bridge's HEARTBEAT period, while the controller's commands are fresh [ns].
+/// The bridge's HEARTBEAT period, while the controller's commands are fresh \[ns\].
 pub const HEARTBEAT_PERIOD_NS: u64 = 1_000_000_000;
-/// The period of the bridge's TIMESYNC requests [ns].
+/// The period of the bridge's TIMESYNC requests \[ns\].
 pub const TIMESYNC_PERIOD_NS: u64 = 500_000_000;
 /// State seqs remembered with their autopilot time, to stamp the commands that answer them.
 const SEQ_RING: usize = 1024;
 /// The commands kept between two updates (the port takes the newest; two is plenty).
 const COMMANDS_PER_UPDATE: usize = 8;
 
-/// A decoded frame and when the ports read it [ns].
+/// A decoded frame and when the ports read it \[ns\].
 #[derive(Debug, Clone)]
 pub struct Arrived {
     /// The frame.
     pub frame: Frame,
-    /// When it was read [ns].
+    /// When it was read \[ns\].
     pub at_ns: u64,
 }
 
@@ -119,7 +119,7 @@ pub struct BridgeInputs {
 pub struct ActuatorCommand {
     /// The normalised controls.
     pub controls: Normalised,
-    /// The autopilot's time of the state the command answers [us] (0: a hold, or too old).
+    /// The autopilot's time of the state the command answers \[us\] (0: a hold, or too old).
     pub time_usec: u64,
     /// The autopilot's system id.
     pub target_system: u8,
@@ -146,7 +146,7 @@ impl ActuatorCommand {
 pub struct TimesyncAnswer {
     /// The request's ts1.
     pub request_ts1: i64,
-    /// Our clock when the request was read [ns].
+    /// Our clock when the request was read \[ns\].
     pub now_ns: i64,
     /// The requester's system id.
     pub target_system: u8,
@@ -174,7 +174,7 @@ impl TimesyncAnswer {
 /// A TIMESYNC request to the autopilot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TimesyncRequest {
-    /// Our clock [ns], the ts1 its answer carries back.
+    /// Our clock \[ns\], the ts1 its answer carries back.
     pub now_ns: i64,
     /// The autopilot's system id.
     pub target_system: u8,
@@ -228,7 +228,7 @@ impl Pairing {
     }
 }
 
-/// When the periodic jobs are due next [ns]; set by the first update.
+/// When the periodic jobs are due next \[ns\]; set by the first update.
 #[derive(Debug, Clone, Copy)]
 struct Due {
     command: u64,
@@ -437,7 +437,7 @@ impl BridgeNode {
         self.ls.states_published += 1;
     }
 
-    /// The autopilot time [us] of the state a command answers (0 if it is too old to know).
+    /// The autopilot time \[us\] of the state a command answers (0 if it is too old to know).
     fn answered_time_usec(&self, c: &CommandSample) -> u64 {
         if c.state_seq == 0 || self.state_seq.saturating_sub(c.state_seq) >= SEQ_RING as u64 {
             return 0;

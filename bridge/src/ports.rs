@@ -15,17 +15,17 @@ use mavlink::dialects::common::MavMessage;
 use crate::node::{BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox};
 use crate::BridgeError;
 
-/// The receive buffer: one datagram, or one read of a stream [bytes].
+/// The receive buffer: one datagram, or one read of a stream \[bytes\].
 const RECV_BYTES: usize = 4096;
-/// A stream link (serial, pty) is read this much at a time [bytes]: 2.5 MB/s at the 50 us
+/// A stream link (serial, pty) is read this much at a time \[bytes\]: 2.5 MB/s at the 50 us
 /// poll, far above any baud rate.
 const STREAM_CHUNK: usize = 256;
-/// The smallest MAVLink 2 frame: header, empty payload, CRC [bytes].
+/// The smallest MAVLink 2 frame: header, empty payload, CRC \[bytes\].
 const MIN_FRAME: usize = 12;
 /// The frames one stream read can complete: the chunk plus a frame's worth left from the
 /// read before.
 const FRAMES_PER_STREAM_READ: usize = (STREAM_CHUNK + MAX_FRAME) / MIN_FRAME + 1;
-/// How long a failed link waits before it is opened again [ns].
+/// How long a failed link waits before it is opened again \[ns\].
 const REOPEN_NS: u64 = 1_000_000_000;
 
 /// The bridge's link and iceoryx2 ports.

@@ -271,14 +271,14 @@ impl Encoder {
     }
 }
 
-/// The largest size of a SET_ACTUATOR_CONTROL_TARGET frame [bytes]: 10 header + 43 payload
+/// The largest size of a SET_ACTUATOR_CONTROL_TARGET frame \[bytes\]: 10 header + 43 payload
 /// + 2 CRC, and 13 more when signed. Used for the serial link's budget.
 pub fn actuator_frame_bytes(signed: bool) -> usize {
     let payload = mavlink::dialects::common::SET_ACTUATOR_CONTROL_TARGET_DATA::ENCODED_LEN;
     HEADER + payload + 2 + if signed { SIGNATURE } else { 0 }
 }
 
-/// The largest size of one state update (ATTITUDE_QUATERNION + LOCAL_POSITION_NED) [bytes].
+/// The largest size of one state update (ATTITUDE_QUATERNION + LOCAL_POSITION_NED) \[bytes\].
 pub fn state_frames_bytes(signed: bool) -> usize {
     let extra = 2 + if signed { SIGNATURE } else { 0 };
     let att = mavlink::dialects::common::ATTITUDE_QUATERNION_DATA::ENCODED_LEN;

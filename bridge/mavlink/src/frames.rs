@@ -46,7 +46,7 @@ fn rx_ry(beta: f64, gamma: f64) -> Matrix3<f64> {
 /// What the autopilot reports, in MAVLink's frames (f64 before the wire's f32).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NedState {
-    /// Position in local NED [m].
+    /// Position in local NED \[m\].
     pub position: [f64; 3],
     /// Velocity in local NED [m/s].
     pub velocity: [f64; 3],

@@ -49,7 +49,7 @@ pub fn normalise(thrust_n: f64, torque_nm: [f64; 3], l: &ActuatorLimits) -> Opti
     Some(Normalised { controls, clamped })
 }
 
-/// The thrust [N] and body torque [N m] of a received group-0 command; `None` when a value
+/// The thrust \[N\] and body torque [N m] of a received group-0 command; `None` when a value
 /// is not finite or outside its normalised range (refused, not clamped: it came from outside).
 pub fn denormalise(controls: &[f32; 8], l: &ActuatorLimits) -> Option<(f64, [f64; 3])> {
     let c = controls.map(f64::from);
@@ -177,7 +177,7 @@ pub fn autopilot_heartbeat(failsafe: bool) -> MavMessage {
     })
 }
 
-/// A TIMESYNC request (tc1 = 0) stamped with our clock [ns].
+/// A TIMESYNC request (tc1 = 0) stamped with our clock \[ns\].
 pub fn timesync_request(now_ns: i64, target_system: u8, target_component: u8) -> MavMessage {
     MavMessage::TIMESYNC(TIMESYNC_DATA {
         tc1: 0,

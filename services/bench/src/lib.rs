@@ -77,7 +77,7 @@ pub struct Row {
     pub name: String,
     /// Samples.
     pub n: u64,
-    /// Percentiles [us].
+    /// Percentiles \[us\].
     pub p50_us: f64,
     /// See `p50_us`.
     pub p90_us: f64,
@@ -281,7 +281,7 @@ pub struct PeerArgs {
 pub enum PeerRole {
     /// Spin on one CPU for a while: the competing load of `gecko bench loop`.
     Busy {
-        /// How long [s].
+        /// How long \[s\].
         #[arg(default_value_t = 1.0)]
         seconds: f64,
         /// The CPU to spin on (default: the scheduler's choice).

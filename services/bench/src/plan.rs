@@ -16,26 +16,26 @@ use gecko_planner::{Plan, Start};
 
 use crate::{row, Report};
 
-/// The goal is the target at this trajectory time [s].
+/// The goal is the target at this trajectory time \[s\].
 pub const GOAL_TIME_S: f64 = 19.0;
-/// The plans start here [y, z] [m], at trajectory time 0.
+/// The plans start here [y, z] \[m\], at trajectory time 0.
 pub const START: [f64; 2] = [0.0, 0.0];
 /// The facade's seed.
 pub const SEED: u64 = 0x6765_636b_6f31_3300;
-/// No obstacle's edge comes nearer the start or the goal than this [m].
+/// No obstacle's edge comes nearer the start or the goal than this \[m\].
 pub const KEEP_CLEAR_M: f64 = 0.5;
-/// The wall: y in [-10, 10], z in [-5, 25] [m].
+/// The wall: y in [-10, 10], z in [-5, 25] \[m\].
 pub const WALL: ([f64; 2], [f64; 2]) = ([-10.0, -5.0], [10.0, 25.0]);
 /// Plans per row at most.
 pub const MAX_PLANS: usize = 200;
 
-/// Window grid: pitch [y, z] [m], the first window's centre, and its radius [m]. One column
+/// Window grid: pitch [y, z] \[m\], the first window's centre, and its radius \[m\]. One column
 /// is at y = 0.2, on the paper's path (which climbs at y = 0.2 after 6 s), with a window at
 /// z = 2 between the paper obstacle and the goal.
 const WINDOW_PITCH: [f64; 2] = [1.6, 2.0];
 const WINDOW_FIRST: [f64; 2] = [-9.4, -4.0];
 const WINDOW_RADIUS_M: f64 = 0.3;
-/// Clutter radii [m].
+/// Clutter radii \[m\].
 const CLUTTER_RADIUS_M: (f64, f64) = (0.15, 0.4);
 
 /// xorshift64* (Vigna): deterministic, no dependency.
@@ -65,7 +65,7 @@ pub fn paper() -> ControllerParams {
     p
 }
 
-/// The goal of [`paper`]'s plans [y, z] [m].
+/// The goal of [`paper`]'s plans [y, z] \[m\].
 pub fn goal(params: &ControllerParams) -> [f64; 2] {
     let s = params.trajectory.sample(GOAL_TIME_S);
     [s.p.x, s.p.y]

@@ -26,7 +26,7 @@ use crate::run::{self, Recording};
 
 /// What `gecko hil` was asked to do.
 pub struct HilArgs {
-    /// The scenario file with its [mavlink] table.
+    /// The scenario file with its \[mavlink\] table.
     pub config: PathBuf,
     /// Output directory.
     pub out: PathBuf,
@@ -38,13 +38,13 @@ pub struct HilArgs {
     pub planner: Option<&'static str>,
     /// Skip the plots.
     pub no_plots: bool,
-    /// SIGKILL the controller at this simulated time [s].
+    /// SIGKILL the controller at this simulated time \[s\].
     pub kill_controller_at_s: Option<f64>,
-    /// SIGKILL the bridge at this simulated time [s].
+    /// SIGKILL the bridge at this simulated time \[s\].
     pub kill_bridge_at_s: Option<f64>,
-    /// SIGSTOP the controller for [`PAUSE`] at this simulated time [s].
+    /// SIGSTOP the controller for [`PAUSE`] at this simulated time \[s\].
     pub stop_controller_at_s: Option<f64>,
-    /// SIGSTOP the bridge for [`PAUSE`] at this simulated time [s].
+    /// SIGSTOP the bridge for [`PAUSE`] at this simulated time \[s\].
     pub stop_bridge_at_s: Option<f64>,
 }
 
@@ -85,7 +85,7 @@ struct HilRecording {
     rig: Recording,
     /// The bridge's link health.
     links: Vec<LinkSample>,
-    /// When a fault was injected [ns], by name.
+    /// When a fault was injected \[ns\], by name.
     killed: Vec<(&'static str, u64, f64)>,
 }
 

@@ -1,5 +1,9 @@
 //! `gecko`: the command line of the wall-drone stack.
 
+// clap shows these doc comments as --help text, where a unit in brackets ("[s]") and a
+// placeholder ("<pid>") are meant literally, not as rustdoc links or HTML.
+#![allow(rustdoc::broken_intra_doc_links, rustdoc::invalid_html_tags)]
+
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -1,7 +1,7 @@
 //! `gecko soak`: the real-time stack (`gecko controller`, `gecko plant --looping`) for M
 //! minutes on a looping scenario, watched through its health and truth topics.
 //!
-//! Reports the resident memory (VmRSS of /proc/<pid>/status) of each process at start, at the
+//! Reports the resident memory (VmRSS of `/proc/<pid>/status`) of each process at start, at the
 //! end of the warm-up and at the end, the deadline misses and the watchdog events (stale state
 //! in the controller, stale command in the plant, the ticks and steps spent holding), and the
 //! plant's safety figures over every pass. Fails (exit 1) when the controller's or the plant's
@@ -24,11 +24,11 @@ use gecko_runtime::{make_node, subscriber, topic};
 pub struct SoakArgs {
     /// The scenario (its duration is one pass of the loop).
     pub config: PathBuf,
-    /// How long [min].
+    /// How long \[min\].
     pub minutes: f64,
-    /// Memory is compared from this point on [s] (at most a third of the run).
+    /// Memory is compared from this point on \[s\] (at most a third of the run).
     pub warmup_s: f64,
-    /// Growth allowed after the warm-up [KiB].
+    /// Growth allowed after the warm-up \[KiB\].
     pub max_growth_kib: u64,
     /// Where soak.json goes.
     pub out: PathBuf,
@@ -36,7 +36,7 @@ pub struct SoakArgs {
     pub prefix: String,
 }
 
-/// Resident memory of one process over the soak [KiB].
+/// Resident memory of one process over the soak \[KiB\].
 #[derive(Debug, Clone, Copy, Default)]
 struct Rss {
     start: u64,
@@ -51,7 +51,7 @@ impl Rss {
     }
 }
 
-/// VmRSS of a process [KiB], from /proc/<pid>/status.
+/// VmRSS of a process \[KiB\], from `/proc/<pid>/status`.
 pub fn vm_rss_kib(pid: u32) -> Result<u64> {
     let path = format!("/proc/{pid}/status");
     let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {path}"))?;

@@ -19,7 +19,7 @@ pub struct Pair {
     check: fn(&Scenario, f64) -> Option<(f64, f64)>,
 }
 
-/// `n` periods of a stream at `rate_hz` [ms].
+/// `n` periods of a stream at `rate_hz` \[ms\].
 fn periods_ms(n: f64, rate_hz: f64) -> f64 {
     n * 1e3 / rate_hz
 }
@@ -33,7 +33,7 @@ fn broken(broken: bool, value: f64, limit: f64) -> Option<(f64, f64)> {
     broken.then_some((value, limit))
 }
 
-/// The rate of the state the controller sees [Hz]: the MAVLink state stream in HIL and on the
+/// The rate of the state the controller sees \[Hz\]: the MAVLink state stream in HIL and on the
 /// drone, the plant's tick (the controller's rate) otherwise.
 fn state_rate_hz(s: &Scenario, rate_hz: f64) -> f64 {
     match &s.mavlink {

@@ -42,17 +42,17 @@ use gecko_plant::{PlantParams, PlantState};
 /// Real-time settings of the processes: watchdog thresholds and scheduling.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RealtimeParams {
-    /// The controller goes to its failsafe when the newest state is older than this [ns].
+    /// The controller goes to its failsafe when the newest state is older than this \[ns\].
     pub stale_state_ns: u64,
-    /// The plant holds when the newest command is older than this [ns].
+    /// The plant holds when the newest command is older than this \[ns\].
     pub stale_command_ns: u64,
-    /// A tick that starts later than this after its deadline is a deadline miss [ns].
+    /// A tick that starts later than this after its deadline is a deadline miss \[ns\].
     pub deadline_miss_ns: u64,
-    /// A tick whose compute takes longer than this is over budget [ns].
+    /// A tick whose compute takes longer than this is over budget \[ns\].
     pub compute_budget_ns: u64,
     /// After this many consecutive deadline misses the controller goes to its failsafe.
     pub failsafe_after_misses: u32,
-    /// Health publication period [ns].
+    /// Health publication period \[ns\].
     pub health_period_ns: u64,
     /// SCHED_FIFO priority (1-99), or 0 for the default scheduler.
     pub sched_fifo_priority: u8,
@@ -123,7 +123,7 @@ pub struct DivergenceLimits {
     pub max_speed_m_s: f64,
     /// |beta'| or |gamma'| above this [rad/s].
     pub max_rate_rad_s: f64,
-    /// |p| above this [m].
+    /// |p| above this \[m\].
     pub max_distance_m: f64,
 }
 
@@ -140,12 +140,12 @@ pub struct Scenario {
     pub plant: PlantParams,
     /// The initial state.
     pub initial: PlantState,
-    /// Simulated duration [s]: the target's end point at this time is the goal.
+    /// Simulated duration \[s\]: the target's end point at this time is the goal.
     pub duration_s: f64,
     /// A run that has not reached the goal by `duration_s` goes on until it does, or until
     /// this factor times `duration_s` (`sim.goal_time_factor`, >= 1).
     pub goal_time_factor: f64,
-    /// Within this of the goal it counts as reached [m] (`sim.goal_tolerance_m`).
+    /// Within this of the goal it counts as reached \[m\] (`sim.goal_tolerance_m`).
     pub goal_tolerance_m: f64,
     /// Divergence detection.
     pub divergence: DivergenceLimits,
@@ -158,7 +158,7 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// The goal's time on the trajectory's clock [s]: `sim.duration_s` less the start-up
+    /// The goal's time on the trajectory's clock \[s\]: `sim.duration_s` less the start-up
     /// press (the target at this time is the goal).
     pub fn goal_time_s(&self) -> f64 {
         (self.duration_s - self.controller.startup_press_s).max(0.0)

@@ -97,17 +97,17 @@ pub struct MavlinkParams {
     pub system_id: u8,
     /// The autopilot's component id (1: MAV_COMP_ID_AUTOPILOT1).
     pub autopilot_component_id: u8,
-    /// Rate of SET_ACTUATOR_CONTROL_TARGET frames [Hz], 2 ..= the controller's rate.
+    /// Rate of SET_ACTUATOR_CONTROL_TARGET frames \[Hz\], 2 ..= the controller's rate.
     pub command_rate_hz: f64,
-    /// Rate of the (sim-)autopilot's state messages [Hz].
+    /// Rate of the (sim-)autopilot's state messages \[Hz\].
     pub state_rate_hz: f64,
-    /// No controller command for this long: the bridge sends its own hold [ns].
+    /// No controller command for this long: the bridge sends its own hold \[ns\].
     pub command_timeout_ns: u64,
-    /// No autopilot HEARTBEAT for this long: link lost [ns].
+    /// No autopilot HEARTBEAT for this long: link lost \[ns\].
     pub heartbeat_timeout_ns: u64,
-    /// The sim-autopilot's offboard-loss failsafe (like PX4's COM_OF_LOSS_T) [ns].
+    /// The sim-autopilot's offboard-loss failsafe (like PX4's COM_OF_LOSS_T) \[ns\].
     pub offboard_loss_timeout_ns: u64,
-    /// Azimuth of the wall's e2 axis, clockwise from north [rad] (the wall frame in NED).
+    /// Azimuth of the wall's e2 axis, clockwise from north \[rad\] (the wall frame in NED).
     pub wall_azimuth_rad: f64,
     /// MAVLink 2 signing key file (32 bytes, mode 0600 or stricter), resolved against the
     /// config's directory; `None`: no signing.
@@ -116,7 +116,7 @@ pub struct MavlinkParams {
     pub signing_link_id: u8,
 }
 
-/// The period of MAVLink HEARTBEAT messages [ms]: 1 Hz, the protocol's convention, which
+/// The period of MAVLink HEARTBEAT messages \[ms\]: 1 Hz, the protocol's convention, which
 /// the bridge and the sim-autopilot follow.
 pub const HEARTBEAT_PERIOD_MS: f64 = 1000.0;
 

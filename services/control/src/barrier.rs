@@ -24,9 +24,9 @@ use crate::model::{
 /// A circular obstacle on the wall.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Obstacle {
-    /// [y_c, z_c] [m].
+    /// [y_c, z_c] \[m\].
     pub centre: [f64; 2],
-    /// r [m].
+    /// r \[m\].
     pub radius_m: f64,
 }
 
@@ -136,7 +136,7 @@ pub enum AccelModel {
     /// (a - a_prev) / dt in V'': a jump of a jumps h'' by 2 (e . d) da, and the condition must
     /// see it. The joint filter.
     Decision {
-        /// The last tick's a [m/s^2] and the tick [s].
+        /// The last tick's a [m/s^2] and the tick \[s\].
         step_from: Option<(f64, f64)>,
     },
 }
@@ -169,7 +169,7 @@ pub fn obstacle_constraint(
 pub struct Frozen {
     /// V' [m/s^2] multiplying tau_beta~ in lambda1''.
     pub accel: f64,
-    /// f [N] multiplying tau_gamma~ in lambda2''.
+    /// f \[N\] multiplying tau_gamma~ in lambda2''.
     pub thrust: f64,
 }
 
@@ -311,7 +311,7 @@ pub fn speed_limit_accel_bounds(x: &WallState, v_max: f64, rate: f64) -> (f64, f
     (-rate * (v_max + v), rate * (v_max - v))
 }
 
-/// h_slip = mu lambda2 - |lambda1| [N] at thrust `thrust` (the paper's h_slip1/h_slip2 switch).
+/// h_slip = mu lambda2 - |lambda1| \[N\] at thrust `thrust` (the paper's h_slip1/h_slip2 switch).
 pub fn h_slip(model: &ModelParams, x: &WallState, mu: f64, thrust: f64) -> f64 {
     mu * normal_force(thrust, x.gamma) - grip_force(model, x.speed(), x.beta, x.beta_dot).abs()
 }

@@ -76,7 +76,7 @@ pub struct FilterParams {
     /// Paper: on a violated obstacle condition with g_x = 0, brake along the heading
     /// (the hold's acceleration) instead of passing the nominal input on.
     pub brake_when_degenerate: bool,
-    /// Joint: the obstacles' radius is enlarged by this margin in the controller [m].
+    /// Joint: the obstacles' radius is enlarged by this margin in the controller \[m\].
     pub joint_margin_m: f64,
     /// Joint: grip margin, a fraction of mu: the joint filter keeps |lambda1| <= (1 - margin) mu lambda2,
     /// because at the edge of static friction any disturbance starts a slide.
@@ -86,7 +86,7 @@ pub struct FilterParams {
     /// Joint: |da/dt| of the commanded acceleration along the heading is kept below this
     /// [m/s^3], so the thrust moves continuously and the obstacle ECBF sees each step of it.
     pub max_jerk_m_s3: f64,
-    /// Joint: the pitch is kept below this [rad].
+    /// Joint: the pitch is kept below this \[rad\].
     pub max_pitch: f64,
     /// Joint: |tan beta| is kept below this fraction of mu (1 - grip_margin) tan(max_pitch)
     /// ([`max_heading`]); the rest is left for braking.
@@ -103,9 +103,9 @@ pub struct FilterParams {
 /// Actuator limits, used as the joint QP's box and as a clamp in every mode.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActuatorLimits {
-    /// [N].
+    /// \[N\].
     pub thrust_min_n: f64,
-    /// [N].
+    /// \[N\].
     pub thrust_max_n: f64,
     /// |tau^b_k| <= this [N m].
     pub torque_max_nm: [f64; 3],
@@ -121,7 +121,7 @@ pub struct FilterInput<'a> {
     /// The braking acceleration of the hold: the paper cascade's degenerate case and the joint
     /// filter's solver fallback brake with it.
     pub brake_accel: f64,
-    /// Tick length [s].
+    /// Tick length \[s\].
     pub dt: f64,
 }
 
@@ -166,7 +166,7 @@ const NOMINAL_ACCEL_REACH: f64 = 1.0;
 /// Small coefficient below which a one-variable constraint has no grip on its input.
 const DEGENERATE_EPS: f64 = 1e-9;
 
-/// The joint filter's heading bound beta_max [rad]: tan(beta_max) = heading_fraction
+/// The joint filter's heading bound beta_max \[rad\]: tan(beta_max) = heading_fraction
 /// mu (1 - grip_margin) tan(max_pitch), below 90 deg (e.g. 23.6 deg at mu = 0.35 and 48.2 deg
 /// at mu = 0.9 with the paper config's 0.8, 10 % and 60 deg).
 ///
@@ -229,9 +229,9 @@ pub struct SafetyFilter {
     obstacles: Vec<Obstacle>,
     inflated: Vec<Obstacle>,
     rows: Vec<Constraint>,
-    /// The joint filter's heading bound [rad] ([`max_heading`]).
+    /// The joint filter's heading bound \[rad\] ([`max_heading`]).
     max_heading: f64,
-    /// The thrust chosen last tick [N]; the held thrust's V' at the current state is where a
+    /// The thrust chosen last tick \[N\]; the held thrust's V' at the current state is where a
     /// starts from this tick.
     last_thrust: Option<f64>,
     qp: Option<JointQp>,

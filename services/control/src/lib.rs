@@ -49,10 +49,10 @@ pub struct ControllerParams {
     pub obstacles: Vec<Obstacle>,
     /// The target.
     pub trajectory: Trajectory,
-    /// Start-up press [s]: hold position and heading while pitching to gamma_d; the target's
+    /// Start-up press \[s\]: hold position and heading while pitching to gamma_d; the target's
     /// clock starts after it. 0 = no press (the paper as printed).
     pub startup_press_s: f64,
-    /// Tick length [s] (1 ms at 1 kHz).
+    /// Tick length \[s\] (1 ms at 1 kHz).
     pub dt_s: f64,
     /// The planner (gecko-planner builds the [`Reference`] that [`Controller::set_reference`]
     /// hands in; the controller only samples it).
@@ -121,7 +121,7 @@ const REVERSE_HYSTERESIS: f64 = 0.3;
 /// One tick's output: what gets published, and what was decided on the way.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Command {
-    /// f [N], along body z.
+    /// f \[N\], along body z.
     pub thrust_n: f64,
     /// tau^b [N m], body axes.
     pub torque_nm: [f64; 3],
@@ -135,7 +135,7 @@ pub struct Command {
     pub nominal: (f64, f64, f64),
     /// The controller's belief of the nearest obstacle's h_obst [m^2] (+inf without obstacles).
     pub h_obst: f64,
-    /// The controller's belief of h_slip = mu lambda2 - |lambda1| at the commanded thrust [N].
+    /// The controller's belief of h_slip = mu lambda2 - |lambda1| at the commanded thrust \[N\].
     pub h_slip: f64,
     /// What the filter did.
     pub status: FilterStatus,
@@ -147,7 +147,7 @@ pub struct Command {
     pub saturated: bool,
     /// The start-up press is running.
     pub pressing: bool,
-    /// The point the tracking law followed this tick [y, z] [m] (the target, or the
+    /// The point the tracking law followed this tick [y, z] \[m\] (the target, or the
     /// planner's reference).
     pub reference: [f64; 2],
 }
@@ -230,7 +230,7 @@ impl Controller {
         self.reference.as_ref()
     }
 
-    /// One tick at time `t` [s] since the start of the run, from the measured state.
+    /// One tick at time `t` \[s\] since the start of the run, from the measured state.
     pub fn step(&mut self, t: f64, x: &WallState) -> Command {
         let p = &self.params;
         let beta_hold = *self.beta_hold.get_or_insert(x.beta);

@@ -11,7 +11,7 @@ use nalgebra::{Vector2, Vector3};
 /// Physical parameters of the drone (the paper's section 5).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ModelParams {
-    /// m [kg].
+    /// m \[kg\].
     pub mass_kg: f64,
     /// diag(J) [kg m^2], body axes x, y, z.
     pub inertia_kg_m2: [f64; 3],
@@ -37,17 +37,17 @@ impl ModelParams {
 /// This is what a state sample carries; the speed along the heading is derived from it.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct WallState {
-    /// y [m], sideways on the wall.
+    /// y \[m\], sideways on the wall.
     pub y: f64,
-    /// z [m], up the wall.
+    /// z \[m\], up the wall.
     pub z: f64,
     /// dy/dt [m/s].
     pub y_dot: f64,
     /// dz/dt [m/s].
     pub z_dot: f64,
-    /// beta [rad], heading on the wall (0 = straight up, positive turns towards -y).
+    /// beta \[rad\], heading on the wall (0 = straight up, positive turns towards -y).
     pub beta: f64,
-    /// gamma [rad], pitch away from the wall.
+    /// gamma \[rad\], pitch away from the wall.
     pub gamma: f64,
     /// d beta / dt [rad/s].
     pub beta_dot: f64,
@@ -56,7 +56,7 @@ pub struct WallState {
 }
 
 impl WallState {
-    /// Position p = [y, z] [m].
+    /// Position p = [y, z] \[m\].
     pub fn position(&self) -> Vector2<f64> {
         Vector2::new(self.y, self.z)
     }
@@ -98,7 +98,7 @@ pub fn lateral(beta: f64) -> Vector2<f64> {
     Vector2::new(beta.cos(), beta.sin())
 }
 
-/// Thrust f [N] that gives the acceleration `accel` [m/s^2] along the heading while gripping.
+/// Thrust f \[N\] that gives the acceleration `accel` [m/s^2] along the heading while gripping.
 ///
 /// From the heading balance m V' = f cos(gamma) - m g cos(beta): f = m (a + g cos b) / cos g.
 /// With v3 = V cos g this is the DESIGN.md form
@@ -113,13 +113,13 @@ pub fn accel_for_thrust(model: &ModelParams, beta: f64, gamma: f64, thrust: f64)
     thrust * gamma.cos() / model.mass_kg - model.gravity_m_s2 * beta.cos()
 }
 
-/// Grip force lambda1 [N] the wheels must supply sideways while gripping:
+/// Grip force lambda1 \[N\] the wheels must supply sideways while gripping:
 /// lambda1 = m V beta' - m g sin(beta) (the lateral row of the paper's (3)).
 pub fn grip_force(model: &ModelParams, speed: f64, beta: f64, beta_dot: f64) -> f64 {
     model.mass_kg * (speed * beta_dot - model.gravity_m_s2 * beta.sin())
 }
 
-/// Wall normal force lambda2 = f sin(gamma) [N] (the x row of the paper's (3)).
+/// Wall normal force lambda2 = f sin(gamma) \[N\] (the x row of the paper's (3)).
 pub fn normal_force(thrust: f64, gamma: f64) -> f64 {
     thrust * gamma.sin()
 }

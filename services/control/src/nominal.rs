@@ -24,7 +24,7 @@ pub struct TrackingGains {
     pub kp_gamma: f64,
     /// k_d_gamma [1/s], pitch PD (9).
     pub kd_gamma: f64,
-    /// gamma_d [rad], the pitch that presses the drone to the wall.
+    /// gamma_d \[rad\], the pitch that presses the drone to the wall.
     pub gamma_d: f64,
 }
 
@@ -51,7 +51,7 @@ pub struct Nominal {
     pub tau_gamma: f64,
     /// V' [m/s^2], the commanded acceleration along the heading (sets the thrust).
     pub accel: f64,
-    /// beta_d [rad], the heading of w.
+    /// beta_d \[rad\], the heading of w.
     pub beta_d: f64,
     /// v3d [m/s], the projected velocity (11).
     pub v3d: f64,

@@ -14,9 +14,9 @@ use crate::trajectory::{TargetSample, Trajectory};
 pub struct PlannerParams {
     /// Plan a reference instead of tracking the target as it is.
     pub enabled: bool,
-    /// Lattice cell [m].
+    /// Lattice cell \[m\].
     pub resolution_m: f64,
-    /// Clearance kept beyond the filter's obstacle margin where there is room [m] (what the
+    /// Clearance kept beyond the filter's obstacle margin where there is room \[m\] (what the
     /// drone needs to turn and to absorb its tracking error).
     pub clearance_m: f64,
     /// The planner's cone is this fraction of the joint filter's heading bound.
@@ -25,13 +25,13 @@ pub struct PlannerParams {
     pub speed_m_s: f64,
     /// Peak acceleration of the legs' ramps [m/s^2].
     pub accel_m_s2: f64,
-    /// Extra length a reversal (forward up to backwards down, or back) costs the search [m].
+    /// Extra length a reversal (forward up to backwards down, or back) costs the search \[m\].
     pub cusp_cost_m: f64,
-    /// Rest at a reversal, while the heading turns [s].
+    /// Rest at a reversal, while the heading turns \[s\].
     pub cusp_dwell_s: f64,
-    /// At rest this long, away from the goal and the reference: a stall, re-plan [s].
+    /// At rest this long, away from the goal and the reference: a stall, re-plan \[s\].
     pub stall_s: f64,
-    /// Held this far off the reference for `stall_s` also re-plans [m].
+    /// Held this far off the reference for `stall_s` also re-plans \[m\].
     pub off_reference_m: f64,
     /// Ticks from a re-plan request to its adoption (a fixed delay keeps lockstep runs
     /// deterministic; a plan that is not ready then is adopted when it is).
@@ -68,7 +68,7 @@ impl Default for PlannerParams {
 /// over [0, 1] is 1/2).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LegProfile {
-    /// L [m].
+    /// L \[m\].
     pub length_m: f64,
     /// Speed at the start [m/s].
     pub v_in: f64,
@@ -122,13 +122,13 @@ impl LegProfile {
         (t1, tc, t2)
     }
 
-    /// Its duration [s].
+    /// Its duration \[s\].
     pub fn duration_s(&self) -> f64 {
         let (t1, tc, t2) = self.phases();
         t1 + tc + t2
     }
 
-    /// Distance, speed, acceleration and jerk along the leg at `tau` [s] after its start.
+    /// Distance, speed, acceleration and jerk along the leg at `tau` \[s\] after its start.
     pub fn at(&self, tau: f64) -> [f64; 4] {
         let (t1, tc, t2) = self.phases();
         let (v0, vc, v1) = (self.v_in, self.cruise_m_s, self.v_out);
@@ -177,25 +177,25 @@ impl LegProfile {
 pub enum Piece {
     /// The target itself (held at its end point after the goal time).
     Follow {
-        /// Start [s], on the trajectory's clock.
+        /// Start \[s\], on the trajectory's clock.
         t0: f64,
     },
     /// A straight leg, rest to rest.
     Leg {
-        /// Start [s].
+        /// Start \[s\].
         t0: f64,
-        /// From [y, z] [m].
+        /// From [y, z] \[m\].
         from: [f64; 2],
-        /// To [y, z] [m].
+        /// To [y, z] \[m\].
         to: [f64; 2],
         /// The speed profile.
         profile: LegProfile,
     },
     /// At rest.
     Hold {
-        /// Start [s].
+        /// Start \[s\].
         t0: f64,
-        /// Where [y, z] [m].
+        /// Where [y, z] \[m\].
         at: [f64; 2],
     },
 }
@@ -265,7 +265,7 @@ impl Reference {
         &self.pieces
     }
 
-    /// The goal time (trajectory clock) [s].
+    /// The goal time (trajectory clock) \[s\].
     pub fn goal_time_s(&self) -> f64 {
         self.goal_time_s
     }
@@ -286,7 +286,7 @@ impl Reference {
         }
     }
 
-    /// The reference at trajectory time `t` [s].
+    /// The reference at trajectory time `t` \[s\].
     pub fn sample(&self, t: f64) -> ReferenceSample {
         let mut s = self.sample_facing(t);
         if self.forward_only {

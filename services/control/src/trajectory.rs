@@ -12,18 +12,18 @@ pub enum Trajectory {
     /// The paper's section 5: y_d = A sin(w t) until `switch_s`, then held at A sin(w switch_s);
     /// z_d = climb t. The paper: A = 0.2 m, w = 15 deg/s, switch at 6 s, climb 0.2 m/s.
     Paper {
-        /// A [m].
+        /// A \[m\].
         amplitude_m: f64,
         /// w [rad/s].
         omega_rad_s: f64,
-        /// Time after which y_d is held [s].
+        /// Time after which y_d is held \[s\].
         switch_s: f64,
         /// dz_d/dt [m/s].
         climb_m_s: f64,
     },
     /// A straight line from `start` at constant `velocity`.
     Line {
-        /// X_d(0) [m].
+        /// X_d(0) \[m\].
         start: [f64; 2],
         /// X_d' [m/s].
         velocity: [f64; 2],
@@ -34,7 +34,7 @@ pub enum Trajectory {
     /// point the target holds there. Position, velocity and acceleration are continuous.
     /// Build it with [`Trajectory::waypoints`].
     Waypoints {
-        /// The points [m]; only the first `count` are used.
+        /// The points \[m\]; only the first `count` are used.
         points: [[f64; 2]; MAX_WAYPOINTS],
         /// How many points (2..=[`MAX_WAYPOINTS`]).
         count: usize,
@@ -60,7 +60,7 @@ pub enum WaypointsError {
 /// X_d and its first three time derivatives at one instant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TargetSample {
-    /// X_d [m].
+    /// X_d \[m\].
     pub p: Vector2<f64>,
     /// X_d' [m/s].
     pub v: Vector2<f64>,
@@ -94,7 +94,7 @@ impl Trajectory {
         })
     }
 
-    /// The target at trajectory time `t` [s]; times before 0 give the start point at rest.
+    /// The target at trajectory time `t` \[s\]; times before 0 give the start point at rest.
     pub fn sample(&self, t: f64) -> TargetSample {
         let zero = Vector2::zeros();
         match *self {

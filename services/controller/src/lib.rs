@@ -5,7 +5,7 @@
 //! tick), `<prefix>/health` (10 Hz). Real time: ticks on absolute CLOCK_MONOTONIC deadlines.
 //! Lockstep: answers each new state once, as soon as it arrives.
 //!
-//! The decisions are [`ControllerNode::update`]'s, with time injected (thresholds in the
+//! The decisions are [`ControllerNode`]'s `update`, with time injected (thresholds in the
 //! config's `[realtime]`):
 //! * **Rejection.** States that are not finite, not physical, stamped in the future or whose
 //!   seq goes backwards are rejected and counted ([`validate_state`]); seq is compared per

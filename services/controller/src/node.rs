@@ -28,11 +28,11 @@ pub struct Counters {
     pub solver_fallbacks: u64,
     /// Restarts of the control law (state time went back, or a new state publisher).
     pub resets: u64,
-    /// Worst lateness [ns].
+    /// Worst lateness \[ns\].
     pub worst_lateness_ns: u64,
-    /// Worst compute [ns].
+    /// Worst compute \[ns\].
     pub worst_compute_ns: u64,
-    /// Worst state age at use [ns].
+    /// Worst state age at use \[ns\].
     pub worst_input_age_ns: u64,
 }
 
@@ -41,7 +41,7 @@ pub struct Counters {
 pub struct StateLimits {
     /// |p'| above this is not physical [m/s].
     pub max_speed_m_s: f64,
-    /// A sample time more than this ahead of the receiver's clock is refused [ns].
+    /// A sample time more than this ahead of the receiver's clock is refused \[ns\].
     pub max_future_ns: u64,
 }
 

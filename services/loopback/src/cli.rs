@@ -7,6 +7,9 @@ use gecko_runtime::executor::Clocking;
 use crate::{LoopbackParams, PlantFaults, PlantOptions};
 
 /// The loopback plant process: simulates the drone on the wall for the config's duration.
+// clap shows these doc comments as --help text, where a unit in brackets ("[s]") is meant
+// literally, not as a rustdoc link.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(clap::Args, Debug, Clone)]
 pub struct PlantArgs {
     /// Scenario config (TOML).

@@ -7,7 +7,7 @@
 //! every 50 us so that the arrival of a command is measured. Lockstep: it steps only once
 //! the command that answers its last state has arrived (deterministic).
 //!
-//! The decisions are [`LoopbackNode::update`]'s, with time injected:
+//! The decisions are [`LoopbackNode`]'s `update`, with time injected:
 //! * a command older than `[realtime] stale_command_ms` (or none yet) makes the rig hold;
 //!   the event is counted, logged and flagged in the truth and health samples;
 //! * a command is followed only if it answers a state of this pass through the scenario and
@@ -54,7 +54,7 @@ pub enum LoopbackError {
     NoAnswer {
         /// The state's seq.
         seq: u64,
-        /// How long the plant waited [s].
+        /// How long the plant waited \[s\].
         waited_s: u64,
     },
 }
@@ -89,10 +89,10 @@ pub struct PlantReport {
 /// Test-only faults of the plant process (hidden `gecko plant --fault-...` flags).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct PlantFaults {
-    /// Each state sample is published this long after it was measured and stamped [ns]
+    /// Each state sample is published this long after it was measured and stamped \[ns\]
     /// (0: no delay): latency added on the state stream. The physics does not wait for it.
     pub state_delay_ns: u64,
-    /// The delay applies to the states from this simulated time on [s].
+    /// The delay applies to the states from this simulated time on \[s\].
     pub state_delay_from_s: f64,
 }
 
@@ -114,7 +114,7 @@ pub struct LoopbackParams {
     pub plant: PlantParams,
     /// The initial state.
     pub initial: PlantState,
-    /// Simulated duration [s].
+    /// Simulated duration \[s\].
     pub duration_s: f64,
     /// Watchdog thresholds and scheduling.
     pub realtime: RealtimeParams,

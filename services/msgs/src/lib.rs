@@ -18,21 +18,21 @@ use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 pub struct StateSample {
     /// Sequence number, +1 per plant step.
     pub seq: u64,
-    /// Sample time on CLOCK_MONOTONIC [ns].
+    /// Sample time on CLOCK_MONOTONIC \[ns\].
     pub stamp_ns: u64,
-    /// The plant's simulated time of this state [s] (k dt; the trajectory's clock).
+    /// The plant's simulated time of this state \[s\] (k dt; the trajectory's clock).
     pub sim_time_s: f64,
-    /// y [m].
+    /// y \[m\].
     pub y: f64,
-    /// z [m].
+    /// z \[m\].
     pub z: f64,
     /// dy/dt [m/s].
     pub y_dot: f64,
     /// dz/dt [m/s].
     pub z_dot: f64,
-    /// beta [rad].
+    /// beta \[rad\].
     pub beta: f64,
-    /// gamma [rad].
+    /// gamma \[rad\].
     pub gamma: f64,
     /// d beta/dt [rad/s].
     pub beta_dot: f64,
@@ -59,13 +59,13 @@ pub struct CommandSample {
     pub seq: u64,
     /// The seq of the state it answers.
     pub state_seq: u64,
-    /// That state's sample time [ns].
+    /// That state's sample time \[ns\].
     pub state_stamp_ns: u64,
-    /// When this command was published [ns].
+    /// When this command was published \[ns\].
     pub publish_ns: u64,
-    /// How late the tick that made it started, from its deadline [ns] (0 in lockstep).
+    /// How late the tick that made it started, from its deadline \[ns\] (0 in lockstep).
     pub tick_lateness_ns: u64,
-    /// f [N].
+    /// f \[N\].
     pub thrust_n: f64,
     /// tau^b [N m].
     pub torque_nm: [f64; 3],
@@ -77,13 +77,13 @@ pub struct CommandSample {
     pub accel: f64,
     /// The nominal virtual inputs and acceleration.
     pub nominal: [f64; 3],
-    /// The controller's belief of h_obst (nearest) [m^2] and h_slip [N].
+    /// The controller's belief of h_obst (nearest) [m^2] and h_slip \[N\].
     pub h_obst: f64,
     /// See `h_obst`.
     pub h_slip: f64,
     /// Joint QP slack.
     pub slack: f64,
-    /// The point the tracking law followed [y, z] [m] (the target or the planner's reference).
+    /// The point the tracking law followed [y, z] \[m\] (the target or the planner's reference).
     pub reference_m: [f64; 2],
     /// `gecko_control::FilterStatus` as u8.
     pub filter_status: u8,
@@ -102,13 +102,13 @@ pub struct TruthSample {
     pub seq: u64,
     /// The seq of the command applied over the step (u64::MAX: the plant's own hold).
     pub command_seq: u64,
-    /// When the plant first saw that command [ns] (0 if it was seen on an earlier step).
+    /// When the plant first saw that command \[ns\] (0 if it was seen on an earlier step).
     pub command_received_ns: u64,
-    /// The applied thrust [N] and body torque [N m].
+    /// The applied thrust \[N\] and body torque [N m].
     pub thrust_n: f64,
     /// See `thrust_n`.
     pub torque_nm: [f64; 3],
-    /// lambda1 [N], lambda2 [N], mu lambda2 - |lambda1| [N].
+    /// lambda1 \[N\], lambda2 \[N\], mu lambda2 - |lambda1| \[N\].
     pub lambda1: f64,
     /// See `lambda1`.
     pub lambda2: f64,
@@ -116,7 +116,7 @@ pub struct TruthSample {
     pub h_slip: f64,
     /// The true h_obst of the nearest obstacle [m^2].
     pub h_obst: f64,
-    /// Total sideways slide [m].
+    /// Total sideways slide \[m\].
     pub slide_distance_m: f64,
     /// The true sideways slide speed [m/s].
     pub slide_speed_m_s: f64,
@@ -167,7 +167,7 @@ pub struct HealthSample {
     pub _pad: [u8; 2],
     /// The process id.
     pub pid: u32,
-    /// Sample time [ns].
+    /// Sample time \[ns\].
     pub stamp_ns: u64,
     /// Loop iterations so far.
     pub ticks: u64,
@@ -181,11 +181,11 @@ pub struct HealthSample {
     pub failsafe_ticks: u64,
     /// Input samples rejected (non-finite, seq backwards, ...).
     pub rejected: u64,
-    /// Worst tick lateness since start [ns].
+    /// Worst tick lateness since start \[ns\].
     pub worst_lateness_ns: u64,
-    /// Worst compute time since start [ns].
+    /// Worst compute time since start \[ns\].
     pub worst_compute_ns: u64,
-    /// Worst input age seen since start [ns].
+    /// Worst input age seen since start \[ns\].
     pub worst_input_age_ns: u64,
     /// The last seq published.
     pub last_seq: u64,
@@ -206,7 +206,7 @@ pub mod link_state {
 #[repr(C)]
 #[type_name("gecko::LinkSample")]
 pub struct LinkSample {
-    /// Sample time [ns].
+    /// Sample time \[ns\].
     pub stamp_ns: u64,
     /// Frames received that passed CRC (and signature, when signing is on).
     pub frames_ok: u64,
@@ -228,15 +228,15 @@ pub struct LinkSample {
     pub hold_sent: u64,
     /// Transitions into "command stale".
     pub command_stale_events: u64,
-    /// When the newest "command stale" began [ns] (0: never).
+    /// When the newest "command stale" began \[ns\] (0: never).
     pub command_stale_since_ns: u64,
     /// Transitions into [`link_state::LOST`].
     pub link_lost_events: u64,
     /// State samples published.
     pub states_published: u64,
-    /// Newest TIMESYNC round trip [ns] (0: none yet).
+    /// Newest TIMESYNC round trip \[ns\] (0: none yet).
     pub timesync_rtt_ns: u64,
-    /// Newest TIMESYNC clock offset, the autopilot's clock minus ours [ns].
+    /// Newest TIMESYNC clock offset, the autopilot's clock minus ours \[ns\].
     pub timesync_offset_ns: i64,
     /// [`link_state`].
     pub link: u8,

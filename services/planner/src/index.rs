@@ -14,7 +14,7 @@ pub struct ObstacleIndex {
     /// Start of each cell's run in `members` (cols * rows + 1 entries).
     starts: Vec<u32>,
     members: Vec<u32>,
-    /// How far beyond its radius an obstacle is bucketed [m]: queries reach this far.
+    /// How far beyond its radius an obstacle is bucketed \[m\]: queries reach this far.
     reach: f64,
 }
 
@@ -115,7 +115,7 @@ impl ObstacleIndex {
         }
     }
 
-    /// Distance from `p` to the nearest obstacle's edge [m] (< 0 inside), exact up to the
+    /// Distance from `p` to the nearest obstacle's edge \[m\] (< 0 inside), exact up to the
     /// index's reach; `reach` when no obstacle is that near.
     pub fn clearance(&self, p: [f64; 2]) -> f64 {
         self.segment_clearance(p, p)
@@ -134,7 +134,7 @@ impl ObstacleIndex {
         ok
     }
 
-    /// Least distance from the segment a-b to an obstacle's edge [m], exact up to the reach.
+    /// Least distance from the segment a-b to an obstacle's edge \[m\], exact up to the reach.
     pub fn segment_clearance(&self, a: [f64; 2], b: [f64; 2]) -> f64 {
         let lo = [a[0].min(b[0]), a[1].min(b[1])];
         let hi = [a[0].max(b[0]), a[1].max(b[1])];

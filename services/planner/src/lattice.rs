@@ -41,7 +41,7 @@ pub struct Lattice {
     h: f64,
     cols: usize,
     rows: usize,
-    /// Distance from each cell's centre to the nearest obstacle edge [m].
+    /// Distance from each cell's centre to the nearest obstacle edge \[m\].
     clear: Vec<f32>,
     /// Per cell: [`BLOCKED`], [`SOFT`] or 0.
     flags: Vec<u8>,
@@ -68,7 +68,7 @@ const NONE: u32 = u32::MAX;
 const BLOCKED: u8 = 1;
 /// A cell inside the wanted clearance.
 const SOFT: u8 = 2;
-/// Around the start, margin cells no closer than the start may be crossed [m].
+/// Around the start, margin cells no closer than the start may be crossed \[m\].
 const START_RELIEF_M: f64 = 0.25;
 
 /// Marks a computed entry of [`Lattice::moves`].
@@ -187,7 +187,7 @@ impl Lattice {
         ]
     }
 
-    /// The cell's side [m].
+    /// The cell's side \[m\].
     pub fn cell_m(&self) -> f64 {
         self.h
     }

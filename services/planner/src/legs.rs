@@ -33,7 +33,7 @@ pub(super) fn leg_dwell(g: &Geometry<'_>, legs: &[Leg], i: usize) -> f64 {
     }
 }
 
-/// A corner that turns this much [rad] or more is taken at rest.
+/// A corner that turns this much \[rad\] or more is taken at rest.
 pub(super) const STOP_TURN_RAD: f64 = 45.0 * std::f64::consts::PI / 180.0;
 
 /// The legs' speed profiles: at rest at the ends and at reversals, through the other corners

@@ -79,13 +79,13 @@ pub struct Plan {
     /// The reference follows the target at the target's own time from the join on (false:
     /// the target cannot be tracked in time, the legs go to the goal as fast as they can).
     pub on_time: bool,
-    /// When the reference is at the goal and stays (trajectory clock) [s].
+    /// When the reference is at the goal and stays (trajectory clock) \[s\].
     pub arrival_s: f64,
     /// Straight legs in the plan.
     pub legs: usize,
     /// Reversals (forwards up <-> backwards down) in the plan.
     pub cusps: usize,
-    /// Length of the legs [m].
+    /// Length of the legs \[m\].
     pub length_m: f64,
     /// The legs' corners [y, z], from the departure to the join (empty: the target alone).
     pub path: Vec<[f64; 2]>,
@@ -101,19 +101,19 @@ impl Plan {
 /// Where and when a plan starts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Start {
-    /// The drone's position [y, z] [m].
+    /// The drone's position [y, z] \[m\].
     pub position: [f64; 2],
-    /// Trajectory time [s] (the run's time less the start-up press).
+    /// Trajectory time \[s\] (the run's time less the start-up press).
     pub t: f64,
 }
 
-/// The target is on the drone when it is this near [m].
+/// The target is on the drone when it is this near \[m\].
 const ON_TARGET_M: f64 = 0.05;
-/// The target is checked every this [s].
+/// The target is checked every this \[s\].
 const SAMPLE_S: f64 = 0.05;
 /// The target's speed may use this fraction of the filter's speed limit.
 const SPEED_FRACTION: f64 = 0.9;
-/// The lattice covers the start, the goal and the target between, and this much around [m].
+/// The lattice covers the start, the goal and the target between, and this much around \[m\].
 const PAD_M: f64 = 1.0;
 /// A leg replaces at most this many lattice steps (so the shortening's cost does not grow
 /// with the square of the path).
@@ -303,7 +303,7 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
     }
 }
 
-/// Lead times tried before the first unfollowable point [s] (the last: from the start).
+/// Lead times tried before the first unfollowable point \[s\] (the last: from the start).
 const LEADS_S: [f64; 3] = [1.5, 4.0, f64::INFINITY];
 
 /// What every departure's search shares.
@@ -455,7 +455,7 @@ fn candidate(
     })
 }
 
-/// Length of the straight, vertical last leg into a goal the legs drive to [m]: the drone's
+/// Length of the straight, vertical last leg into a goal the legs drive to \[m\]: the drone's
 /// sideways error settles along it (a goal beside the drone cannot be driven to directly).
 const APPROACH_M: f64 = 0.4;
 

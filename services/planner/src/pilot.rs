@@ -106,7 +106,7 @@ pub enum PilotError {
 
 /// Speed below which the drone counts as at rest [m/s].
 const AT_REST_M_S: f64 = 0.02;
-/// Near the goal or the reference within this, the drone is where it should be [m].
+/// Near the goal or the reference within this, the drone is where it should be \[m\].
 const NEAR_M: f64 = 0.05;
 
 /// The controller, following the planner's reference when `[planner] enabled`.
@@ -199,7 +199,7 @@ impl Pilot {
         self.goal
     }
 
-    /// The goal time (trajectory clock) [s].
+    /// The goal time (trajectory clock) \[s\].
     pub fn goal_time_s(&self) -> f64 {
         self.goal_time_s
     }
@@ -209,7 +209,7 @@ impl Pilot {
         self.controller.hold_command(x)
     }
 
-    /// One tick at run time `t` [s] from the measured state.
+    /// One tick at run time `t` \[s\] from the measured state.
     pub fn step(&mut self, t: f64, x: &WallState) -> Command {
         self.tick += 1;
         let dt = self.controller.params().dt_s;

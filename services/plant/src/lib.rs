@@ -36,7 +36,7 @@ pub struct PlantParams {
     pub mu_static: f64,
     /// Kinetic friction coefficient mu_k while sliding.
     pub mu_kinetic: f64,
-    /// Step [s].
+    /// Step \[s\].
     pub dt_s: f64,
     /// RK4 substeps per step.
     pub substeps: u32,
@@ -59,13 +59,13 @@ impl PlantParams {
 /// The plant's full state.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PlantState {
-    /// y [m].
+    /// y \[m\].
     pub y: f64,
-    /// z [m].
+    /// z \[m\].
     pub z: f64,
-    /// beta [rad].
+    /// beta \[rad\].
     pub beta: f64,
-    /// gamma [rad].
+    /// gamma \[rad\].
     pub gamma: f64,
     /// V [m/s], speed along the heading.
     pub speed: f64,
@@ -113,15 +113,15 @@ impl PlantState {
 /// command held over it.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Truth {
-    /// lambda1 [N]: the sideways force the wheels must supply to grip.
+    /// lambda1 \[N\]: the sideways force the wheels must supply to grip.
     pub lambda1: f64,
-    /// lambda2 [N]: the wall's normal force, f sin g.
+    /// lambda2 \[N\]: the wall's normal force, f sin g.
     pub lambda2: f64,
-    /// mu lambda2 - |lambda1| [N]: the true slip barrier.
+    /// mu lambda2 - |lambda1| \[N\]: the true slip barrier.
     pub h_slip: f64,
     /// The wheels slid sideways during this step.
     pub slipping: bool,
-    /// Total sideways slide so far [m].
+    /// Total sideways slide so far \[m\].
     pub slide_distance_m: f64,
     /// lambda2 < 0: the drone left the wall. The run must stop.
     pub detached: bool,
@@ -273,7 +273,7 @@ impl Plant {
         (out, h / 6.0 * (d1 + 2.0 * d2 + 2.0 * d3 + d4))
     }
 
-    /// Advances one step of `dt_s` with thrust `thrust` [N] and body torque `torque` [N m] held.
+    /// Advances one step of `dt_s` with thrust `thrust` \[N\] and body torque `torque` [N m] held.
     /// Returns the truth at the state where the step began. After `detached` or `non_finite`
     /// the plant no longer moves.
     pub fn step(&mut self, thrust: f64, torque: [f64; 3]) -> Truth {

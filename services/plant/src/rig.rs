@@ -17,7 +17,7 @@ use crate::{Plant, PlantParams, PlantState};
 /// A command for the rig to apply over one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Follow {
-    /// Thrust [N].
+    /// Thrust \[N\].
     pub thrust_n: f64,
     /// Body torque [N m].
     pub torque_nm: [f64; 3],
@@ -26,7 +26,7 @@ pub struct Follow {
     /// Tells one command from the next: the truth reports `received_ns` only on the first
     /// step a command is applied.
     pub id: u64,
-    /// When the process first saw the command [ns].
+    /// When the process first saw the command \[ns\].
     pub received_ns: u64,
 }
 

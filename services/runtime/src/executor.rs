@@ -37,20 +37,20 @@ pub enum Clocking {
 pub struct Schedule {
     /// Real time or lockstep.
     pub clocking: Clocking,
-    /// The update period in real time [ns].
+    /// The update period in real time \[ns\].
     pub period_ns: u64,
-    /// Real time: read the inputs this often between updates [ns] (0: only at the update).
+    /// Real time: read the inputs this often between updates \[ns\] (0: only at the update).
     pub poll_ns: u64,
-    /// Lockstep: sleep this long when the node waits [ns].
+    /// Lockstep: sleep this long when the node waits \[ns\].
     pub idle_ns: u64,
 }
 
 /// The time of one update.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Tick {
-    /// Now on CLOCK_MONOTONIC [ns].
+    /// Now on CLOCK_MONOTONIC \[ns\].
     pub now_ns: u64,
-    /// How late the update started after its deadline [ns] (0 in lockstep).
+    /// How late the update started after its deadline \[ns\] (0 in lockstep).
     pub lateness_ns: u64,
 }
 
@@ -81,7 +81,7 @@ pub trait Node {
     ) -> Result<Step<Self::Outputs>, Self::Error>;
     /// The outputs sent when the loop ends (a last health sample), if any.
     fn finish(&mut self, now_ns: u64) -> Option<Self::Outputs>;
-    /// How long the update that just published took, from reading its inputs [ns]: for a
+    /// How long the update that just published took, from reading its inputs \[ns\]: for a
     /// node that watches its compute budget. Called before its outputs are written.
     fn computed(&mut self, _compute_ns: u64) {}
 }

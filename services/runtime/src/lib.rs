@@ -26,7 +26,7 @@ pub use ports::{
     Publisher, Received, Subscriber, Topic, MAX_BUFFER,
 };
 
-/// Now on CLOCK_MONOTONIC [ns].
+/// Now on CLOCK_MONOTONIC \[ns\].
 pub fn now_ns() -> u64 {
     match nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC) {
         Ok(ts) => (ts.tv_sec() as u64)

@@ -244,7 +244,7 @@ pub struct Received<P> {
     pub payload: P,
     /// The publisher's id (a restarted process is a new publisher).
     pub origin: u128,
-    /// When this process took it from the port [ns].
+    /// When this process took it from the port \[ns\].
     pub received_ns: u64,
 }
 

@@ -37,7 +37,7 @@ pub enum PreflightError {
     ShmFull {
         /// The directory.
         dir: String,
-        /// What was asked [MiB].
+        /// What was asked \[MiB\].
         need_mib: usize,
         /// The I/O error.
         why: std::io::Error,

@@ -44,7 +44,7 @@ use gecko_mavlink::SetupError;
 use gecko_runtime::executor::{self, Clocking, LoopFaults, Ports, Schedule};
 use gecko_runtime::{now_ns, PortError};
 
-/// How often the link is read between steps [ns].
+/// How often the link is read between steps \[ns\].
 pub const POLL_NS: u64 = 50_000;
 
 /// Why the sim-autopilot stopped with an error.
@@ -53,7 +53,7 @@ pub enum AutopilotError {
     /// The config cannot run in HIL.
     #[error("{0}")]
     Config(String),
-    /// No [mavlink] table, or a bad key file.
+    /// No \[mavlink\] table, or a bad key file.
     #[error(transparent)]
     Setup(#[from] SetupError),
     /// The link could not be opened.
@@ -71,7 +71,7 @@ pub enum AutopilotError {
     /// No valid offboard command came within [`WAIT_FOR_OFFBOARD_NS`] of the start.
     #[error("no valid SET_ACTUATOR_CONTROL_TARGET within {waited_s} s on {link}")]
     NoOffboard {
-        /// How long it waited [s].
+        /// How long it waited \[s\].
         waited_s: u64,
         /// The link it listened on.
         link: String,
@@ -95,13 +95,13 @@ pub struct Settings {
     pub link: LinkAddress,
     /// The signing key, if signing is configured.
     pub key: Option<[u8; 32]>,
-    /// The step [ms] (MAVLink's `time_boot_ms` counts whole milliseconds).
+    /// The step \[ms\] (MAVLink's `time_boot_ms` counts whole milliseconds).
     pub dt_ms: u64,
     /// A state pair is sent every this many steps (`mavlink.state_rate_hz`).
     pub state_every: u64,
     /// Plant steps of the scenario.
     pub steps: u64,
-    /// The step [ns].
+    /// The step \[ns\].
     pub period_ns: u64,
 }
 

@@ -1,5 +1,9 @@
 //! `gecko-sim-autopilot`: the simulated flight controller of a HIL run (see the library).
 
+// clap shows these doc comments as --help text, where a unit in brackets ("[s]") is meant
+// literally, not as a rustdoc link.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 use std::path::PathBuf;
 
 use anyhow::Result;

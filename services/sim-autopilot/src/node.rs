@@ -27,10 +27,10 @@ use mavlink::dialects::common::MavMessage;
 
 use crate::{AutopilotError, AutopilotReport, Percentiles, Settings};
 
-/// How long the autopilot waits for the first offboard command before it gives up [ns].
+/// How long the autopilot waits for the first offboard command before it gives up \[ns\].
 pub const WAIT_FOR_OFFBOARD_NS: u64 = 30_000_000_000;
 
-/// The heartbeat's period [ns] (MAVLink's 1 Hz).
+/// The heartbeat's period \[ns\] (MAVLink's 1 Hz).
 pub const HEARTBEAT_PERIOD_NS: u64 = 1_000_000_000;
 
 /// The send times of recent states, by step, to measure the answers.
@@ -48,7 +48,7 @@ const DETECTIONS_RESERVED: usize = 64;
 pub struct Arrived {
     /// The frame.
     pub frame: Frame,
-    /// When the ports took it from the link [ns].
+    /// When the ports took it from the link \[ns\].
     pub received_ns: u64,
 }
 
@@ -57,7 +57,7 @@ pub struct Arrived {
 pub struct StateSent {
     /// The autopilot step whose state it was.
     pub step: u64,
-    /// When the pair had left [ns].
+    /// When the pair had left \[ns\].
     pub sent_ns: u64,
 }
 

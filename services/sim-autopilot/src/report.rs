@@ -7,7 +7,7 @@ use hdrhistogram::Histogram;
 
 use crate::AutopilotError;
 
-/// Latency percentiles [us].
+/// Latency percentiles \[us\].
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct Percentiles {
     /// Samples.
@@ -48,7 +48,7 @@ pub struct AutopilotReport {
     pub hold_steps: u64,
     /// Transitions into the offboard-loss failsafe.
     pub offboard_loss_events: u64,
-    /// When each failsafe began, and how long after the last valid command [ms].
+    /// When each failsafe began, and how long after the last valid command \[ms\].
     pub offboard_loss_detect_ms: Vec<f64>,
     /// Valid #139 received.
     pub commands: u64,

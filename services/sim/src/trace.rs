@@ -12,11 +12,11 @@ use gecko_plant::{PlantState, Truth};
 /// One tick: the plant's true state at its start, the command, the plant's truth.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TraceRow {
-    /// t [s].
+    /// t \[s\].
     pub t: f64,
     /// The true state at t.
     pub state: PlantState,
-    /// y_d, z_d [m].
+    /// y_d, z_d \[m\].
     pub target: [f64; 2],
     /// The command computed at t.
     pub cmd: Command,
@@ -35,7 +35,7 @@ pub fn target_at(scenario: &Scenario, t: f64) -> [f64; 2] {
     [s.p.x, s.p.y]
 }
 
-/// The goal (the target at `sim.duration_s`) and its time on the trajectory's clock [s].
+/// The goal (the target at `sim.duration_s`) and its time on the trajectory's clock \[s\].
 pub fn goal_of(scenario: &Scenario) -> ([f64; 2], f64) {
     let t = scenario.goal_time_s();
     let s = scenario.controller.trajectory.sample(t);
@@ -44,7 +44,7 @@ pub fn goal_of(scenario: &Scenario) -> ([f64; 2], f64) {
 
 /// At rest below this speed [m/s] (stalls).
 const AT_REST_M_S: f64 = 0.02;
-/// Within this of its reference the drone is where it was told to be [m].
+/// Within this of its reference the drone is where it was told to be \[m\].
 const ON_REFERENCE_M: f64 = 0.05;
 
 impl TraceRow {
@@ -72,7 +72,7 @@ impl TraceRow {
         }
     }
 
-    /// |p - p_d| [m].
+    /// |p - p_d| \[m\].
     pub fn tracking_error(&self) -> f64 {
         (self.state.y - self.target[0]).hypot(self.state.z - self.target[1])
     }
@@ -146,7 +146,7 @@ pub fn status_name(s: FilterStatus) -> &'static str {
 /// `summary.json`: exactly these keys. Barrier figures are the plant's truth.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
-    /// Simulated time covered [s].
+    /// Simulated time covered \[s\].
     pub duration_s: f64,
     /// Ticks run.
     pub ticks: u64,
@@ -154,11 +154,11 @@ pub struct Summary {
     pub filter: String,
     /// min over the run of the nearest obstacle's h_obst [m^2] (null without obstacles).
     pub min_h_obst: f64,
-    /// min of mu lambda2 - |lambda1| [N].
+    /// min of mu lambda2 - |lambda1| \[N\].
     pub min_h_slip: f64,
     /// max of |lambda1| / (mu lambda2).
     pub max_slip_ratio: f64,
-    /// Total sideways slide [m].
+    /// Total sideways slide \[m\].
     pub slip_distance_m: f64,
     /// The drone left the wall.
     pub detached: bool,
@@ -166,11 +166,11 @@ pub struct Summary {
     pub diverged: bool,
     /// When, or null.
     pub diverged_at_s: Option<f64>,
-    /// |p - p_d| at the end [m].
+    /// |p - p_d| at the end \[m\].
     pub final_tracking_error_m: f64,
-    /// RMS of |p - p_d| over the run [m].
+    /// RMS of |p - p_d| over the run \[m\].
     pub rms_tracking_error_m: f64,
-    /// max f [N].
+    /// max f \[N\].
     pub peak_thrust_n: f64,
     /// max |tau^b_k| [N m].
     pub peak_torque_nm: f64,
@@ -183,9 +183,9 @@ pub struct Summary {
     /// At the end of the run the drone is within `sim.goal_tolerance_m` of the goal (the
     /// target at `sim.duration_s`).
     pub goal_reached: bool,
-    /// From when on the drone stayed within the tolerance of the goal [s] (null: not reached).
+    /// From when on the drone stayed within the tolerance of the goal \[s\] (null: not reached).
     pub time_to_goal_s: Option<f64>,
-    /// Distance to the goal at the end [m].
+    /// Distance to the goal at the end \[m\].
     pub final_goal_distance_m: f64,
     /// The planner found a collision-free, grip-feasible path from the start to the goal.
     pub reachable: bool,
@@ -195,7 +195,7 @@ pub struct Summary {
     /// detours (false: the target leaves the grip cone or the speed limit, or a detour cannot
     /// catch it up; the reference then drives to the goal as fast as it can).
     pub target_on_time: bool,
-    /// When the first plan's reference is at the goal and stays, run time [s]: legs at the
+    /// When the first plan's reference is at the goal and stays, run time \[s\]: legs at the
     /// planner's speed with its corners and reversals (the drone cannot be faster than the
     /// plan by much).
     pub planned_arrival_s: f64,
@@ -203,7 +203,7 @@ pub struct Summary {
     /// limit (false: reachable, but not in the time the run has).
     pub reachable_in_time: bool,
     /// Longest time at rest (below 2 cm/s), away from the goal and from the reference, after
-    /// the start-up press [s].
+    /// the start-up press \[s\].
     pub longest_stall_s: f64,
     /// Re-plans after stalls (in-process runs; 0 for the processes, whose controller logs them).
     pub replans: u64,

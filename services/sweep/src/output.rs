@@ -208,7 +208,7 @@ pub struct Report {
     pub ranges: Option<PathBuf>,
     /// Worker threads.
     pub threads: usize,
-    /// Wall time [s].
+    /// Wall time \[s\].
     pub elapsed_s: f64,
     /// The sweep's goal figure: reached / reachable.
     pub reached_of_reachable: ReachedOfReachable,
@@ -226,13 +226,13 @@ pub struct Report {
     pub unreachable_kept_safe: usize,
     /// The planner's reasons for the unreachable scenarios, with their counts.
     pub unreachable_reasons: std::collections::BTreeMap<String, usize>,
-    /// The longest stall of any run (at rest away from the goal and the reference) [s].
+    /// The longest stall of any run (at rest away from the goal and the reference) \[s\].
     pub max_stall_s: f64,
     /// The worst case of each failure that occurred.
     pub worst: std::collections::BTreeMap<&'static str, Worst>,
     /// The range of min h_obst over all runs [m^2].
     pub min_h_obst_m2: f64,
-    /// The largest slide [m].
+    /// The largest slide \[m\].
     pub max_slide_m: f64,
     /// Every scenario with a safety failure: (seed, class), in sweep order.
     pub safety_failures: Vec<(u64, Class)>,

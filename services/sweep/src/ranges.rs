@@ -19,7 +19,7 @@ pub type RangesError = gecko_config::ConfigError;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Ranges {
-    /// Simulated time per scenario [s].
+    /// Simulated time per scenario \[s\].
     pub duration_s: f64,
     /// Obstacles.
     pub obstacles: ObstacleRanges,
@@ -41,7 +41,7 @@ pub struct Ranges {
 pub struct ObstacleRanges {
     /// Obstacles per scenario.
     pub count: [u32; 2],
-    /// Radius [m].
+    /// Radius \[m\].
     pub radius_m: [f64; 2],
     /// Probability of a centre on the target's final point.
     pub goal_probability: f64,
@@ -49,15 +49,15 @@ pub struct ObstacleRanges {
     pub ahead_probability: f64,
     /// Probability of a centre on the target's path.
     pub on_path_probability: f64,
-    /// Start to the edge of a straight-ahead obstacle [m].
+    /// Start to the edge of a straight-ahead obstacle \[m\].
     pub ahead_gap_m: [f64; 2],
     /// Fraction of the target's run time at which an on-path centre is met.
     pub on_path_time: [f64; 2],
-    /// Free placement, centre y [m].
+    /// Free placement, centre y \[m\].
     pub region_y_m: [f64; 2],
-    /// Free placement, centre z [m].
+    /// Free placement, centre z \[m\].
     pub region_z_m: [f64; 2],
-    /// The least gap between the start and an obstacle's edge [m].
+    /// The least gap between the start and an obstacle's edge \[m\].
     pub start_clearance_m: f64,
 }
 
@@ -75,7 +75,7 @@ pub struct WallRanges {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerRanges {
-    /// Desired pitch [deg].
+    /// Desired pitch \[deg\].
     pub gamma_d_deg: [f64; 2],
 }
 
@@ -91,19 +91,19 @@ pub struct TargetRanges {
     pub waypoints_weight: f64,
     /// Speed [m/s] (climb rate, line speed, or peak speed).
     pub speed_m_s: [f64; 2],
-    /// The paper's A [m].
+    /// The paper's A \[m\].
     pub paper_amplitude_m: [f64; 2],
     /// The paper's w [deg/s].
     pub paper_omega_deg_s: [f64; 2],
-    /// The paper's switch time [s].
+    /// The paper's switch time \[s\].
     pub paper_switch_s: [f64; 2],
-    /// Line direction, as a heading [deg].
+    /// Line direction, as a heading \[deg\].
     pub line_angle_deg: [f64; 2],
     /// Waypoints after the start.
     pub waypoint_count: [u32; 2],
-    /// Segment length [m].
+    /// Segment length \[m\].
     pub waypoint_step_m: [f64; 2],
-    /// Segment direction, as a heading [deg].
+    /// Segment direction, as a heading \[deg\].
     pub waypoint_angle_deg: [f64; 2],
 }
 
@@ -111,9 +111,9 @@ pub struct TargetRanges {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitialRanges {
-    /// Initial heading [deg].
+    /// Initial heading \[deg\].
     pub heading_deg: [f64; 2],
-    /// Initial pitch [deg].
+    /// Initial pitch \[deg\].
     pub pitch_deg: [f64; 2],
     /// Tries at a start that grips before the heading falls back to 0.
     pub max_draws: u32,
@@ -123,7 +123,7 @@ pub struct InitialRanges {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClassifyParams {
-    /// Within this of the goal at the end of a run the goal counts as reached [m]: every
+    /// Within this of the goal at the end of a run the goal counts as reached \[m\]: every
     /// scenario's `sim.goal_tolerance_m` (the base config's is overridden).
     pub goal_tolerance_m: f64,
 }

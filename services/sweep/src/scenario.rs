@@ -74,15 +74,15 @@ pub struct Drawn {
     pub mu: f64,
     /// Kinetic friction.
     pub mu_kinetic: f64,
-    /// Desired pitch [deg].
+    /// Desired pitch \[deg\].
     pub gamma_d_deg: f64,
-    /// Initial heading [deg].
+    /// Initial heading \[deg\].
     pub heading_deg: f64,
-    /// Initial pitch [deg].
+    /// Initial pitch \[deg\].
     pub pitch_deg: f64,
-    /// Least distance from the target's path to an obstacle's edge [m] (< 0: it passes through).
+    /// Least distance from the target's path to an obstacle's edge \[m\] (< 0: it passes through).
     pub path_clearance_m: f64,
-    /// Distance from the target's final point to the nearest obstacle's edge [m].
+    /// Distance from the target's final point to the nearest obstacle's edge \[m\].
     pub goal_clearance_m: f64,
 }
 
@@ -118,7 +118,7 @@ fn dist(a: Vec2, b: Vec2) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 
-/// The clearance of a point from the obstacles' edges [m] (+inf without obstacles).
+/// The clearance of a point from the obstacles' edges \[m\] (+inf without obstacles).
 pub fn clearance(obstacles: &[Obstacle], p: Vec2) -> f64 {
     obstacles
         .iter()
@@ -126,7 +126,7 @@ pub fn clearance(obstacles: &[Obstacle], p: Vec2) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The target's run time: the scenario's duration less the start-up press [s].
+/// The target's run time: the scenario's duration less the start-up press \[s\].
 fn target_time(s: &Scenario) -> f64 {
     (s.duration_s - s.controller.startup_press_s - s.controller.dt_s).max(0.0)
 }

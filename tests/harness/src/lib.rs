@@ -137,7 +137,7 @@ pub fn spawn(role: &str, config: &Path, prefix: &str, extra: &[&str]) -> Child {
         .unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// Sends `sig` to `child`; returns when [ns].
+/// Sends `sig` to `child`; returns when \[ns\].
 pub fn signal(child: &Child, sig: nix::sys::signal::Signal) -> u64 {
     let t = now_ns();
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), sig)
@@ -276,7 +276,7 @@ impl Observer {
         false
     }
 
-    /// The first command published after `t` [ns] with (or without) the failsafe flag.
+    /// The first command published after `t` \[ns\] with (or without) the failsafe flag.
     pub fn command_after(&self, t: u64, failsafe: bool) -> Option<CommandSample> {
         self.commands
             .iter()
@@ -293,7 +293,7 @@ impl Observer {
             .map(|(s, _)| s.stamp_ns)
     }
 
-    /// The first plant step after `t` [ns] that held (or followed), and when it was decided.
+    /// The first plant step after `t` \[ns\] that held (or followed), and when it was decided.
     pub fn step_after(&self, t: u64, holding: bool) -> Option<(TruthSample, u64)> {
         self.truths
             .iter()
@@ -302,7 +302,7 @@ impl Observer {
             .find(|(_, at)| *at > t)
     }
 
-    /// The controller's first failsafe command after `t` [ns] (waits up to 2 s for it).
+    /// The controller's first failsafe command after `t` \[ns\] (waits up to 2 s for it).
     pub fn failsafe_after(&mut self, t: u64, what: &str) -> CommandSample {
         self.until(Duration::from_secs(2), |o| {
             o.command_after(t, true).is_some()

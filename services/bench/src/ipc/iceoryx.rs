@@ -32,7 +32,7 @@ use super::{IpcError, COMMAND_BYTES};
 /// The iceoryx2 service type of every port here (inter-process).
 type Ice = iceoryx2::service::ipc::Service;
 
-/// The iceoryx2 sender waits this long for its subscriber to appear, and to leave [ns].
+/// The iceoryx2 sender waits this long for its subscriber to appear, and to leave \[ns\].
 const PEER_WAIT_NS: u64 = 5_000_000_000;
 /// Subscriber buffer of the iceoryx2 services, in messages (safe overflow beyond it): deep
 /// enough that a receiver preempted for a few ms queues (and shows it) rather than loses ...

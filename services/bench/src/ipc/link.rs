@@ -16,15 +16,15 @@ use gecko_runtime::now_ns;
 use super::peer::{Kind, SenderArgs};
 use super::{IpcError, IpcOptions};
 
-/// Pacing: the base period between two sends [ns] ...
+/// Pacing: the base period between two sends \[ns\] ...
 const BASE_PERIOD_NS: u64 = 50_000;
 /// ... plus this many picoseconds per payload byte (0.5 ns/B: 1 MiB every ~0.57 ms).
 const PERIOD_PS_PER_BYTE: u64 = 500;
 /// How long one receive step waits before the receiver looks at its peer and its clocks.
 pub(super) const SLICE: Duration = Duration::from_millis(20);
-/// The longest wait for the first message (process start, iceoryx2 node creation) [ns].
+/// The longest wait for the first message (process start, iceoryx2 node creation) \[ns\].
 pub(super) const FIRST_TIMEOUT_NS: u64 = 10_000_000_000;
-/// The receiver ends after this long without a message [ns].
+/// The receiver ends after this long without a message \[ns\].
 const IDLE_TIMEOUT_NS: u64 = 1_000_000_000;
 
 /// How one transport and size is measured.
@@ -36,15 +36,15 @@ pub(super) struct Plan {
     pub warmup: u64,
     /// Messages sent: warm-up and n.
     pub total: u64,
-    /// Time between two sends [ns].
+    /// Time between two sends \[ns\].
     pub period_ns: u64,
-    /// Payload of each message [bytes].
+    /// Payload of each message \[bytes\].
     pub size: usize,
     /// Where the sender runs.
     pub sender_cpu: Option<usize>,
     /// Where the receiver runs.
     pub receiver_cpu: Option<usize>,
-    /// The receiver stops (with a partial sample) this long after it started [ns].
+    /// The receiver stops (with a partial sample) this long after it started \[ns\].
     pub budget_ns: u64,
 }
 
@@ -172,7 +172,7 @@ impl Collector {
 /// What [`collect`] measured.
 #[derive(Debug)]
 pub(super) struct Collected {
-    /// One-way latencies [ns], in arrival order, warm-up dropped.
+    /// One-way latencies \[ns\], in arrival order, warm-up dropped.
     pub latencies: Vec<u64>,
     /// Why the receiver stopped before the last message, if it did.
     pub partial: Option<String>,

@@ -88,11 +88,11 @@ use link::{on_thread, Collected, Plan};
 use peer::Launcher;
 pub use peer::{peer, SenderArgs};
 
-/// The command-sized payload [bytes].
+/// The command-sized payload \[bytes\].
 const COMMAND_BYTES: usize = std::mem::size_of::<CommandSample>();
 /// The header of a byte payload: stamp (0..8) and sequence number (8..16), little endian.
 const HEADER_BYTES: usize = 16;
-/// The largest payload of the size sweep [bytes].
+/// The largest payload of the size sweep \[bytes\].
 const MAX_SIZE: usize = 64 << 20;
 /// The largest payload sent over UDP; above it the sweep uses a Unix stream.
 const UDP_MAX: usize = 65_000;
@@ -114,9 +114,9 @@ pub struct Sample {
     /// The transport, e.g. `iceoryx2 (polling)`, or transport and size for the sweep, e.g.
     /// `iceoryx2 (polling) 65536 B`.
     pub name: String,
-    /// The payload of each message [bytes].
+    /// The payload of each message \[bytes\].
     pub payload_bytes: usize,
-    /// One-way latencies [ns], in arrival order, warm-up dropped.
+    /// One-way latencies \[ns\], in arrival order, warm-up dropped.
     pub latencies_ns: Vec<u64>,
     /// Why the measurement stopped before its last message (it timed out), or None if it ran
     /// to the end. A partial sample holds the latencies measured until then.
@@ -128,7 +128,7 @@ pub struct Sample {
 pub struct IpcOptions {
     /// Messages per transport and size (after the warm-up).
     pub n: usize,
-    /// Payload sizes of the sweep [bytes], each at least 16 (the header) and at most 64 MiB.
+    /// Payload sizes of the sweep \[bytes\], each at least 16 (the header) and at most 64 MiB.
     pub sizes: Vec<usize>,
     /// Pin (sender CPU, receiver CPU), or leave both to the scheduler.
     pub pin: Option<(usize, usize)>,

@@ -46,6 +46,8 @@ pub(super) enum Kind {
 
 /// The sending process's arguments: `gecko bench-peer ipc --kind K --size B --total N
 /// --period-ns T [--cpu C] --target X`, written by the receiving side of `gecko bench ipc`.
+// clap shows these doc comments as help text: "[ns]" is meant literally.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct SenderArgs {
     /// What to send over.

@@ -18,9 +18,9 @@ use super::link::{
 use super::peer::{from_peer, Kind, Launcher, SenderArgs};
 use super::IpcError;
 
-/// The UDP receiver's SO_RCVBUF request [bytes].
+/// The UDP receiver's SO_RCVBUF request \[bytes\].
 const UDP_RCVBUF: usize = 4 << 20;
-/// The length prefix of a Unix stream message [bytes].
+/// The length prefix of a Unix stream message \[bytes\].
 const LEN_BYTES: usize = 8;
 /// A socket sender gives up on a send blocked this long.
 const WRITE_TIMEOUT: Duration = Duration::from_secs(5);
