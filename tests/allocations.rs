@@ -274,7 +274,7 @@ fn controller_and_plant_node_updates_allocate_nothing() {
     let (mut plant_in, mut controller_in) =
         (LoopbackInputs::default(), ControllerInputs::default());
     let mut now = 1_000_000_000u64;
-    let mut state = plant.start(now).state;
+    let mut state = plant.start(now).and_then(|o| o.state);
     let (mut counted_allocs, mut steps) = (0u64, 0u64);
     while let Some(st) = state.take() {
         now += 1_000_000;

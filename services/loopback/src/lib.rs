@@ -183,18 +183,6 @@ impl LoopbackNode {
         })
     }
 
-    /// The initial state, stamped `now_ns`: sent once before the loop.
-    pub fn start(&mut self, now_ns: u64) -> LoopbackOutputs {
-        self.pass_start_ns = now_ns;
-        self.state_stamp_ns = now_ns;
-        self.waiting_since_ns = now_ns;
-        self.next_health_ns = now_ns;
-        LoopbackOutputs {
-            state: Some(self.rig.state_sample(0.0, now_ns)),
-            ..Default::default()
-        }
-    }
-
     /// What it counted so far.
     pub fn report(&self) -> PlantReport {
         PlantReport {
@@ -251,6 +239,18 @@ impl Node for LoopbackNode {
     type Inputs = LoopbackInputs;
     type Outputs = LoopbackOutputs;
     type Error = LoopbackError;
+
+    /// The initial state, stamped `now_ns`.
+    fn start(&mut self, now_ns: u64) -> Option<LoopbackOutputs> {
+        self.pass_start_ns = now_ns;
+        self.state_stamp_ns = now_ns;
+        self.waiting_since_ns = now_ns;
+        self.next_health_ns = now_ns;
+        Some(LoopbackOutputs {
+            state: Some(self.rig.state_sample(0.0, now_ns)),
+            ..Default::default()
+        })
+    }
 
     fn update(
         &mut self,
@@ -501,9 +501,6 @@ pub fn run_with(
             "test fault: state samples are published late"
         );
     }
-    let now = now_ns();
-    let first = node.start(now);
-    ports.write(now, &first)?;
     let schedule = Schedule {
         clocking,
         period_ns,

@@ -15,8 +15,9 @@
 //!   tight loop; the node answers [`Step::Wait`] until the input it waits for has come (the
 //!   state it answers, the command for its last state), so a run is deterministic.
 //!
-//! Both end on SIGTERM/SIGINT ([`Ports::interrupted`]), on the node's [`Step::Last`], or on
-//! an error. systemd is told READY once the loop starts, pinged from every update (when it
+//! Before the first update the node's [`Node::start`] outputs are written (a plant's initial
+//! state). The loop ends on SIGTERM/SIGINT ([`Ports::interrupted`]), on the node's [`Step::Last`], or
+//! on an error. systemd is told READY once the loop starts, pinged from every update (when it
 //! asked for a watchdog) and told STOPPING at the end.
 
 use std::time::Duration;
@@ -79,6 +80,11 @@ pub trait Node {
         tick: Tick,
         inputs: &mut Self::Inputs,
     ) -> Result<Step<Self::Outputs>, Self::Error>;
+    /// The outputs sent once before the first update (a plant's initial state), if any;
+    /// its clocks start at `now_ns`.
+    fn start(&mut self, _now_ns: u64) -> Option<Self::Outputs> {
+        None
+    }
     /// The outputs sent when the loop ends (a last health sample), if any.
     fn finish(&mut self, now_ns: u64) -> Option<Self::Outputs>;
     /// How long the update that just published took, from reading its inputs \[ns\]: for a
@@ -127,7 +133,12 @@ pub fn run<N: Node, P: Ports<N>>(
 ) -> Result<Ended, P::Error> {
     let mut notifier = Notifier::from_env();
     notifier.ready();
-    let result = run_loop(node, ports, inputs, schedule, faults, &clock, &mut notifier);
+    let now = clock();
+    let result = match node.start(now) {
+        Some(first) => ports.write(now, &first),
+        None => Ok(()),
+    }
+    .and_then(|()| run_loop(node, ports, inputs, schedule, faults, &clock, &mut notifier));
     notifier.stopping();
     let now = clock();
     if let Some(last) = node.finish(now) {

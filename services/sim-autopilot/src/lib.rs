@@ -41,7 +41,7 @@ use gecko_config::mavlink::{LinkAddress, MavlinkParams};
 use gecko_config::Scenario;
 use gecko_mavlink::transport::LinkError;
 use gecko_mavlink::SetupError;
-use gecko_runtime::executor::{self, Clocking, LoopFaults, Ports, Schedule};
+use gecko_runtime::executor::{self, Clocking, LoopFaults, Schedule};
 use gecko_runtime::{now_ns, PortError};
 
 /// How often the link is read between steps \[ns\].
@@ -181,9 +181,6 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         "sim-autopilot running"
     );
     let mut node = AutopilotNode::new(scenario, &settings)?;
-    let now = now_ns();
-    let first = node.start(now);
-    ports.write(now, &first)?;
     let schedule = Schedule {
         clocking: Clocking::RealTime,
         period_ns: settings.period_ns,

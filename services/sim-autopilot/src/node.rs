@@ -217,17 +217,6 @@ impl AutopilotNode {
         })
     }
 
-    /// Starts the clocks at `now_ns`; the initial rig state is sent once before the loop.
-    pub fn start(&mut self, now_ns: u64) -> AutopilotOutputs {
-        self.start_ns = now_ns;
-        self.next_heartbeat_ns = now_ns;
-        self.next_health_ns = now_ns;
-        AutopilotOutputs {
-            rig_state: Some(self.rig.state_sample(0.0, now_ns)),
-            ..Default::default()
-        }
-    }
-
     /// What it counted so far, with the round-trip percentiles (the link's counters and
     /// `interrupted` are the ports' and the executor's).
     pub fn report(&self) -> AutopilotReport {
@@ -335,6 +324,17 @@ impl Node for AutopilotNode {
     type Inputs = AutopilotInputs;
     type Outputs = AutopilotOutputs;
     type Error = AutopilotError;
+
+    /// Starts the clocks at `now_ns`; the initial rig state.
+    fn start(&mut self, now_ns: u64) -> Option<AutopilotOutputs> {
+        self.start_ns = now_ns;
+        self.next_heartbeat_ns = now_ns;
+        self.next_health_ns = now_ns;
+        Some(AutopilotOutputs {
+            rig_state: Some(self.rig.state_sample(0.0, now_ns)),
+            ..Default::default()
+        })
+    }
 
     fn update(
         &mut self,

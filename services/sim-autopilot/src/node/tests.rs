@@ -34,7 +34,7 @@ impl Harness {
         let mut node = AutopilotNode::new(&scenario, &settings).unwrap_or_else(|e| panic!("{e}"));
         let first = node.start(T0);
         assert!(first
-            .rig_state
+            .and_then(|o| o.rig_state)
             .is_some_and(|s| s.seq == 0 && s.stamp_ns == T0));
         let mut hold = scenario.controller.clone();
         hold.filter.mode = gecko_control::FilterMode::None;
