@@ -34,6 +34,17 @@ struct Primitive {
     cells: Vec<(i32, i32)>,
 }
 
+impl Primitive {
+    /// Its cost, [`SOFT_FACTOR`] times more through the clearance band.
+    fn step_cost(&self, soft: bool) -> u32 {
+        if soft {
+            (f64::from(self.cost) * SOFT_FACTOR) as u32
+        } else {
+            self.cost
+        }
+    }
+}
+
 /// The grid, its clearances and the primitives of the cone.
 #[derive(Debug, Clone)]
 pub struct Lattice {
@@ -310,25 +321,23 @@ impl Lattice {
             }
             let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
             let flip = if sense == Sense::Up as usize { 1 } else { -1 };
+            // A move to `to_cell` in this sense at `step`: keep it if it is shorter.
+            let mut relax = |to_cell: usize, step: u32| {
+                let to = to_cell * 2 + sense;
+                let nd = d.saturating_add(step);
+                if nd < dist[to] {
+                    dist[to] = nd;
+                    parent[to] = node as u32;
+                    heap.push(key(nd.saturating_add(heuristic(to_cell)), to));
+                }
+            };
             if masks && !self.near(cell, start) {
                 // Away from the start the precomputed masks say which moves are free.
                 let (free, soft) = self.move_mask(node);
                 for (i, m) in self.up.iter().enumerate() {
-                    if free & (1 << i) == 0 {
-                        continue;
-                    }
-                    let step = if soft & (1 << i) != 0 {
-                        (f64::from(m.cost) * SOFT_FACTOR) as u32
-                    } else {
-                        m.cost
-                    };
-                    let to_cell = ((r + flip * m.dj) * cols + c + m.di) as usize;
-                    let to = to_cell * 2 + sense;
-                    let nd = d.saturating_add(step);
-                    if nd < dist[to] {
-                        dist[to] = nd;
-                        parent[to] = node as u32;
-                        heap.push(key(nd.saturating_add(heuristic(to_cell)), to));
+                    if free & (1 << i) != 0 {
+                        let to_cell = ((r + flip * m.dj) * cols + c + m.di) as usize;
+                        relax(to_cell, m.step_cost(soft & (1 << i) != 0));
                     }
                 }
                 continue;
@@ -347,19 +356,7 @@ impl Lattice {
                         _ => {}
                     }
                 }
-                let step = if soft {
-                    (f64::from(m.cost) * SOFT_FACTOR) as u32
-                } else {
-                    m.cost
-                };
-                let to_cell = (tr * cols + tc) as usize;
-                let to = to_cell * 2 + sense;
-                let nd = d.saturating_add(step);
-                if nd < dist[to] {
-                    dist[to] = nd;
-                    parent[to] = node as u32;
-                    heap.push(key(nd.saturating_add(heuristic(to_cell)), to));
-                }
+                relax((tr * cols + tc) as usize, m.step_cost(soft));
             }
         }
         for (d, s) in dist.iter_mut().zip(&settled) {
