@@ -228,6 +228,7 @@ fn updates_and_framing_allocate_nothing_after_start_up() {
         let tick = Tick {
             now_ns: now,
             lateness_ns: 0,
+            triggered: false,
         };
         let out = match node.update(tick, &mut inputs) {
             Ok(Step::Publish(out)) => out,
@@ -281,6 +282,7 @@ fn controller_and_plant_node_updates_allocate_nothing() {
         let tick = Tick {
             now_ns: now,
             lateness_ns: 0,
+            triggered: false,
         };
         controller_in.push(Received {
             payload: st,

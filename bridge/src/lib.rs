@@ -8,9 +8,12 @@
 //! the framing, the frames and the messages are gecko-mavlink's (shared with
 //! `gecko-sim-autopilot`, the far end of the link in HIL); this crate is the process.
 //!
-//! The bridge is event-driven, not periodic: the executor's real-time loop polls every 50 us
-//! ([`POLL_NS`]), each update takes whatever arrived (frames, commands) and the node acts on
-//! it and on its own clocks (the command slot, the heartbeat, TIMESYNC, health). The
+//! The bridge is event-driven, not periodic: the executor's state-triggered loop reads the
+//! ports every 50 us ([`POLL_NS`]), and without sleeping for `[realtime] spin_us` after a
+//! state went out until its command came; an update runs as soon as anything arrived
+//! (frames, commands), or 50 us after the last. A new command is sent at once (within the
+//! command rate), and the node keeps its own clocks (the command slot without a new
+//! command, the heartbeat, TIMESYNC, health). The
 //! decisions are [`BridgeNode`]'s, with time injected; [`BridgePorts`] hold the I/O:
 //! * **command stale** (none for `mavlink.command_timeout_ms`): the bridge sends the hold law
 //!   of [`gecko_control::Controller::hold_command`] from the newest state, counts and logs it;
@@ -43,7 +46,7 @@
 //! for m in [messages::autopilot_heartbeat(false), att, pos] {
 //!     inputs.frames.push(autopilot(m), 1_000);
 //! }
-//! let tick = Tick { now_ns: 1_000, lateness_ns: 0 };
+//! let tick = Tick { now_ns: 1_000, ..Tick::default() };
 //! let Ok(Step::Publish(out)) = node.update(tick, &mut inputs) else {
 //!     panic!("the bridge always publishes");
 //! };
@@ -150,9 +153,10 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         "bridge running"
     );
     let schedule = Schedule {
-        clocking: Clocking::RealTime,
+        clocking: Clocking::Triggered,
         period_ns: POLL_NS,
-        poll_ns: 0,
+        poll_ns: POLL_NS,
+        spin_ns: rt.spin_ns,
         idle_ns: 0,
     };
     let mut inputs = BridgeInputs::default();

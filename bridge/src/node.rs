@@ -260,6 +260,13 @@ pub struct BridgeNode {
     heartbeat_on: bool,
     timesync_ts1: i64,
     frames_dropped: u64,
+    /// When the newest state sample was published \[ns\].
+    state_published_ns: u64,
+    /// The publish time of the controller command the last slot sent (0: none).
+    sent_publish_ns: u64,
+    /// The command rate's budget: time earned for sending, at most two slots \[ns\].
+    credit_ns: u64,
+    credit_at_ns: u64,
 }
 
 impl BridgeNode {
@@ -293,6 +300,10 @@ impl BridgeNode {
             heartbeat_on: false,
             timesync_ts1: 0,
             frames_dropped: 0,
+            state_published_ns: 0,
+            sent_publish_ns: 0,
+            credit_ns: 0,
+            credit_at_ns: 0,
             m,
         })
     }
@@ -435,6 +446,7 @@ impl BridgeNode {
             gamma_dot: x.gamma_dot,
         });
         self.ls.states_published += 1;
+        self.state_published_ns = now;
     }
 
     /// The autopilot time \[us\] of the state a command answers (0 if it is too old to know).
@@ -483,14 +495,24 @@ impl BridgeNode {
         })
     }
 
-    /// The link's periodic jobs: the command slot, the heartbeat, the TIMESYNC request.
+    /// The link's jobs: the command slot, the heartbeat, the TIMESYNC request.
+    ///
+    /// A new controller command is sent the moment it arrives; without one, the slot comes
+    /// a command period after the last (the newest command again, or the hold). The rate
+    /// stays within `command_rate_hz` on average, in bursts of at most two frames (what
+    /// the serial budget was checked for, plus one).
     fn link_jobs(&mut self, now: u64, due: &mut Due, out: &mut BridgeOutputs) {
-        if now >= due.command {
+        let period = self.command_period_ns;
+        self.credit_ns = (self.credit_ns + now.saturating_sub(self.credit_at_ns)).min(2 * period);
+        self.credit_at_ns = now;
+        let new_command = self
+            .newest_cmd
+            .is_some_and(|c| c.publish_ns != self.sent_publish_ns);
+        if (now >= due.command || new_command) && self.credit_ns >= period {
             out.command = self.command_slot(now);
-            due.command += self.command_period_ns;
-            if now > due.command + self.command_period_ns {
-                due.command = now + self.command_period_ns;
-            }
+            self.sent_publish_ns = self.newest_cmd.map_or(0, |c| c.publish_ns);
+            self.credit_ns -= period;
+            due.command = now + period;
         }
         if now >= due.heartbeat {
             due.heartbeat = now + HEARTBEAT_PERIOD_NS;
@@ -584,6 +606,23 @@ impl Node for BridgeNode {
         }
         self.due = Some(due);
         Ok(Step::Publish(out))
+    }
+
+    /// A command or a frame is acted on as soon as it arrives.
+    fn triggered(&self, inputs: &BridgeInputs) -> bool {
+        !inputs.commands.is_empty() || !inputs.frames.is_empty()
+    }
+
+    /// The command that answers the newest state is expected as soon as that state is out.
+    fn expected_ns(&self, inputs: &BridgeInputs) -> Option<u64> {
+        let k = self.state_seq;
+        let answered = self.newest_cmd.is_some_and(|c| c.state_seq >= k)
+            || inputs
+                .commands
+                .as_slice()
+                .iter()
+                .any(|r| r.payload.state_seq >= k);
+        (k > 0 && !answered).then_some(self.state_published_ns)
     }
 
     /// The last health sample, STOPPING.

@@ -114,6 +114,7 @@ fn update(
     let tick = Tick {
         now_ns: now,
         lateness_ns: 0,
+        triggered: false,
     };
     match n.update(tick, inputs) {
         Ok(Step::Publish(out)) => out,
@@ -157,20 +158,21 @@ fn a_stale_command_gives_the_hold_from_the_first_slot_past_command_timeout_and_a
             }
         }
     }
-    // Slots every 1 ms from T0 + 1 ms; the command of T0 + 50 us is 19.95 ms old (fresh) at
-    // the slot of T0 + 20 ms and 20.95 ms old (stale) at the one of T0 + 21 ms.
+    // The command of T0 + 50 us goes out as it arrives, then again in a slot every 1 ms; it
+    // is 20 ms old (fresh) at the slot of T0 + 20.05 ms and 21 ms old (stale) at the one of
+    // T0 + 21.05 ms. The fresh one of T0 + 30 ms goes out as it arrives, and so on.
     assert_eq!(
-        forwarded[..20],
-        (1..=20).map(|k| k * 1000).collect::<Vec<_>>()
+        forwarded[..21],
+        (0..=20).map(|k| k * 1000 + 50).collect::<Vec<_>>()
     );
-    assert_eq!(holds, (21..30).map(|k| k * 1000).collect::<Vec<_>>());
+    assert_eq!(holds, (21..30).map(|k| k * 1000 + 50).collect::<Vec<_>>());
     assert_eq!(
-        forwarded[20..],
+        forwarded[21..],
         (30..=40).map(|k| k * 1000).collect::<Vec<_>>()
     );
     let ls = n.link_sample();
     assert_eq!(ls.command_stale_events, 1);
-    assert_eq!(ls.command_stale_since_ns, T0 + 21 * MS);
+    assert_eq!(ls.command_stale_since_ns, T0 + 21 * MS + 50 * US);
     assert_eq!(ls.hold_sent, 9);
     assert_eq!(ls.rejected, 0);
 }
@@ -293,11 +295,9 @@ fn the_link_is_lost_after_exactly_heartbeat_timeout_and_the_state_is_withheld_un
             lost_at = Some(k);
         }
         if let (Some(h), Some(l)) = (out.health, out.link) {
+            // The command of each update goes out in it (the first one too).
             let expected = if (1_501..2_500).contains(&k) {
                 (run_state::FAILSAFE, link_state::LOST)
-            } else if k == 0 {
-                // No command forwarded before the first slot.
-                (run_state::FAILSAFE, link_state::UP)
             } else {
                 (run_state::RUNNING, link_state::UP)
             };
@@ -614,4 +614,37 @@ fn the_frame_inbox_keeps_its_room_and_counts_what_it_drops() {
     b.clear();
     assert!(b.is_empty());
     assert_eq!(b.room(), FRAMES_PER_UPDATE);
+}
+
+#[test]
+fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_two() {
+    let mut n = node();
+    link_up(&mut n);
+    // A controller that publishes every 250 us, four times the 1 kHz command rate, for 100 ms.
+    let mut sent = Vec::new();
+    for k in 1..=400u64 {
+        let now = T0 + k * 250 * US;
+        if let Some(c) = step(&mut n, now, &[command(now, 1)], &[]).command {
+            assert!(!c.hold);
+            sent.push(now);
+        }
+    }
+    // Two at once (the burst), then one per millisecond: the rate, on average.
+    assert_eq!(sent[..3], [T0 + 250 * US, T0 + 500 * US, T0 + 1_250 * US]);
+    assert!(
+        (100..=102).contains(&sent.len()),
+        "{} frames in 100 ms",
+        sent.len()
+    );
+    for w in sent.windows(2).skip(2) {
+        assert_eq!(w[1] - w[0], MS);
+    }
+    // At the rate, each command leaves in the update it arrives in.
+    let mut m = node();
+    link_up(&mut m);
+    for k in 1..=100u64 {
+        let now = T0 + k * MS + (k % 3) * 20 * US;
+        let c = step(&mut m, now, &[command(now, 1)], &[]).command;
+        assert!(c.is_some_and(|c| !c.hold), "the command of {k} ms waited");
+    }
 }

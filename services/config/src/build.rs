@@ -269,5 +269,7 @@ fn realtime(r: &Section<'_>) -> Result<RealtimeParams, ConfigError> {
         sched_fifo_priority: r.int("sched_fifo_priority")?,
         cpu: r.opt_int_as("cpu")?,
         mlockall: r.bool("mlockall")?,
+        state_triggered: r.str("trigger")? == "state",
+        spin_ns: ns("spin_us", 1e3)?,
     })
 }

@@ -60,6 +60,11 @@ pub struct RealtimeParams {
     pub cpu: Option<usize>,
     /// Lock all memory (mlockall) before the loop.
     pub mlockall: bool,
+    /// The controller ticks on each new state (true) or on its own clock (false).
+    pub state_triggered: bool,
+    /// Poll without sleeping from this long before an expected input until this long after
+    /// it \[ns\] (0: never).
+    pub spin_ns: u64,
 }
 
 /// Why a config was refused.

@@ -222,6 +222,12 @@ pub const REALTIME: SectionSpec = table("realtime", false, "The processes' watch
     k("cpu", I, "", D::Absent, R::IntsFrom(0),
       "Pin the loop's thread to this CPU; none: not pinned."),
     k("mlockall", B, "", D::Bool(false), R::Any, "Lock all memory before the loop."),
+    k("trigger", T, "", D::Text("state"), R::OneOf(&["state", "clock"]),
+      "Controller: tick as soon as a new state arrives, with a period's deadline as the watchdog \
+       (\"state\"), or on its own clock, one tick per period (\"clock\")."),
+    k("spin_us", F, "us", D::Float(100.0), R::NonNegative,
+      "Poll without sleeping from this long before an expected input (the controller's next \
+       state, the plant's command) until this long after it; 0: sleep between polls."),
 ]);
 
 const P: PlannerParams = PlannerParams::DEFAULT;

@@ -33,6 +33,25 @@ impl From<Filter> for FilterMode {
     }
 }
 
+/// What a real-time controller ticks on, as chosen on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Trigger {
+    /// Each new state, as soon as it arrives (a period without one: the watchdog update).
+    State,
+    /// Its own clock, one tick per period with the newest state.
+    Clock,
+}
+
+impl Trigger {
+    /// "state" or "clock", as in the config.
+    pub fn name(self) -> &'static str {
+        match self {
+            Trigger::State => "state",
+            Trigger::Clock => "clock",
+        }
+    }
+}
+
 /// On or off, as chosen on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OnOff {
@@ -64,6 +83,10 @@ pub struct ControllerArgs {
     /// Answer each state as it arrives instead of ticking on the clock.
     #[arg(long)]
     pub lockstep: bool,
+    /// Real time: override the config's `[realtime] trigger` (tick on each new state, or on
+    /// the clock).
+    #[arg(long, value_enum)]
+    pub trigger: Option<Trigger>,
     /// Override the config's safety filter.
     #[arg(long, value_enum)]
     pub filter: Option<Filter>,
@@ -87,10 +110,13 @@ pub fn run(args: &ControllerArgs) -> anyhow::Result<crate::Counters> {
     if let Some(p) = args.planner {
         s.controller.planner.enabled = p == OnOff::On;
     }
+    if let Some(t) = args.trigger {
+        s.realtime.state_triggered = t == Trigger::State;
+    }
     let clocking = if args.lockstep {
         Clocking::Lockstep
     } else {
-        Clocking::RealTime
+        crate::real_time_clocking(&s)
     };
     let faults = crate::Faults {
         hang_after_ticks: args.fault_hang_after_ticks,

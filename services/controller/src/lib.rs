@@ -2,7 +2,11 @@
 //! filter and the planner) as a node on gecko's runtime.
 //!
 //! Inputs: `<prefix>/state` (newest sample, never blocks). Outputs: `<prefix>/command` (one per
-//! tick), `<prefix>/health` (10 Hz). Real time: ticks on absolute CLOCK_MONOTONIC deadlines.
+//! tick), `<prefix>/health` (10 Hz). Real time, state-triggered (`[realtime] trigger =
+//! "state"`, the default): answers each new state as soon as it arrives, polling for it
+//! without sleeping around the time it is expected; a period without one is the watchdog
+//! update, which publishes the failsafe hold once the state is stale. Real time, clocked
+//! (`trigger = "clock"`): ticks on absolute CLOCK_MONOTONIC deadlines with the newest state.
 //! Lockstep: answers each new state once, as soon as it arrives.
 //!
 //! The decisions are [`ControllerNode`]'s `update`, with time injected (thresholds in the
@@ -47,6 +51,18 @@ pub enum ControllerError {
     /// A node, topic or port failed.
     #[error(transparent)]
     Port(#[from] PortError),
+}
+
+/// State-triggered: how often the state port is read outside the spin window \[ns\].
+pub const POLL_NS: u64 = 50_000;
+
+/// How the controller runs in real time: `[realtime] trigger`, or its override.
+pub fn real_time_clocking(scenario: &Scenario) -> Clocking {
+    if scenario.realtime.state_triggered {
+        Clocking::Triggered
+    } else {
+        Clocking::RealTime
+    }
 }
 
 /// Test-only faults the loop can be asked to inject (hidden CLI flags).
@@ -124,7 +140,7 @@ pub fn run_with_faults(
     let rt = scenario.realtime;
     let mut node = ControllerNode::new(scenario, clocking)?;
     let mut ports = ControllerPorts::open(prefix)?;
-    if clocking == Clocking::RealTime {
+    if clocking != Clocking::Lockstep {
         let got = gecko_runtime::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
         tracing::info!(
             policy = got.policy,
@@ -141,7 +157,13 @@ pub fn run_with_faults(
     let schedule = Schedule {
         clocking,
         period_ns: (scenario.controller.dt_s * 1e9).round() as u64,
-        poll_ns: 0,
+        // State-triggered: the port is read this often outside the spin window.
+        poll_ns: if clocking == Clocking::Triggered {
+            POLL_NS
+        } else {
+            0
+        },
+        spin_ns: rt.spin_ns,
         idle_ns: 10_000,
     };
     let loop_faults = LoopFaults {

@@ -99,6 +99,7 @@ struct Latest {
     sample: StateSample,
     state: WallState,
     origin: u128,
+    received_ns: u64,
 }
 
 /// The controller's decisions.
@@ -127,7 +128,7 @@ impl ControllerNode {
     /// is awaited deterministically, in real time a tick never waits for it.
     pub fn new(scenario: &Scenario, clocking: Clocking) -> Result<Self, ControllerError> {
         let wait = match clocking {
-            Clocking::RealTime => PlanWait::Never,
+            Clocking::RealTime | Clocking::Triggered => PlanWait::Never,
             Clocking::Lockstep => PlanWait::Deterministic,
         };
         let params = scenario.controller.clone();
@@ -176,6 +177,7 @@ impl ControllerNode {
                         sample: s,
                         state: x,
                         origin: r.origin,
+                        received_ns: r.received_ns,
                     });
                 }
                 Err(why) => {
@@ -233,23 +235,35 @@ impl Node for ControllerNode {
                 "state time went back or a new state publisher: the control law starts again"
             );
         }
-        if self.clocking == Clocking::Lockstep {
-            // Answer each state once.
-            let fresh = self
-                .latest
-                .is_some_and(|l| self.last_answered.is_none_or(|a| l.sample.seq > a));
-            if !fresh {
-                return Ok(Step::Wait);
-            }
+        // Lockstep and state-triggered answer each state once; state-triggered also answers
+        // its watchdog update while the state is stale, with the failsafe.
+        let fresh = self
+            .latest
+            .is_some_and(|l| self.last_answered.is_none_or(|a| l.sample.seq > a));
+        let stale_now = self
+            .latest
+            .is_none_or(|l| now.saturating_sub(l.sample.stamp_ns) > self.rt.stale_state_ns);
+        let answer = match self.clocking {
+            Clocking::RealTime => true,
+            Clocking::Triggered => fresh || stale_now,
+            Clocking::Lockstep => fresh,
+        };
+        if !answer {
+            return Ok(Step::Wait);
         }
+        // A triggered update is as late as the state it answers waited for it.
+        let lateness_ns = match (self.clocking, self.latest) {
+            (Clocking::Triggered, Some(l)) if fresh => now.saturating_sub(l.received_ns),
+            _ => tick.lateness_ns,
+        };
         self.c.ticks += 1;
-        if tick.lateness_ns > self.rt.deadline_miss_ns {
+        if lateness_ns > self.rt.deadline_miss_ns {
             self.c.deadline_misses += 1;
             self.consecutive_misses += 1;
         } else {
             self.consecutive_misses = 0;
         }
-        self.c.worst_lateness_ns = self.c.worst_lateness_ns.max(tick.lateness_ns);
+        self.c.worst_lateness_ns = self.c.worst_lateness_ns.max(lateness_ns);
         let Some(Latest {
             sample: s,
             state: x,
@@ -261,7 +275,7 @@ impl Node for ControllerNode {
         };
         let age = now.saturating_sub(s.stamp_ns);
         self.c.worst_input_age_ns = self.c.worst_input_age_ns.max(age);
-        let state_stale = self.clocking == Clocking::RealTime && age > self.rt.stale_state_ns;
+        let state_stale = self.clocking != Clocking::Lockstep && stale_now;
         let failsafe = state_stale || self.consecutive_misses >= self.rt.failsafe_after_misses;
         self.failsafe = failsafe;
         if state_stale != self.stale {
@@ -282,13 +296,7 @@ impl Node for ControllerNode {
         self.c.solver_fallbacks += u64::from(cmd.status == FilterStatus::SolverFallback);
         self.seq += 1;
         let mut out = ControllerOutputs {
-            command: Some(command_sample(
-                self.seq,
-                &s,
-                &cmd,
-                tick.lateness_ns,
-                failsafe,
-            )),
+            command: Some(command_sample(self.seq, &s, &cmd, lateness_ns, failsafe)),
             health: None,
         };
         self.last_answered = Some(s.seq);
@@ -310,6 +318,21 @@ impl Node for ControllerNode {
             out.health = Some(self.health(now, state));
         }
         Ok(Step::Publish(out))
+    }
+
+    /// A new state (valid or not: the update decides) is answered at once.
+    fn triggered(&self, inputs: &ControllerInputs) -> bool {
+        !inputs.is_empty()
+    }
+
+    /// The next state is expected a period after the newest one arrived.
+    fn expected_ns(&self, _inputs: &ControllerInputs) -> Option<u64> {
+        match self.clocking {
+            Clocking::Triggered => self
+                .latest
+                .map(|l| l.received_ns + (self.params.dt_s * 1e9) as u64),
+            Clocking::RealTime | Clocking::Lockstep => None,
+        }
     }
 
     fn computed(&mut self, compute_ns: u64) {

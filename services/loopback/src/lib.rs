@@ -3,8 +3,9 @@
 //!
 //! Inputs: `<prefix>/command` (newest sample). Outputs: `<prefix>/state` after every step,
 //! `<prefix>/truth` for every step, `<prefix>/health` at 10 Hz. Real time: one step per
-//! period on absolute deadlines with the newest command; between steps the port is read
-//! every 50 us so that the arrival of a command is measured. Lockstep: it steps only once
+//! period on absolute deadlines with the newest command; after a step the command port is
+//! read without sleeping for `[realtime] spin_us` or until the command that answers the
+//! step's state has come, then every 50 us, so that the arrival of a command is measured. Lockstep: it steps only once
 //! the command that answers its last state has arrived (deterministic).
 //!
 //! The decisions are [`LoopbackNode`]'s `update`, with time injected:
@@ -362,6 +363,16 @@ impl Node for LoopbackNode {
             ..Default::default()
         })
     }
+
+    /// The command that answers the last state is expected as soon as that state is out, so
+    /// that its arrival is taken (and timed) the moment it comes.
+    fn expected_ns(&self, inputs: &LoopbackInputs) -> Option<u64> {
+        let k = self.rig.steps();
+        let answers = |c: &Received<CommandSample>| c.payload.state_seq == k;
+        let answered =
+            self.newest.as_ref().is_some_and(answers) || inputs.as_slice().iter().any(answers);
+        (self.clocking == Clocking::RealTime && !answered).then_some(self.state_stamp_ns)
+    }
 }
 
 /// The plant's iceoryx2 ports, with the test-only delay line in front of the state
@@ -505,6 +516,7 @@ pub fn run_with(
         clocking,
         period_ns,
         poll_ns: POLL_NS,
+        spin_ns: rt.spin_ns,
         idle_ns: 10_000,
     };
     let mut inputs = LoopbackInputs::default();

@@ -22,6 +22,8 @@ fn params(duration_s: f64) -> LoopbackParams {
             sched_fifo_priority: 0,
             cpu: None,
             mlockall: false,
+            state_triggered: true,
+            spin_ns: 100_000,
         },
     }
 }
@@ -52,6 +54,7 @@ fn tick(now_ns: u64) -> Tick {
     Tick {
         now_ns,
         lateness_ns: 0,
+        triggered: false,
     }
 }
 
@@ -207,4 +210,28 @@ fn health_is_published_at_its_period() {
         }
     }
     assert_eq!(at, vec![1, 101, 201]);
+}
+
+#[test]
+fn in_real_time_the_command_for_the_last_state_is_awaited_from_the_moment_that_state_left() {
+    let mut n = node(Clocking::RealTime, 10.0, false);
+    n.start(T0);
+    let none = LoopbackInputs::default();
+    // The initial state (seq 0) left at T0: its command is awaited from then.
+    assert_eq!(n.expected_ns(&none), Some(T0));
+    // Once it is in the inbox, nothing more is awaited.
+    let mut arrived = LoopbackInputs::default();
+    arrived.push(command(1, 0, T0 + 20_000));
+    assert_eq!(n.expected_ns(&arrived), None);
+    // A step: state 1 left at T0 + 1 ms, answered by nothing yet.
+    update(&mut n, T0 + MS, &[command(1, 0, T0 + 20_000)]);
+    assert_eq!(n.expected_ns(&none), Some(T0 + MS));
+    // A command for an older state does not end the wait.
+    let mut old = LoopbackInputs::default();
+    old.push(command(2, 0, T0 + MS + 10_000));
+    assert_eq!(n.expected_ns(&old), Some(T0 + MS));
+    // Lockstep waits in its own way: no spin.
+    let mut l = node(Clocking::Lockstep, 10.0, false);
+    l.start(T0);
+    assert_eq!(l.expected_ns(&none), None);
 }

@@ -11,9 +11,20 @@
 //!   the millisecond). Between deadlines the ports are read every `poll_ns` when that is not
 //!   0, so that arrival times are measured. A tick that overran by more than a period skips
 //!   the deadlines it missed rather than burst.
+//! * **State-triggered** ([`Clocking::Triggered`]): the node is updated as soon as
+//!   [`Node::triggered`] says that what arrived is to be answered (the controller: a new
+//!   state), and otherwise once a period after its last update, the watchdog update (the
+//!   controller's failsafe when the state is late).
 //! * **Lockstep** ([`Clocking::Lockstep`]): the ports are read and the node updated in a
 //!   tight loop; the node answers [`Step::Wait`] until the input it waits for has come (the
 //!   state it answers, the command for its last state), so a run is deterministic.
+//!
+//! How a real-time loop waits: it sleeps until the next deadline, waking every `poll_ns` to
+//! read the ports; around the time the node expects its next input ([`Node::expected_ns`]),
+//! from `spin_ns` before it until `spin_ns` after it, it reads them without sleeping. A sleep
+//! on this kind of machine ends tens of microseconds late, a read of an iceoryx2 port takes
+//! a fraction of one: the spin buys the latency with the CPU of that window, and only while
+//! an input is awaited.
 //!
 //! Before the first update the node's [`Node::start`] outputs are written (a plant's initial
 //! state). The loop ends on SIGTERM/SIGINT ([`Ports::interrupted`]), on the node's [`Step::Last`], or
@@ -29,6 +40,8 @@ use crate::notify::Notifier;
 pub enum Clocking {
     /// One update per period on absolute deadlines.
     RealTime,
+    /// An update as soon as the node's trigger has come, or a period after the last update.
+    Triggered,
     /// As fast as the node's inputs allow; the node waits for what it answers.
     Lockstep,
 }
@@ -42,6 +55,9 @@ pub struct Schedule {
     pub period_ns: u64,
     /// Real time: read the inputs this often between updates \[ns\] (0: only at the update).
     pub poll_ns: u64,
+    /// Real time: read the inputs without sleeping from this long before the node's expected
+    /// input until this long after it \[ns\] (0: never spin).
+    pub spin_ns: u64,
     /// Lockstep: sleep this long when the node waits \[ns\].
     pub idle_ns: u64,
 }
@@ -51,8 +67,11 @@ pub struct Schedule {
 pub struct Tick {
     /// Now on CLOCK_MONOTONIC \[ns\].
     pub now_ns: u64,
-    /// How late the update started after its deadline \[ns\] (0 in lockstep).
+    /// How late the update started after its deadline \[ns\] (0 in lockstep, and for a
+    /// triggered update).
     pub lateness_ns: u64,
+    /// State-triggered: the update answers the node's trigger (false: the watchdog update).
+    pub triggered: bool,
 }
 
 /// What an update decided.
@@ -90,6 +109,15 @@ pub trait Node {
     /// How long the update that just published took, from reading its inputs \[ns\]: for a
     /// node that watches its compute budget. Called before its outputs are written.
     fn computed(&mut self, _compute_ns: u64) {}
+    /// State-triggered: whether what arrived in `inputs` is to be answered now.
+    fn triggered(&self, _inputs: &Self::Inputs) -> bool {
+        false
+    }
+    /// Real time: when the node expects its next input \[ns\] (`None`: it awaits none, or
+    /// it is in `inputs` already), so that the loop spins for it instead of sleeping.
+    fn expected_ns(&self, _inputs: &Self::Inputs) -> Option<u64> {
+        None
+    }
 }
 
 /// A node's I/O: what it reads before an update and writes after.
@@ -161,29 +189,50 @@ fn run_loop<N: Node, P: Ports<N>>(
     let mut calls = 0u64;
     let period = schedule.period_ns.max(1);
     let mut deadline = clock() + period;
+    // A spin does not ask for signals: `interrupted` costs a system call, and the window is
+    // bounded, so a signal is seen right after it.
+    let mut spun = false;
     loop {
-        if ports.interrupted() {
+        if !spun && ports.interrupted() {
             ended.interrupted = true;
             return Ok(ended);
         }
-        let lateness_ns = match schedule.clocking {
+        spun = false;
+        let (lateness_ns, triggered) = match schedule.clocking {
             Clocking::RealTime => {
                 let now = clock();
                 if now < deadline {
-                    let wake = if schedule.poll_ns > 0 {
-                        deadline.min(now + schedule.poll_ns)
-                    } else {
-                        deadline
-                    };
-                    crate::rt::sleep_until_ns(wake);
-                    if wake < deadline {
-                        ports.read(clock(), inputs)?;
-                        continue;
+                    match pause(now, deadline, node.expected_ns(inputs), &schedule) {
+                        Pause::Spin => {
+                            spun = true;
+                            ports.read(clock(), inputs)?;
+                            continue;
+                        }
+                        Pause::Slept { woke_at } if woke_at < deadline => {
+                            ports.read(clock(), inputs)?;
+                            continue;
+                        }
+                        Pause::Slept { .. } => {}
                     }
                 }
-                clock().saturating_sub(deadline)
+                (clock().saturating_sub(deadline), false)
             }
-            Clocking::Lockstep => 0,
+            Clocking::Triggered => {
+                let now = clock();
+                if now < deadline {
+                    ports.read(now, inputs)?;
+                    if node.triggered(inputs) {
+                        (0, true)
+                    } else {
+                        spun = pause(now, deadline, node.expected_ns(inputs), &schedule)
+                            == Pause::Spin;
+                        continue;
+                    }
+                } else {
+                    (now - deadline, false)
+                }
+            }
+            Clocking::Lockstep => (0, false),
         };
         let started = clock();
         notifier.watchdog(started);
@@ -201,6 +250,7 @@ fn run_loop<N: Node, P: Ports<N>>(
         let tick = Tick {
             now_ns: now,
             lateness_ns,
+            triggered,
         };
         let step = node.update(tick, inputs)?;
         calls += 1;
@@ -219,14 +269,49 @@ fn run_loop<N: Node, P: Ports<N>>(
         if matches!(step, Step::Last(_)) {
             return Ok(ended);
         }
-        if schedule.clocking == Clocking::RealTime {
-            deadline += period;
-            let now = clock();
-            if now > deadline + period {
-                deadline += (now - deadline) / period * period;
+        match schedule.clocking {
+            Clocking::RealTime => {
+                deadline += period;
+                let now = clock();
+                if now > deadline + period {
+                    deadline += (now - deadline) / period * period;
+                }
             }
+            // The watchdog: a period after the last update, triggered or not.
+            Clocking::Triggered => deadline = now + period,
+            Clocking::Lockstep => {}
         }
     }
+}
+
+/// How a real-time loop waited for its next read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pause {
+    /// Not at all: inside the spin window around the expected input.
+    Spin,
+    /// It slept until `woke_at` (the deadline, the next poll, or the spin window's start).
+    Slept { woke_at: u64 },
+}
+
+/// The wait before the next read at `now`: none inside the spin window around `expected`,
+/// otherwise a sleep until the first of the deadline, the next poll and the window's start.
+fn pause(now: u64, deadline: u64, expected: Option<u64>, s: &Schedule) -> Pause {
+    let mut wake = deadline;
+    if s.poll_ns > 0 {
+        wake = wake.min(now.saturating_add(s.poll_ns));
+    }
+    if let Some(e) = expected.filter(|_| s.spin_ns > 0) {
+        let (from, to) = (e.saturating_sub(s.spin_ns), e.saturating_add(s.spin_ns));
+        if (from..to).contains(&now) {
+            std::hint::spin_loop();
+            return Pause::Spin;
+        }
+        if from > now {
+            wake = wake.min(from);
+        }
+    }
+    crate::rt::sleep_until_ns(wake);
+    Pause::Slept { woke_at: wake }
 }
 
 /// The samples that arrived between two updates, oldest first, without allocating: up to
@@ -415,6 +500,7 @@ mod tests {
             clocking: Clocking::Lockstep,
             period_ns: 1,
             poll_ns: 0,
+            spin_ns: 0,
             idle_ns: 0,
         };
         let Ok(ended) = run(
@@ -444,6 +530,7 @@ mod tests {
             clocking: Clocking::Lockstep,
             period_ns: 1_000_000,
             poll_ns: 0,
+            spin_ns: 0,
             idle_ns: 0,
         };
         let ended = run(
@@ -459,5 +546,129 @@ mod tests {
         assert_eq!(ended.updates, 3);
         assert!(!ended.interrupted);
         assert_eq!(feed.reads, 6);
+    }
+
+    /// Answers each input as it comes (tick.triggered), and its watchdog updates too.
+    struct Answer {
+        ticks: Vec<Tick>,
+    }
+
+    impl Node for Answer {
+        type Inputs = Option<u32>;
+        type Outputs = u32;
+        type Error = std::convert::Infallible;
+        fn update(
+            &mut self,
+            tick: Tick,
+            inputs: &mut Option<u32>,
+        ) -> Result<Step<u32>, Self::Error> {
+            self.ticks.push(tick);
+            let v = inputs.take().unwrap_or(0);
+            Ok(if self.ticks.len() >= 6 {
+                Step::Last(v)
+            } else {
+                Step::Publish(v)
+            })
+        }
+        fn finish(&mut self, _: u64) -> Option<u32> {
+            None
+        }
+        fn triggered(&self, inputs: &Option<u32>) -> bool {
+            inputs.is_some()
+        }
+    }
+
+    /// Delivers 1, 2, 3 on reads 5, 10 and 15, then nothing.
+    struct Sparse {
+        reads: u32,
+    }
+
+    impl Ports<Answer> for Sparse {
+        type Error = std::convert::Infallible;
+        fn read(&mut self, _: u64, inputs: &mut Option<u32>) -> Result<(), Self::Error> {
+            self.reads += 1;
+            if self.reads % 5 == 0 && self.reads <= 15 {
+                *inputs = Some(self.reads / 5);
+            }
+            Ok(())
+        }
+        fn write(&mut self, _: u64, _: &u32) -> Result<(), Self::Error> {
+            Ok(())
+        }
+        fn interrupted(&self) -> bool {
+            false
+        }
+    }
+
+    #[test]
+    fn state_triggered_answers_each_input_at_once_and_a_period_of_silence_with_the_watchdog() {
+        // The clock moves 10 ns per reading; the watchdog period is 1000 ns.
+        let t = Cell::new(0u64);
+        let clock = || {
+            t.set(t.get() + 10);
+            t.get()
+        };
+        let mut node = Answer { ticks: Vec::new() };
+        let schedule = Schedule {
+            clocking: Clocking::Triggered,
+            period_ns: 1000,
+            poll_ns: 0,
+            spin_ns: 0,
+            idle_ns: 0,
+        };
+        let Ok(ended) = run(
+            &mut node,
+            &mut Sparse { reads: 0 },
+            &mut None,
+            schedule,
+            LoopFaults::default(),
+            clock,
+        );
+        assert_eq!(ended.updates, 6);
+        let triggered: Vec<bool> = node.ticks.iter().map(|k| k.triggered).collect();
+        // Three inputs, answered as they came; then silence: watchdog updates, one period
+        // after the last update each.
+        assert_eq!(triggered, [true, true, true, false, false, false]);
+        assert!(node.ticks[..3].iter().all(|k| k.lateness_ns == 0));
+        for w in node.ticks.windows(2).skip(2) {
+            let gap = w[1].now_ns - w[0].now_ns;
+            assert!((1000..1100).contains(&gap), "watchdog gap {gap} ns");
+        }
+    }
+
+    #[test]
+    fn the_loop_spins_only_inside_the_window_around_the_expected_input() {
+        let s = Schedule {
+            clocking: Clocking::RealTime,
+            period_ns: 1_000_000,
+            poll_ns: 50_000,
+            spin_ns: 100,
+            idle_ns: 0,
+        };
+        // Fake times far in CLOCK_MONOTONIC's past, so that a sleep returns at once.
+        assert_eq!(pause(1_000, 10_000, Some(1_050), &s), Pause::Spin);
+        assert_eq!(pause(1_000, 10_000, Some(1_099), &s), Pause::Spin);
+        assert_eq!(
+            pause(1_000, 10_000, Some(900), &s),
+            Pause::Slept { woke_at: 10_000 }
+        );
+        // Before the window: a sleep until it opens (or the poll, or the deadline).
+        assert_eq!(
+            pause(1_000, 10_000, Some(5_000), &s),
+            Pause::Slept { woke_at: 4_900 }
+        );
+        assert_eq!(
+            pause(1_000, 3_000, Some(5_000), &s),
+            Pause::Slept { woke_at: 3_000 }
+        );
+        assert_eq!(
+            pause(1_000, 90_000, None, &s),
+            Pause::Slept { woke_at: 51_000 }
+        );
+        let no_spin = Schedule { spin_ns: 0, ..s };
+        assert_eq!(
+            pause(1_000, 10_000, Some(1_050), &no_spin),
+            Pause::Slept { woke_at: 10_000 }
+        );
     }
 }

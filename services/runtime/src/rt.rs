@@ -20,6 +20,19 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// Sets the calling thread's timer slack to 1 ns. A sleep of a normal (not SCHED_FIFO)
+/// thread may end up to its timer slack late, 50 us by default; with 1 ns the loop's
+/// deadlines are as exact as the kernel's timers allow.
+#[allow(unsafe_code)]
+pub fn fine_timer_slack() -> std::io::Result<()> {
+    // SAFETY: PR_SET_TIMERSLACK takes one integer argument and touches only this thread.
+    if unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) } == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
 /// What the scheduling request got.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RtOutcome {
@@ -42,12 +55,16 @@ fn policy_name(p: i32) -> &'static str {
     }
 }
 
-/// Applies the requested real-time settings to the calling thread; what the kernel refuses
+/// Applies the requested real-time settings to the calling thread (and a fine timer slack,
+/// [`fine_timer_slack`]); what the kernel refuses
 /// is reported (and logged as a warning), never fatal: a bench rig without CAP_SYS_NICE
 /// still runs, and says so.
 #[allow(unsafe_code)]
 pub fn apply(fifo_priority: u8, cpu: Option<usize>, lock_memory: bool) -> RtOutcome {
     let mut refused = Vec::new();
+    if let Err(e) = fine_timer_slack() {
+        refused.push(format!("timer slack of 1 ns: {e}"));
+    }
     if let Some(cpu) = cpu {
         let mut set = nix::sched::CpuSet::new();
         let r = set

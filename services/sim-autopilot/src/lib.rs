@@ -181,10 +181,14 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         "sim-autopilot running"
     );
     let mut node = AutopilotNode::new(scenario, &settings)?;
+    if let Err(e) = gecko_runtime::rt::fine_timer_slack() {
+        tracing::warn!("timer slack of 1 ns refused: {e}");
+    }
     let schedule = Schedule {
         clocking: Clocking::RealTime,
         period_ns: settings.period_ns,
         poll_ns: POLL_NS,
+        spin_ns: scenario.realtime.spin_ns,
         idle_ns: 0,
     };
     let mut inputs = AutopilotInputs::default();

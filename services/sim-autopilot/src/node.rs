@@ -183,6 +183,8 @@ pub struct AutopilotNode {
     next_heartbeat_ns: u64,
     next_health_ns: u64,
     periods: u64,
+    /// The newest state pair sent: its step and send time.
+    last_sent: Option<StateSent>,
 }
 
 impl AutopilotNode {
@@ -214,6 +216,7 @@ impl AutopilotNode {
             next_heartbeat_ns: 0,
             next_health_ns: 0,
             periods: 0,
+            last_sent: None,
         })
     }
 
@@ -231,6 +234,7 @@ impl AutopilotNode {
     fn take_inputs(&mut self, inputs: &mut AutopilotInputs) {
         if let Some(s) = inputs.state_sent.take() {
             self.sent_ns[(s.step % SENT_RING as u64) as usize] = (s.step, s.sent_ns);
+            self.last_sent = Some(s);
         }
         for a in &inputs.frames {
             self.on_frame(&a.frame, a.received_ns);
@@ -421,6 +425,18 @@ impl Node for AutopilotNode {
     /// The autopilot sends no last health: its run is over when the loop ends.
     fn finish(&mut self, _now_ns: u64) -> Option<AutopilotOutputs> {
         None
+    }
+
+    /// The command that answers the newest state is expected as soon as that state is sent,
+    /// so that its arrival (the round trip) is taken the moment it comes.
+    fn expected_ns(&self, inputs: &AutopilotInputs) -> Option<u64> {
+        let sent = inputs.state_sent.or(self.last_sent)?;
+        let answered = self.newest.is_some_and(|n| n.answers_step >= sent.step)
+            || inputs
+                .frames
+                .iter()
+                .any(|a| matches!(a.frame.message, MavMessage::SET_ACTUATOR_CONTROL_TARGET(_)));
+        (!answered).then_some(sent.sent_ns)
     }
 }
 

@@ -156,6 +156,7 @@ fn tick(
         Tick {
             now_ns,
             lateness_ns,
+            triggered: false,
         },
         &mut inputs,
     ) {
@@ -292,4 +293,50 @@ fn compute_over_budget_is_counted() {
     n.computed(1);
     assert_eq!(n.counters().over_budget, 1);
     assert_eq!(n.counters().worst_compute_ns, rt.compute_budget_ns + 1);
+}
+
+#[test]
+fn state_triggered_answers_each_state_once_and_its_watchdog_holds_once_the_state_is_stale() {
+    use gecko_runtime::executor::Node;
+    let (mut n, rt) = node(Clocking::Triggered);
+    let mut inputs = ControllerInputs::default();
+    assert!(!n.triggered(&inputs));
+    inputs.push(state(1, T0, 7));
+    assert!(n.triggered(&inputs), "a new state is answered at once");
+    // Arrived at T0, answered 30 us later: the command says how long the state waited.
+    let c = command(tick(&mut n, T0 + 30_000, 0, &[state(1, T0, 7)]));
+    assert_eq!((c.state_seq, c.tick_lateness_ns), (1, 30_000));
+    assert!(!failsafe(&c));
+    // The next one is expected a period after it arrived.
+    assert_eq!(n.expected_ns(&ControllerInputs::default()), Some(T0 + MS));
+    // Watchdog updates without a new state: nothing to answer until the state is stale,
+    // then the failsafe at every one.
+    let mut answers = Vec::new();
+    for k in 1..=rt.stale_state_ns / MS + 2 {
+        match tick(&mut n, T0 + k * MS, 0, &[]) {
+            Step::Wait => answers.push(None),
+            s => answers.push(Some(failsafe(&command(s)))),
+        }
+    }
+    let quiet = (rt.stale_state_ns / MS) as usize;
+    assert!(answers[..quiet].iter().all(Option::is_none), "{answers:?}");
+    assert!(
+        answers[quiet..].iter().all(|a| *a == Some(true)),
+        "{answers:?}"
+    );
+    assert_eq!(n.counters().stale_events, 1);
+    // A fresh state ends it, answered once.
+    let t = T0 + 10 * MS;
+    assert!(!failsafe(&command(tick(&mut n, t, 0, &[state(2, t, 7)]))));
+    assert!(matches!(tick(&mut n, t + 100_000, 0, &[]), Step::Wait));
+}
+
+#[test]
+fn clocked_and_lockstep_controllers_expect_no_input_to_spin_for() {
+    use gecko_runtime::executor::Node;
+    for clocking in [Clocking::RealTime, Clocking::Lockstep] {
+        let (mut n, _) = node(clocking);
+        command(tick(&mut n, T0, 0, &[state(1, T0, 7)]));
+        assert_eq!(n.expected_ns(&ControllerInputs::default()), None);
+    }
 }

@@ -91,6 +91,7 @@ impl Harness {
             Tick {
                 now_ns: now,
                 lateness_ns: 0,
+                triggered: false,
             },
             &mut self.inputs,
         )?;
