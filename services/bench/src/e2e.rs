@@ -21,10 +21,7 @@ use std::time::{Duration, Instant};
 
 use gecko_runtime::{make_node, subscriber, topic};
 
-use crate::{row, BenchError, Report};
-
-/// What is appended to the name of a row measured on a disturbed run.
-pub const DISTURBED_SUFFIX: &str = " (disturbed)";
+use crate::{row, BenchError, Report, DISTURBED_SUFFIX};
 
 fn other(e: impl std::fmt::Display) -> BenchError {
     BenchError::Other(e.to_string())

@@ -145,6 +145,40 @@ pub fn row_of(name: impl Into<String>, h: &Histogram<u64>) -> Row {
     }
 }
 
+/// What is appended to the name of a row measured while something disturbed it.
+pub const DISTURBED_SUFFIX: &str = " (disturbed)";
+
+/// The 1-minute load average of the machine (/proc/loadavg).
+pub fn load_average() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/loadavg").ok()?;
+    text.split_whitespace().next()?.parse().ok()
+}
+
+/// Whether the machine was busy with other work while a benchmark ran: its load average
+/// when the report was begun and when it was closed, against its cores.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LoadCheck {
+    /// The 1-minute load average when the benchmark began.
+    pub before: Option<f64>,
+    /// The same when it ended.
+    pub after: Option<f64>,
+    /// Either was above the number of cores: more runnable work than the machine runs at
+    /// once, so the figures include waiting for a CPU.
+    pub disturbed: bool,
+}
+
+impl LoadCheck {
+    /// Disturbed when either load average is above `cores`.
+    pub fn judge(before: Option<f64>, after: Option<f64>, cores: usize) -> LoadCheck {
+        let above = |l: Option<f64>| l.is_some_and(|l| l > cores as f64);
+        LoadCheck {
+            before,
+            after,
+            disturbed: above(before) || above(after),
+        }
+    }
+}
+
 /// A benchmark's results.
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
@@ -158,6 +192,8 @@ pub struct Report {
     pub rows: Vec<Row>,
     /// Notes worth printing under the table.
     pub notes: Vec<String>,
+    /// The machine's load around the run ([`Report::close`]).
+    pub load: LoadCheck,
 }
 
 impl Report {
@@ -169,6 +205,34 @@ impl Report {
             settings: Vec::new(),
             rows: Vec::new(),
             notes: Vec::new(),
+            load: LoadCheck {
+                before: load_average(),
+                ..LoadCheck::default()
+            },
+        }
+    }
+
+    /// Ends the run: takes the load average again and, if the machine was loaded, marks
+    /// every row `(disturbed)` and says so in a note. The figures are kept: a loaded run
+    /// still reports what it measured.
+    pub fn close(&mut self) {
+        self.load = LoadCheck::judge(self.load.before, load_average(), self.machine.cores);
+        if !self.load.disturbed {
+            return;
+        }
+        let shown = |l: Option<f64>| l.map_or("unknown".into(), |l| format!("{l:.2}"));
+        self.notes.push(format!(
+            "warning: the machine was loaded while this ran (load average {} before, {} after, \
+             on {} cores): every row is marked disturbed; rerun on an idle machine for figures \
+             to compare",
+            shown(self.load.before),
+            shown(self.load.after),
+            self.machine.cores
+        ));
+        for r in &mut self.rows {
+            if !r.name.ends_with(DISTURBED_SUFFIX) {
+                r.name.push_str(DISTURBED_SUFFIX);
+            }
         }
     }
 
@@ -311,4 +375,28 @@ pub struct Context {
     pub exe: std::path::PathBuf,
     /// The scenario config for tick, loop and e2e.
     pub config: std::path::PathBuf,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_on_a_loaded_machine_keeps_its_rows_marks_them_and_says_why() {
+        assert!(!LoadCheck::judge(Some(0.4), Some(1.9), 2).disturbed);
+        assert!(LoadCheck::judge(Some(2.5), Some(0.1), 2).disturbed);
+        assert!(LoadCheck::judge(None, Some(9.0), 2).disturbed);
+        assert!(!LoadCheck::judge(None, None, 2).disturbed);
+        let mut r = Report::new("tick");
+        r.rows.push(row("joint", [1_000, 2_000]));
+        r.rows.push(row(format!("e2e{DISTURBED_SUFFIX}"), [1_000]));
+        // Pretend the run began on a machine with more runnable work than cores.
+        r.load.before = Some(r.machine.cores as f64 + 1.0);
+        r.close();
+        assert!(r.load.disturbed);
+        assert_eq!(r.rows[0].name, "joint (disturbed)");
+        assert_eq!(r.rows[1].name, "e2e (disturbed)", "marked once");
+        assert_eq!(r.rows[0].n, 2, "the figures are kept");
+        assert!(r.markdown().contains("warning: the machine was loaded"));
+    }
 }

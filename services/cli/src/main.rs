@@ -429,7 +429,8 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 reports.push(gecko_bench::plan::run(n, seconds.unwrap_or(30.0)));
             }
             let mut md = String::new();
-            for r in &reports {
+            for r in &mut reports {
+                r.close();
                 r.write(&out)?;
                 let text = r.markdown();
                 println!("{text}");
