@@ -24,8 +24,11 @@
 //!   state, so the controller's own stale-state watchdog puts it in its failsafe; state flows
 //!   again with the next heartbeat; a failed link is reopened every second;
 //! * **whose frames**: only the autopilot's (`mavlink.system_id`,
-//!   `mavlink.autopilot_component_id`) HEARTBEAT and state messages count; TIMESYNC requests
-//!   are answered whoever sends them.
+//!   `mavlink.autopilot_component_id`), signed when signing is on, never one that names the
+//!   bridge itself (reflected), and on udpin only from the address the autopilot was first
+//!   heard from, until it has been silent past `mavlink.heartbeat_timeout_ms`
+//!   ([`gecko_mavlink::peer::PeerGate`]); the others are refused and counted
+//!   (`peer_refused`, `peer_address_changes` on the link topic) before the node sees them.
 //!
 //! ```
 //! use gecko_bridge::{BridgeInputs, BridgeNode};
@@ -171,6 +174,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
     let link = ports.with_link_counters(node.link_sample());
     tracing::info!(
         counters = ?ports.rx_counters(),
+        peer = ?ports.peer_counters(),
         link = ?link,
         dropped = ports.send_dropped(),
         frames_dropped = node.frames_dropped(),

@@ -5,6 +5,7 @@
 use gecko_config::{LinkAddress, MavlinkParams};
 use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
 use gecko_mavlink::messages;
+use gecko_mavlink::peer::{PeerCounters, PeerGate, PeerIdentity, Verdict};
 use gecko_mavlink::transport::{Link, Sent};
 use gecko_mavlink::BRIDGE_COMPONENT_ID;
 use gecko_msgs::LinkSample;
@@ -39,6 +40,7 @@ pub struct BridgePorts {
     link: Option<Link>,
     reopen_at_ns: u64,
     failed: bool,
+    gate: PeerGate,
     decoder: Decoder,
     encoder: Encoder,
     buf: Box<[u8]>,
@@ -67,6 +69,12 @@ impl BridgePorts {
             link: Some(link),
             reopen_at_ns: 0,
             failed: false,
+            gate: PeerGate::new(PeerIdentity {
+                peer: (m.system_id, m.autopilot_component_id),
+                own: (m.system_id, BRIDGE_COMPONENT_ID),
+                signed: key.is_some(),
+                silence_ns: m.heartbeat_timeout_ns,
+            }),
             decoder: Decoder::new(key),
             encoder: Encoder::new(m.system_id, BRIDGE_COMPONENT_ID, key, m.signing_link_id),
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
@@ -78,6 +86,11 @@ impl BridgePorts {
     /// What the receive path counted.
     pub fn rx_counters(&self) -> RxCounters {
         self.decoder.counters
+    }
+
+    /// What the peer gate refused, by reason.
+    pub fn peer_counters(&self) -> PeerCounters {
+        self.gate.counters
     }
 
     /// Frames the link refused for want of room (a full buffer, or udpin before a peer).
@@ -93,6 +106,8 @@ impl BridgePorts {
         ls.unknown_ids = c.unknown_ids;
         ls.seq_lost = c.seq_lost;
         ls.signature_failures = c.signature_failures;
+        ls.peer_refused = self.gate.counters.refused();
+        ls.peer_address_changes = self.gate.counters.address_changes;
         ls.commands_sent = self.commands_sent;
         ls
     }
@@ -139,15 +154,28 @@ impl BridgePorts {
             let Some(n) = link.recv(&mut self.buf[..len])? else {
                 break;
             };
+            let from = link.last_sender();
+            let gate = &mut self.gate;
+            let mut follow = None;
             let mut handle = |f: Frame| {
-                // Only frames that passed CRC and signature choose the peer.
-                link.follow_last_sender();
-                frames.push(f, now);
+                // Only the autopilot's frames (signed, with signing on), from its address,
+                // reach the node; only they may move the peer.
+                match gate.judge(&f.header, f.signed, from, now) {
+                    Verdict::Take => frames.push(f, now),
+                    Verdict::TakeFromNewAddress(a) => {
+                        follow = Some(a);
+                        frames.push(f, now);
+                    }
+                    Verdict::Refuse(_) => {}
+                }
             };
             if datagram {
                 self.decoder.push_datagram(&self.buf[..n], &mut handle);
             } else {
                 self.decoder.push_stream(&self.buf[..n], &mut handle);
+            }
+            if let Some(a) = follow {
+                link.follow(a);
             }
         }
         Ok(())

@@ -3,7 +3,8 @@
 //! * [`transport`]: UDP, serial and pseudo-terminal links, non-blocking;
 //! * [`codec`]: MAVLink 2 framing with counters (CRC, unknown ids, lost frames, signing);
 //! * [`frames`]: the wall frame and body axes against NED and FRD;
-//! * [`messages`]: gecko's values as MAVLink messages and back.
+//! * [`messages`]: gecko's values as MAVLink messages and back;
+//! * [`peer`]: whose frames a link end believes (the configured peer, at its address).
 //!
 //! Both ends of gecko's link use it: the bridge (gecko-bridge) and the simulated autopilot
 //! of HIL runs (gecko-sim-autopilot). It has no iceoryx2 and no process loop.
@@ -11,6 +12,7 @@
 pub mod codec;
 pub mod frames;
 pub mod messages;
+pub mod peer;
 pub mod setup;
 pub mod transport;
 

@@ -222,18 +222,24 @@ impl Link {
         }
     }
 
-    /// udpin: answer the sender of the newest datagram from now on. Called for frames that
-    /// passed CRC and signature only, so that garbage or a wrong key from another address
-    /// cannot take the command stream over.
-    pub fn follow_last_sender(&mut self) {
+    /// The address the newest datagram came from (None on serial and pty links).
+    pub fn last_sender(&self) -> Option<SocketAddr> {
+        match self {
+            Link::Udp { last_from, .. } => *last_from,
+            Link::Serial { .. } | Link::Pty { .. } => None,
+        }
+    }
+
+    /// udpin: send to `to` from now on. The caller decides who the peer is (only a frame
+    /// the [`crate::peer::PeerGate`] took may move it); a udpout link keeps its address.
+    pub fn follow(&mut self, to: SocketAddr) {
         if let Link::Udp {
             peer,
             follow_sender: true,
-            last_from: Some(from),
             ..
         } = self
         {
-            *peer = Some(*from);
+            *peer = Some(to);
         }
     }
 

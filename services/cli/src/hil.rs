@@ -403,6 +403,8 @@ fn write(
             "states_published": last_link.states_published,
             "timesync_rtt_us": last_link.timesync_rtt_ns as f64 / 1e3,
             "timesync_offset_us": last_link.timesync_offset_ns as f64 / 1e3,
+            "peer_refused": last_link.peer_refused,
+            "peer_address_changes": last_link.peer_address_changes,
         },
         "autopilot": {
             "frames_ok": report["frames_ok"],
@@ -411,6 +413,8 @@ fn write(
             "seq_lost": report["seq_lost"],
             "signature_failures": report["signature_failures"],
             "truncated": report["truncated"],
+            "peer_refused": report["peer_refused"],
+            "peer_address_changes": report["peer_address_changes"],
             "commands": report["commands"],
             "commands_rejected": report["commands_rejected"],
             "states_sent": report["states_sent"],

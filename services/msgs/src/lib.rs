@@ -238,6 +238,11 @@ pub struct LinkSample {
     pub timesync_rtt_ns: u64,
     /// Newest TIMESYNC clock offset, the autopilot's clock minus ours \[ns\].
     pub timesync_offset_ns: i64,
+    /// Frames that passed CRC but not the peer checks: another system or component, our
+    /// own identity reflected, unsigned with signing on, or from another address.
+    pub peer_refused: u64,
+    /// Times the peer's address was pinned or changed (the first pin counts).
+    pub peer_address_changes: u64,
     /// [`link_state`].
     pub link: u8,
     /// Heartbeats are being sent (the controller is alive and fresh).
@@ -257,6 +262,6 @@ mod tests {
         assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 15 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
-        assert_eq!(std::mem::size_of::<LinkSample>(), 16 * 8 + 8);
+        assert_eq!(std::mem::size_of::<LinkSample>(), 18 * 8 + 8);
     }
 }

@@ -203,6 +203,9 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut report = node.report();
     report.send_dropped = ports.send_dropped();
     report.take_counters(ports.rx_counters());
+    let peer = ports.peer_counters();
+    report.peer_refused = peer.refused();
+    report.peer_address_changes = peer.address_changes;
     report.interrupted = ended.interrupted;
     tracing::info!(?report, "sim-autopilot stopped");
     Ok(report)

@@ -1,9 +1,12 @@
 //! The sim-autopilot's I/O: the MAVLink link (with its decoder and encoder) and the
-//! recorder's iceoryx2 topics. No decisions but one protocol echo: a TIMESYNC request is
-//! answered as it arrives ([`timesync_reply`]).
+//! recorder's iceoryx2 topics. No decisions but the peer gate (only the configured bridge's
+//! frames, from its address, pass: [`gecko_mavlink::peer::PeerGate`]) and one protocol
+//! echo: a TIMESYNC request is answered as it arrives ([`timesync_reply`]).
 
 use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::peer::{PeerCounters, PeerGate, PeerIdentity, Verdict};
 use gecko_mavlink::transport::{Link, Sent};
+use gecko_mavlink::BRIDGE_COMPONENT_ID;
 use gecko_runtime::executor::Ports;
 use gecko_runtime::{make_node, now_ns, publisher, topic, IpcNode, Publisher};
 use mavlink::dialects::common::MavMessage;
@@ -25,6 +28,7 @@ const MAX_FRAMES_PER_READ: usize = (RECV_BYTES + MAX_FRAME) / MIN_FRAME;
 pub struct AutopilotPorts {
     node: IpcNode,
     link: Link,
+    gate: PeerGate,
     decoder: Decoder,
     encoder: Encoder,
     buf: Box<[u8]>,
@@ -48,6 +52,12 @@ impl AutopilotPorts {
             health: publisher::<topic::Health>(&node, prefix)?,
             node,
             link,
+            gate: PeerGate::new(PeerIdentity {
+                peer: (m.system_id, BRIDGE_COMPONENT_ID),
+                own: (m.system_id, m.autopilot_component_id),
+                signed: settings.key.is_some(),
+                silence_ns: m.offboard_loss_timeout_ns,
+            }),
             decoder: Decoder::new(settings.key),
             encoder: Encoder::new(
                 m.system_id,
@@ -64,6 +74,11 @@ impl AutopilotPorts {
     /// The receive path's counters.
     pub fn rx_counters(&self) -> &RxCounters {
         &self.decoder.counters
+    }
+
+    /// What the peer gate refused, by reason.
+    pub fn peer_counters(&self) -> PeerCounters {
+        self.gate.counters
     }
 
     /// Frames that could not be sent (the link's buffer was full).
@@ -93,10 +108,17 @@ impl Ports<AutopilotNode> for AutopilotPorts {
                 break;
             };
             let now = now_ns();
-            let mut decoded = false;
+            let from = self.link.last_sender();
+            let gate = &mut self.gate;
+            let mut follow = None;
             let mut reply = None;
             let mut take = |f: Frame| {
-                decoded = true;
+                // Only the bridge's frames (signed, with signing on), from its address.
+                match gate.judge(&f.header, f.signed, from, now) {
+                    Verdict::Take => {}
+                    Verdict::TakeFromNewAddress(a) => follow = Some(a),
+                    Verdict::Refuse(_) => return,
+                }
                 match timesync_reply(&f, now) {
                     Some(r) => reply = Some(r),
                     None => inputs.push(f, now),
@@ -107,8 +129,8 @@ impl Ports<AutopilotNode> for AutopilotPorts {
             } else {
                 self.decoder.push_stream(&self.buf[..n], &mut take);
             }
-            if decoded {
-                self.link.follow_last_sender();
+            if let Some(a) = follow {
+                self.link.follow(a);
             }
             if let Some(r) = reply {
                 self.send(&r)?;

@@ -73,6 +73,11 @@ pub struct AutopilotReport {
     pub signature_failures: u64,
     /// See [`RxCounters`].
     pub truncated: u64,
+    /// Frames refused by the peer gate: not the configured bridge, our own identity
+    /// reflected, unsigned with signing on, or from another address than the bridge's.
+    pub peer_refused: u64,
+    /// Times the bridge's address was pinned or changed (the first pin counts).
+    pub peer_address_changes: u64,
     /// The drone left the wall.
     pub detached: bool,
     /// Stopped by SIGTERM/SIGINT before the scenario's end.
