@@ -7,6 +7,9 @@
 //! were refused and counted; and that the command stream was not diverted (commands the
 //! real sim-autopilot received against commands the bridge sent).
 
+// Tests may unwrap (clippy.toml allows it inside #[test] only; the helpers here too).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::Command;
