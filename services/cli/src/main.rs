@@ -184,7 +184,9 @@ enum Command {
     /// Randomised safety campaign: N scenarios drawn from ranges (obstacles, friction, pitch,
     /// target shape and speed, start), run in-process in parallel; writes sweep.json (counts,
     /// rates, worst case of each failure and the command that reruns it: `--only SEED`),
-    /// scenarios.csv and failures.png. Exit 1 if any scenario broke a barrier.
+    /// scenarios.csv, failures.png and timing.json (threads, wall time). `--shard K/N` runs
+    /// one shard of the campaign for another machine; `gecko sweep merge` combines the shards.
+    /// Exit 1 if any scenario broke a barrier.
     Sweep(sweep::SweepArgs),
     /// Validate a config without running anything; prints the error the services would give.
     CheckConfig {

@@ -1,28 +1,74 @@
-//! `gecko sweep`: the randomised safety campaign (the library is `gecko_sweep`).
+//! `gecko sweep`: the randomised safety campaign (the library is `gecko_sweep`), one shard of
+//! it (`--shard K/N`), and `gecko sweep merge`, which combines the shards' outputs.
 
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use gecko_control::FilterMode;
-use gecko_sweep::output::{Invocation, Report};
+use gecko_sweep::output::{Invocation, Report, Timing};
+use gecko_sweep::shard::{Campaign, RunTiming, Shard, ShardFile};
 use gecko_sweep::{Ranges, Record};
 
 use crate::{Filter, OnOff};
 
-/// The arguments of `gecko sweep`.
+/// The arguments of `gecko sweep`: a sweep (or one shard or one scenario of it), or `merge`.
 #[derive(clap::Args, Debug)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 pub struct SweepArgs {
-    /// Base scenario config (TOML): everything the ranges do not draw comes from it.
+    #[command(subcommand)]
+    command: Option<SweepCommand>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+/// What `gecko sweep` does besides running.
+#[derive(clap::Subcommand, Debug)]
+enum SweepCommand {
+    /// Combine the outputs of the N shards of one campaign (`gecko sweep --shard K/N`, each
+    /// in its own directory) into the sweep.json, scenarios.csv and failures.png of the
+    /// unsharded run, plus timing.json (each shard's threads and wall time). Refuses shards of
+    /// different campaigns (seed, n, config, ranges, filter, planner, version, build), a shard
+    /// given twice, a missing shard and a corrupt shard.json, naming the shard. Exit 1 if any
+    /// scenario broke a barrier, as `gecko sweep`.
+    Merge(MergeArgs),
+}
+
+/// The arguments of `gecko sweep merge`.
+#[derive(clap::Args, Debug)]
+struct MergeArgs {
+    /// Output directory of the merged campaign (created if missing); the rerun commands in
+    /// sweep.json name it.
     #[arg(long)]
-    config: PathBuf,
-    /// Number of scenarios.
+    out: PathBuf,
+    /// Skip failures.png.
+    #[arg(long)]
+    no_plots: bool,
+    /// The shards' output directories (each holding the shard.json its shard wrote), every
+    /// shard of the campaign once, in any order.
+    #[arg(required = true, value_name = "SHARD_DIR")]
+    shards: Vec<PathBuf>,
+}
+
+/// The arguments of a sweep run.
+#[derive(clap::Args, Debug)]
+struct RunArgs {
+    /// Base scenario config (TOML): everything the ranges do not draw comes from it.
+    #[arg(long, required = true)]
+    config: Option<PathBuf>,
+    /// Number of scenarios (of the whole campaign, with --shard).
     #[arg(long, default_value_t = 1000)]
     n: usize,
     /// The sweep's seed: scenario i gets its own seed from (seed, i).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Run only shard K of N (K from 0 to N-1, N at most --n): the campaign's scenarios K,
+    /// K+N, K+2N, ... Writes the shard's own sweep.json, scenarios.csv and failures.png, and
+    /// shard.json (which shard, the campaign's identity, every scenario's figures), which
+    /// `gecko sweep merge` combines.
+    #[arg(long, value_name = "K/N", conflicts_with = "only")]
+    shard: Option<Shard>,
     /// Ranges to draw from (TOML); default: the built-in configs/sweep-ranges.toml.
     #[arg(long)]
     ranges: Option<PathBuf>,
@@ -47,10 +93,19 @@ pub struct SweepArgs {
     no_plots: bool,
 }
 
+/// `gecko sweep` or `gecko sweep merge`.
+pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
+    match args.command {
+        Some(SweepCommand::Merge(m)) => merge(m),
+        None => sweep(args.run),
+    }
+}
+
 /// Runs the sweep (or one scenario of it); exit 1 if any scenario broke a barrier in the
 /// plant's truth, left the wall or diverged.
-pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
-    let mut base = crate::load(&args.config)?;
+fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
+    let config = args.config.clone().context("--config is required")?;
+    let mut base = crate::load(&config)?;
     if let Some(p) = args.planner {
         base = gecko_sim::with_planner(base, p == OnOff::On);
     }
@@ -63,7 +118,7 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     // A rerun's own command names the sweep's directory (the parent of seed-N).
     let how = Invocation {
-        config: args.config.clone(),
+        config: config.clone(),
         ranges: args.ranges.clone(),
         filter: args.filter.name().to_string(),
         planner: args.planner.map(|p| p.name().to_string()),
@@ -99,9 +154,22 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
         vec![rec]
     } else {
         anyhow::ensure!(args.n > 0, "--n must be at least 1");
-        let seeds = gecko_sweep::seeds(args.seed, args.n);
+        let seeds = match args.shard {
+            Some(shard) => {
+                anyhow::ensure!(
+                    shard.count <= args.n,
+                    "--shard {shard}: {} shards of --n {} would leave shards with no scenario; \
+                     use at most N = {}",
+                    shard.count,
+                    args.n,
+                    args.n
+                );
+                shard.seeds(args.seed, args.n)
+            }
+            None => gecko_sweep::seeds(args.seed, args.n),
+        };
         let bar = if std::io::stderr().is_terminal() {
-            indicatif::ProgressBar::new(args.n as u64)
+            indicatif::ProgressBar::new(seeds.len() as u64)
         } else {
             indicatif::ProgressBar::hidden()
         };
@@ -115,6 +183,8 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
         tracing::info!(
             n = args.n,
             seed = args.seed,
+            shard = args.shard.map(|s| s.to_string()),
+            scenarios = seeds.len(),
             threads,
             filter = args.filter.name(),
             planner = base.controller.planner.enabled,
@@ -138,32 +208,117 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
     } else {
         Some(args.seed)
     };
-    let report = Report::new(&records, &how, seed, threads, elapsed);
-    gecko_sweep::output::write_csv(&args.out.join("scenarios.csv"), &records)?;
-    report.write_json(&args.out.join("sweep.json"))?;
-    if !args.no_plots {
+    let mut report = Report::new(&records, &how, seed);
+    report.shard = args.shard;
+    let timing = RunTiming {
+        shard: args.shard,
+        threads,
+        elapsed_s: elapsed,
+    };
+    let runs = Timing {
+        runs: vec![timing.clone()],
+    };
+    write_outputs(&args.out, &records, &report, &runs, args.no_plots)?;
+    if let Some(shard) = args.shard {
+        // Written last: its presence tells the merge (and a cluster's wait) the shard is done.
+        let campaign = Campaign {
+            seed: args.seed,
+            n: args.n,
+            config: config.clone(),
+            config_digest: gecko_sweep::shard::digest(format!("{base:?}").as_bytes()),
+            ranges: args.ranges.clone(),
+            ranges_digest: gecko_sweep::shard::digest(format!("{ranges:?}").as_bytes()),
+            filter: args.filter.name().to_string(),
+            planner: args.planner.map(|p| p.name().to_string()),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            build: build_digest()?,
+        };
+        ShardFile::new(shard, campaign, timing, &records).write(&args.out)?;
+    }
+    let shard = args
+        .shard
+        .map(|s| format!("shard {s} of {} scenarios: ", args.n))
+        .unwrap_or_default();
+    println!(
+        "{shard}{} ({:.1} s on {threads} thread(s))",
+        report.describe(),
+        elapsed
+    );
+    println!("wrote {}", args.out.display());
+    Ok(exit_code(&report))
+}
+
+/// `gecko sweep merge`: the shards' records in campaign order, written as an unsharded run
+/// writes them.
+fn merge(args: MergeArgs) -> Result<std::process::ExitCode> {
+    let merged = gecko_sweep::shard::merge_dirs(&args.shards)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let how = merged.campaign.invocation(&args.out);
+    let report = Report::new(&merged.records, &how, Some(merged.campaign.seed));
+    let timing = Timing {
+        runs: merged.timings,
+    };
+    write_outputs(&args.out, &merged.records, &report, &timing, args.no_plots)?;
+    let total: f64 = timing.runs.iter().map(|t| t.elapsed_s).sum();
+    println!(
+        "merged {} shard(s) of seed {}: {} ({:.1} s of shard wall time in all)",
+        timing.runs.len(),
+        merged.campaign.seed,
+        report.describe(),
+        total
+    );
+    println!("wrote {}", args.out.display());
+    Ok(exit_code(&report))
+}
+
+/// [`gecko_sweep::shard::digest`] of the running executable: shards of one build merge, a
+/// rebuilt binary's do not.
+fn build_digest() -> Result<String> {
+    let exe = std::env::current_exe().context("cannot find the gecko executable")?;
+    let bytes = std::fs::read(&exe)
+        .with_context(|| format!("cannot read {} to digest it", exe.display()))?;
+    Ok(gecko_sweep::shard::digest(&bytes))
+}
+
+/// Exit 1 if any scenario broke a barrier in the plant's truth, left the wall or diverged.
+fn exit_code(report: &Report) -> std::process::ExitCode {
+    if report.safety_failures.is_empty() {
+        std::process::ExitCode::SUCCESS
+    } else {
+        std::process::ExitCode::from(1)
+    }
+}
+
+/// scenarios.csv, sweep.json, timing.json and (unless `no_plots`) failures.png: the same
+/// code for a run, a shard and a merge, so that a merge writes what the unsharded run does.
+fn write_outputs(
+    out: &Path,
+    records: &[Record],
+    report: &Report,
+    timing: &Timing,
+    no_plots: bool,
+) -> Result<()> {
+    gecko_sweep::output::write_csv(&out.join("scenarios.csv"), records)?;
+    report.write_json(&out.join("sweep.json"))?;
+    timing.write_json(&out.join("timing.json"))?;
+    if !no_plots {
         let g = &report.reached_of_reachable;
+        let shard = report
+            .shard
+            .map(|s| format!(" (shard {s})"))
+            .unwrap_or_default();
         let title = format!(
-            "gecko sweep: {} scenarios, filter {}, planner {}, {} safety failure(s), \
+            "gecko sweep: {} scenarios{shard}, filter {}, planner {}, {} safety failure(s), \
              reached {} / {} reachable",
             records.len(),
-            args.filter.name(),
+            report.filter,
             if report.planner { "on" } else { "off" },
             report.safety_failures.len(),
             g.reached,
             g.reachable
         );
-        gecko_sweep::plot::write_failures(&args.out.join("failures.png"), &title, &records)?;
+        gecko_sweep::plot::write_failures(&out.join("failures.png"), &title, records)?;
     }
-    println!(
-        "{} ({:.1} s on {threads} thread(s))",
-        report.describe(),
-        elapsed
-    );
-    println!("wrote {}", args.out.display());
-    Ok(if report.safety_failures.is_empty() {
-        std::process::ExitCode::SUCCESS
-    } else {
-        std::process::ExitCode::from(1)
-    })
+    Ok(())
 }

@@ -9,12 +9,17 @@
 //!
 //! A scenario is a pure function of (base config, ranges, its seed): [`rng::scenario_seed`]
 //! gives the seed of scenario `i` of a sweep, and `gecko sweep --only SEED` reruns one.
+//!
+//! A campaign too large for one machine runs as N [`shard`]s (`gecko sweep --shard K/N`, each
+//! running scenarios K, K+N, ...) whose outputs `gecko sweep merge` combines into those of the
+//! unsharded run.
 
 pub mod output;
 pub mod plot;
 pub mod ranges;
 pub mod rng;
 pub mod scenario;
+pub mod shard;
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;

@@ -191,6 +191,24 @@ impl ReachedOfReachable {
     }
 }
 
+/// `timing.json`: how long each run behind a `sweep.json` took (one run, or one per shard of
+/// a merge, in shard order).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Timing {
+    /// The runs.
+    pub runs: Vec<crate::shard::RunTiming>,
+}
+
+impl Timing {
+    /// Writes `timing.json`.
+    pub fn write_json(&self, path: &Path) -> Result<(), SweepError> {
+        let text = serde_json::to_string_pretty(self)
+            .map_err(std::io::Error::other)
+            .map_err(write_err(path))?;
+        std::fs::write(path, text + "\n").map_err(write_err(path))
+    }
+}
+
 /// `sweep.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Report {
@@ -206,10 +224,11 @@ pub struct Report {
     pub config: PathBuf,
     /// The ranges (None: the built-in defaults, configs/sweep-ranges.toml).
     pub ranges: Option<PathBuf>,
-    /// Worker threads.
-    pub threads: usize,
-    /// Wall time \[s\].
-    pub elapsed_s: f64,
+    /// For a shard's own `sweep.json`, which shard of the campaign it covers (absent for an
+    /// unsharded run and a merge). Wall time and threads are in `timing.json`, so that
+    /// `sweep.json` depends on the campaign alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shard: Option<crate::shard::Shard>,
     /// The sweep's goal figure: reached / reachable.
     pub reached_of_reachable: ReachedOfReachable,
     /// The same over the reachable goals whose first plan arrives within the run's time
@@ -240,13 +259,7 @@ pub struct Report {
 
 impl Report {
     /// Counts and worst cases of `records`.
-    pub fn new(
-        records: &[Record],
-        how: &Invocation,
-        seed: Option<u64>,
-        threads: usize,
-        elapsed_s: f64,
-    ) -> Report {
+    pub fn new(records: &[Record], how: &Invocation, seed: Option<u64>) -> Report {
         let n = records.len();
         let count = |f: &dyn Fn(&Record) -> bool| {
             let c = records.iter().filter(|r| f(r)).count();
@@ -366,8 +379,7 @@ impl Report {
             seed,
             config: how.config.clone(),
             ranges: how.ranges.clone(),
-            threads,
-            elapsed_s,
+            shard: None,
             reached_of_reachable: ReachedOfReachable::new(reached, reachable),
             reached_of_reachable_in_time: {
                 let in_time = records
@@ -545,7 +557,7 @@ mod tests {
 
     #[test]
     fn the_report_counts_reached_of_reachable_and_lists_the_worst_stall() {
-        let r = Report::new(&records(), &how(Some("on")), Some(1), 1, 0.0);
+        let r = Report::new(&records(), &how(Some("on")), Some(1));
         let g = r.reached_of_reachable;
         assert_eq!((g.reached, g.reachable), (2, 4));
         assert!((g.rate - 0.5).abs() < 1e-12);

@@ -2,13 +2,13 @@
 
 use gecko_config::Scenario;
 use gecko_control::{Obstacle, Trajectory};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ranges::Ranges;
 use crate::rng::Rng;
 
 /// The kind of target a scenario follows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Shape {
     /// The paper's sine-then-climb.
@@ -31,7 +31,7 @@ impl Shape {
 }
 
 /// How an obstacle was placed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Placement {
     /// On the target's final point.
