@@ -105,6 +105,19 @@ pub fn run(args: SweepArgs) -> Result<std::process::ExitCode> {
 /// plant's truth, left the wall or diverged.
 fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
     let config = args.config.clone().context("--config is required")?;
+    if args.only.is_none() {
+        anyhow::ensure!(args.n > 0, "--n must be at least 1");
+    }
+    if let Some(shard) = args.shard {
+        anyhow::ensure!(
+            shard.count <= args.n,
+            "--shard {shard}: {} shards of --n {} would leave shards with no scenario; use \
+             at most N = {}",
+            shard.count,
+            args.n,
+            args.n
+        );
+    }
     let mut base = crate::load(&config)?;
     if let Some(p) = args.planner {
         base = gecko_sim::with_planner(base, p == OnOff::On);
@@ -153,19 +166,8 @@ fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
         println!("{}", gecko_sweep::output::csv_row(&rec));
         vec![rec]
     } else {
-        anyhow::ensure!(args.n > 0, "--n must be at least 1");
         let seeds = match args.shard {
-            Some(shard) => {
-                anyhow::ensure!(
-                    shard.count <= args.n,
-                    "--shard {shard}: {} shards of --n {} would leave shards with no scenario; \
-                     use at most N = {}",
-                    shard.count,
-                    args.n,
-                    args.n
-                );
-                shard.seeds(args.seed, args.n)
-            }
+            Some(shard) => shard.seeds(args.seed, args.n),
             None => gecko_sweep::seeds(args.seed, args.n),
         };
         let bar = if std::io::stderr().is_terminal() {
