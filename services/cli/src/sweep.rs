@@ -144,6 +144,23 @@ fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
             _ => args.out.clone(),
         },
     };
+    // A shard's campaign identity, before the run, so that an unreadable executable stops
+    // it at once.
+    let campaign = match args.shard {
+        Some(_) => Some(Campaign {
+            seed: args.seed,
+            n: args.n,
+            config: config.clone(),
+            config_digest: gecko_sweep::shard::digest(format!("{base:?}").as_bytes()),
+            ranges: args.ranges.clone(),
+            ranges_digest: gecko_sweep::shard::digest(format!("{ranges:?}").as_bytes()),
+            filter: args.filter.name().to_string(),
+            planner: args.planner.map(|p| p.name().to_string()),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            build: build_digest()?,
+        }),
+        None => None,
+    };
     let threads = args
         .threads
         .unwrap_or_else(gecko_sweep::default_threads)
@@ -221,20 +238,8 @@ fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
         runs: vec![timing.clone()],
     };
     write_outputs(&args.out, &records, &report, &runs, args.no_plots)?;
-    if let Some(shard) = args.shard {
+    if let (Some(shard), Some(campaign)) = (args.shard, campaign) {
         // Written last: its presence tells the merge (and a cluster's wait) the shard is done.
-        let campaign = Campaign {
-            seed: args.seed,
-            n: args.n,
-            config: config.clone(),
-            config_digest: gecko_sweep::shard::digest(format!("{base:?}").as_bytes()),
-            ranges: args.ranges.clone(),
-            ranges_digest: gecko_sweep::shard::digest(format!("{ranges:?}").as_bytes()),
-            filter: args.filter.name().to_string(),
-            planner: args.planner.map(|p| p.name().to_string()),
-            version: env!("CARGO_PKG_VERSION").to_string(),
-            build: build_digest()?,
-        };
         ShardFile::new(shard, campaign, timing, &records).write(&args.out)?;
     }
     let shard = args
@@ -275,10 +280,11 @@ fn merge(args: MergeArgs) -> Result<std::process::ExitCode> {
 }
 
 /// [`gecko_sweep::shard::digest`] of the running executable: shards of one build merge, a
-/// rebuilt binary's do not.
+/// rebuilt binary's do not. /proc/self/exe opens the file this process runs, even if its
+/// path has since been given to a new build.
 fn build_digest() -> Result<String> {
-    let exe = std::env::current_exe().context("cannot find the gecko executable")?;
-    let bytes = std::fs::read(&exe)
+    let exe = Path::new("/proc/self/exe");
+    let bytes = std::fs::read(exe)
         .with_context(|| format!("cannot read {} to digest it", exe.display()))?;
     Ok(gecko_sweep::shard::digest(&bytes))
 }
