@@ -185,6 +185,21 @@ fn merge_refuses_other_campaigns_duplicates_missing_and_corrupt_shards() {
         &merge(&out, &[d[0].clone(), cut.clone(), d[2].clone()]),
         &["cut/shard.json is corrupt: not JSON"],
     );
+    // Not into a shard's own directory.
+    refused(&merge(&d[1], &d), &["is one of the shard directories"]);
+    // A shard run again into a directory removes the shard.json there first, so that one
+    // that fails (here: scenarios.csv cannot be written) leaves none.
+    let stale = root.join("stale");
+    std::fs::create_dir_all(stale.join("scenarios.csv")).unwrap();
+    std::fs::copy(d[0].join("shard.json"), stale.join("shard.json")).unwrap();
+    let mut all = vec!["sweep"];
+    all.extend_from_slice(&args);
+    all.extend_from_slice(&["--shard", "0/3", "--out", s(&stale)]);
+    refused(&gecko_in(&root, &all), &["scenarios.csv"]);
+    assert!(
+        !stale.join("shard.json").exists(),
+        "the stale shard.json is still there"
+    );
     // merge needs its shards and --out; it takes no sweep flags.
     refused(
         &gecko_in(&root, &["sweep", "merge", "--out", s(&out)]),

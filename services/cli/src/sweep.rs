@@ -161,6 +161,16 @@ fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
         }),
         None => None,
     };
+    if args.shard.is_some() {
+        // A shard.json left by an earlier run here would say this shard had finished.
+        let stale = args.out.join(gecko_sweep::shard::SHARD_FILE);
+        match std::fs::remove_file(&stale) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("cannot remove {}", stale.display()));
+            }
+            _ => {}
+        }
+    }
     let threads = args
         .threads
         .unwrap_or_else(gecko_sweep::default_threads)
@@ -259,6 +269,16 @@ fn sweep(args: RunArgs) -> Result<std::process::ExitCode> {
 /// writes them.
 fn merge(args: MergeArgs) -> Result<std::process::ExitCode> {
     let merged = gecko_sweep::shard::merge_dirs(&args.shards)?;
+    // The merged outputs would overwrite a shard's own sweep.json and scenarios.csv.
+    if let Ok(out) = args.out.canonicalize() {
+        for d in &args.shards {
+            anyhow::ensure!(
+                d.canonicalize().ok().as_ref() != Some(&out),
+                "--out {} is one of the shard directories: merge into a directory of its own",
+                args.out.display()
+            );
+        }
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let how = merged.campaign.invocation(&args.out);
