@@ -510,8 +510,8 @@ fn state_latency_is_tolerated_below_the_stale_state_watchdog_and_trips_it_above(
         after.iter().all(|c| c.flags & command_flags::FAILSAFE != 0),
         "a 10 ms old state was used by the control law"
     );
-    // The plant applies those failsafe commands (they are fresh); it holds by itself only
-    // when the shared machine delays a command past its own 5 ms watchdog.
+    // The plant does not apply them either: each answers a state more than its 5 ms
+    // stale-command limit old, so it is late and the plant's own hold takes over.
     let held = o
         .truths
         .iter()
@@ -520,8 +520,8 @@ fn state_latency_is_tolerated_below_the_stale_state_watchdog_and_trips_it_above(
         .filter(|t| t.holding != 0)
         .count();
     assert!(
-        held < 250,
-        "the plant did not apply the controller's (failsafe) commands: {held} of 1000 steps held"
+        held > 750,
+        "the plant applied commands that answer 10 ms old states: {held} of 1000 steps held"
     );
     // It trips once the newest state is older than the threshold, without a long wait.
     assert!(

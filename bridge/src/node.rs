@@ -228,6 +228,10 @@ impl Pairing {
     }
 }
 
+/// The autopilot's clock may run ahead of ours by this much between two states before it
+/// counts as a leap \[ms\].
+const CLOCK_LEAP_MS: u64 = 1_000;
+
 /// When the periodic jobs are due next \[ns\]; set by the first update.
 #[derive(Debug, Clone, Copy)]
 struct Due {
@@ -267,6 +271,11 @@ pub struct BridgeNode {
     /// The command rate's budget: time earned for sending, at most two slots \[ns\].
     credit_ns: u64,
     credit_at_ns: u64,
+    /// The autopilot time of the newest state pair \[ms\] and when it came \[ns\].
+    last_boot: Option<(u64, u64)>,
+    /// Added to the autopilot's time so that the state's time stays continuous across its
+    /// reboots \[ms\].
+    clock_offset_ms: i64,
 }
 
 impl BridgeNode {
@@ -304,6 +313,8 @@ impl BridgeNode {
             sent_publish_ns: 0,
             credit_ns: 0,
             credit_at_ns: 0,
+            last_boot: None,
+            clock_offset_ms: 0,
             m,
         })
     }
@@ -426,6 +437,29 @@ impl BridgeNode {
             return;
         };
         self.newest_state = Some(x);
+        let boot_ms = u64::from(att.time_boot_ms);
+        if let Some((last_ms, last_ns)) = self.last_boot {
+            // The autopilot's clock should advance as ours does; one that goes back or leaps
+            // ahead by more than a second is a reboot (or a clock that cannot be trusted): a
+            // link event, held until its next heartbeat. The state's time goes on from where
+            // it was, so the controller's trajectory clock does not restart mid-flight.
+            let elapsed_ms = now.saturating_sub(last_ns) / 1_000_000;
+            if boot_ms < last_ms || boot_ms > last_ms + elapsed_ms + CLOCK_LEAP_MS {
+                let continued = last_ms as i64 + self.clock_offset_ms + elapsed_ms as i64;
+                self.clock_offset_ms = continued - boot_ms as i64;
+                self.ls.autopilot_clock_jumps += 1;
+                if self.ls.link == link_state::UP {
+                    self.ls.link = link_state::LOST;
+                    self.ls.link_lost_events += 1;
+                }
+                tracing::error!(
+                    from_ms = last_ms,
+                    to_ms = boot_ms,
+                    "autopilot clock went back or leapt (a reboot?): state withheld until its next heartbeat"
+                );
+            }
+        }
+        self.last_boot = Some((boot_ms, now));
         if self.ls.link != link_state::UP {
             // Link lost (or not up yet): the controller must not act on this state.
             return;
@@ -435,7 +469,7 @@ impl BridgeNode {
         out.states.push(StateSample {
             seq: self.state_seq,
             stamp_ns: now,
-            sim_time_s: f64::from(att.time_boot_ms) * 1e-3,
+            sim_time_s: (boot_ms as i64 + self.clock_offset_ms) as f64 * 1e-3,
             y: x.y,
             z: x.z,
             y_dot: x.y_dot,

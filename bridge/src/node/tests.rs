@@ -225,14 +225,14 @@ fn before_any_state_a_stale_command_sends_nothing_and_is_no_event() {
 fn a_forwarded_command_carries_the_autopilot_time_of_the_state_it_answers() {
     let mut n = node();
     link_up(&mut n);
-    let [att, pos] = pair(1234);
+    let [att, pos] = pair(234);
     step(&mut n, T0 + POLL, &[], &[att, pos]); // state seq 2
     let out = step(&mut n, T0 + MS, &[command(T0 + MS, 2)], &[]);
     let Some(c) = out.command else {
         panic!("no command")
     };
     assert!(!c.hold);
-    assert_eq!(c.time_usec, 1_234_000);
+    assert_eq!(c.time_usec, 234_000);
     let expected = messages::normalise(9.0, [0.01, -0.02, 0.03], &scenario().controller.limits);
     assert_eq!(Some(c.controls), expected);
     // A command for a state the bridge never published (or too old to know) carries 0.
@@ -647,4 +647,46 @@ fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_tw
         let c = step(&mut m, now, &[command(now, 1)], &[]).command;
         assert!(c.is_some_and(|c| !c.hold), "the command of {k} ms waited");
     }
+}
+
+#[test]
+fn an_autopilot_reboot_is_a_link_event_and_the_states_time_goes_on_from_where_it_was() {
+    let mut n = node();
+    link_up(&mut n);
+    // States at autopilot times 1..=100 ms, one per millisecond.
+    for k in 1..=100u32 {
+        let now = T0 + u64::from(k) * MS;
+        step(&mut n, now, &[], &pair(k));
+    }
+    // It reboots: its clock starts again at 5 ms. The pair is withheld, the link is lost.
+    let out = step(&mut n, T0 + 101 * MS, &[], &pair(5));
+    assert!(out.states.is_empty());
+    let ls = n.link_sample();
+    assert_eq!((ls.link, ls.autopilot_clock_jumps), (link_state::LOST, 1));
+    // Its next heartbeat brings the link up; the state's time continues at 101 ms + 1 ms,
+    // not at the autopilot's 6 ms, so the controller's trajectory clock does not restart.
+    let out = step(
+        &mut n,
+        T0 + 102 * MS,
+        &[],
+        &[heartbeat(), pair(6)[0].clone(), pair(6)[1].clone()],
+    );
+    assert_eq!(out.states.len(), 1);
+    assert!((out.states.as_slice()[0].sim_time_s - 0.102).abs() < 1e-9);
+    // A leap ahead by a minute is one too.
+    step(&mut n, T0 + 103 * MS, &[], &pair(60_007));
+    assert_eq!(n.link_sample().autopilot_clock_jumps, 2);
+    // A normal advance is not.
+    let out = step(
+        &mut n,
+        T0 + 104 * MS,
+        &[],
+        &[
+            heartbeat(),
+            pair(60_008)[0].clone(),
+            pair(60_008)[1].clone(),
+        ],
+    );
+    assert!((out.states.as_slice()[0].sim_time_s - 0.104).abs() < 1e-9);
+    assert_eq!(n.link_sample().autopilot_clock_jumps, 2);
 }

@@ -405,6 +405,7 @@ fn write(
             "timesync_offset_us": last_link.timesync_offset_ns as f64 / 1e3,
             "peer_refused": last_link.peer_refused,
             "peer_address_changes": last_link.peer_address_changes,
+            "autopilot_clock_jumps": last_link.autopilot_clock_jumps,
         },
         "autopilot": {
             "frames_ok": report["frames_ok"],
@@ -417,6 +418,7 @@ fn write(
             "peer_address_changes": report["peer_address_changes"],
             "commands": report["commands"],
             "commands_rejected": report["commands_rejected"],
+            "commands_late": report["commands_late"],
             "states_sent": report["states_sent"],
             "send_dropped": report["send_dropped"],
             "offboard_loss_events": report["offboard_loss_events"],

@@ -22,8 +22,10 @@ pub struct Counters {
     pub stale_events: u64,
     /// Ticks that published the failsafe hold.
     pub failsafe_ticks: u64,
-    /// Input states rejected.
+    /// Input states rejected (all reasons, and the inbox's overflow).
     pub rejected: u64,
+    /// Input states rejected, by reason ([`StateRejection::ALL`]'s order).
+    pub rejected_by: [u64; 8],
     /// Ticks whose joint-QP answer was rejected and replaced by the paper cascade, braking.
     pub solver_fallbacks: u64,
     /// Restarts of the control law (state time went back, or a new state publisher).
@@ -39,20 +41,83 @@ pub struct Counters {
 /// Limits a state sample must respect to be used.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StateLimits {
-    /// |p'| above this is not physical [m/s].
+    /// |p'| above this is not physical, and the position cannot move faster [m/s].
     pub max_speed_m_s: f64,
+    /// The heading cannot turn faster than this [rad/s].
+    pub max_rate_rad_s: f64,
+    /// The sample time may advance by at most this per seq step \[s\] (the stale-state
+    /// limit: a link that delivers states further apart is stale anyway).
+    pub max_step_s: f64,
     /// A sample time more than this ahead of the receiver's clock is refused \[ns\].
     pub max_future_ns: u64,
 }
 
-/// Checks a state sample from outside: finite, physical, newer than the last one, and not
-/// stamped in the future. (A stamp far in the past is caught by the staleness watchdog.)
+/// Slack of the innovation gates, for rounding on the link (MAVLink carries f32) \[m\], \[rad\].
+const GATE_SLACK: f64 = 0.01;
+
+/// Why a state sample was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateRejection {
+    /// A value is NaN or infinite.
+    NotFinite,
+    /// A heading, pitch or speed no drone on a wall has.
+    NotPhysical,
+    /// Stamped later than the receiver's clock allows.
+    StampedInTheFuture,
+    /// Its seq is not above the last accepted one of its publisher.
+    SeqNotIncreasing,
+    /// Its sample time is before the last accepted one (and not a new pass from 0).
+    TimeWentBack,
+    /// Its sample time is further ahead than the seqs between allow.
+    TimeJumped,
+    /// Its position is further from the last accepted one than the speed limit allows in
+    /// the time between (an innovation gate).
+    PositionJumped,
+    /// Its heading turned further than the rate limit allows in the time between.
+    HeadingJumped,
+}
+
+impl StateRejection {
+    /// Every reason, in the order of [`Counters::rejected_by`].
+    pub const ALL: [StateRejection; 8] = [
+        StateRejection::NotFinite,
+        StateRejection::NotPhysical,
+        StateRejection::StampedInTheFuture,
+        StateRejection::SeqNotIncreasing,
+        StateRejection::TimeWentBack,
+        StateRejection::TimeJumped,
+        StateRejection::PositionJumped,
+        StateRejection::HeadingJumped,
+    ];
+
+    /// For logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            StateRejection::NotFinite => "not finite",
+            StateRejection::NotPhysical => "not physical",
+            StateRejection::StampedInTheFuture => "stamped in the future",
+            StateRejection::SeqNotIncreasing => "seq not increasing",
+            StateRejection::TimeWentBack => "time went back",
+            StateRejection::TimeJumped => "time jumped",
+            StateRejection::PositionJumped => "position jumped",
+            StateRejection::HeadingJumped => "heading jumped",
+        }
+    }
+}
+
+/// Checks a state sample from outside: finite, physical, not stamped in the future, and,
+/// against `prev` (the last accepted sample of the same publisher), a state that could
+/// follow it: seq increasing, sample time going forward no faster than its seqs allow,
+/// position and heading within what the speed and rate limits allow in that time. A sample
+/// time back at exactly 0 is a new pass through the scenario (a looping plant) and is
+/// accepted; the caller restarts the law. (A stamp far in the past is caught by the
+/// staleness watchdog.)
 pub fn validate_state(
     s: &StateSample,
-    last_seq: Option<u64>,
+    prev: Option<&StateSample>,
     limits: &StateLimits,
     now_ns: u64,
-) -> Result<WallState, &'static str> {
+) -> Result<WallState, StateRejection> {
     let x = WallState {
         y: s.y,
         z: s.z,
@@ -64,19 +129,41 @@ pub fn validate_state(
         gamma_dot: s.gamma_dot,
     };
     if !x.is_finite() || !s.sim_time_s.is_finite() {
-        return Err("not finite");
+        return Err(StateRejection::NotFinite);
     }
     if s.beta.abs() > std::f64::consts::PI
         || s.gamma.abs() >= std::f64::consts::FRAC_PI_2
         || s.y_dot.hypot(s.z_dot) > limits.max_speed_m_s
     {
-        return Err("not physical");
+        return Err(StateRejection::NotPhysical);
     }
     if s.stamp_ns > now_ns.saturating_add(limits.max_future_ns) {
-        return Err("stamped in the future");
+        return Err(StateRejection::StampedInTheFuture);
     }
-    if last_seq.is_some_and(|l| s.seq <= l) {
-        return Err("seq not increasing");
+    let Some(p) = prev else {
+        return Ok(x);
+    };
+    if s.seq <= p.seq {
+        return Err(StateRejection::SeqNotIncreasing);
+    }
+    let dt = s.sim_time_s - p.sim_time_s;
+    if dt < 0.0 {
+        return if s.sim_time_s == 0.0 {
+            Ok(x)
+        } else {
+            Err(StateRejection::TimeWentBack)
+        };
+    }
+    if dt > (s.seq - p.seq) as f64 * limits.max_step_s {
+        return Err(StateRejection::TimeJumped);
+    }
+    if (s.y - p.y).hypot(s.z - p.z) > limits.max_speed_m_s * dt + GATE_SLACK {
+        return Err(StateRejection::PositionJumped);
+    }
+    let turn = (s.beta - p.beta + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+        - std::f64::consts::PI;
+    if turn.abs() > limits.max_rate_rad_s * dt + GATE_SLACK {
+        return Err(StateRejection::HeadingJumped);
     }
     Ok(x)
 }
@@ -142,6 +229,8 @@ impl ControllerNode {
             rt: scenario.realtime,
             limits: StateLimits {
                 max_speed_m_s: scenario.divergence.max_speed_m_s,
+                max_rate_rad_s: scenario.divergence.max_rate_rad_s,
+                max_step_s: scenario.realtime.stale_state_ns as f64 * 1e-9,
                 max_future_ns: 1_000_000,
             },
             c: Counters::default(),
@@ -168,7 +257,7 @@ impl ControllerNode {
         for r in inputs.as_slice() {
             let s = r.payload;
             let same = self.latest.filter(|l| l.origin == r.origin);
-            match validate_state(&s, same.map(|l| l.sample.seq), &self.limits, now_ns) {
+            match validate_state(&s, same.as_ref().map(|l| &l.sample), &self.limits, now_ns) {
                 Ok(x) => {
                     restart |= self.latest.is_some_and(|l| {
                         l.origin != r.origin || s.sim_time_s < l.sample.sim_time_s
@@ -182,7 +271,8 @@ impl ControllerNode {
                 }
                 Err(why) => {
                     self.c.rejected += 1;
-                    tracing::warn!(seq = s.seq, why, "state rejected");
+                    self.c.rejected_by[why as usize] += 1;
+                    tracing::warn!(seq = s.seq, why = why.name(), "state rejected");
                 }
             }
         }

@@ -9,8 +9,9 @@
 //! the command that answers its last state has arrived (deterministic).
 //!
 //! The decisions are [`LoopbackNode`]'s `update`, with time injected:
-//! * a command older than `[realtime] stale_command_ms` (or none yet) makes the rig hold;
-//!   the event is counted, logged and flagged in the truth and health samples;
+//! * a command older than `[realtime] stale_command_ms` (or none yet), or one that answers a
+//!   state older than that (late: counted), makes the rig hold; the event is counted, logged
+//!   and flagged in the truth and health samples;
 //! * a command is followed only if it answers a state of this pass through the scenario and
 //!   is newer (by its publish time: a restarted controller starts its seq again) than the
 //!   newest one; others are refused and counted;
@@ -85,6 +86,9 @@ pub struct PlantReport {
     pub interrupted: bool,
     /// Times the scenario started again from its initial state (looping).
     pub loops: u64,
+    /// Commands not followed because the state they answer was older than
+    /// `stale_command_ms` (the hold took over).
+    pub late_commands: u64,
 }
 
 /// Test-only faults of the plant process (hidden `gecko plant --fault-...` flags).
@@ -155,6 +159,8 @@ pub struct LoopbackNode {
     next_health_ns: u64,
     worst_age_ns: u64,
     report: PlantReport,
+    /// The seq of the last command counted as late.
+    late_counted: Option<u64>,
 }
 
 impl LoopbackNode {
@@ -181,6 +187,7 @@ impl LoopbackNode {
             next_health_ns: 0,
             worst_age_ns: 0,
             report: PlantReport::default(),
+            late_counted: None,
         })
     }
 
@@ -279,12 +286,17 @@ impl Node for LoopbackNode {
             }
             return Ok(Step::Wait);
         }
+        // Real time: a command is followed while it is young and answers a young state (one
+        // that answers an old state acts on a drone that has moved since: late, counted).
         let fresh = match (self.clocking, self.newest) {
             (Clocking::Lockstep, Some(c)) => Some(c),
-            (Clocking::RealTime, Some(c))
-                if now.saturating_sub(c.payload.publish_ns) <= self.stale_command_ns =>
-            {
-                Some(c)
+            (_, Some(c)) if now.saturating_sub(c.payload.publish_ns) <= self.stale_command_ns => {
+                let late = now.saturating_sub(c.payload.state_stamp_ns) > self.stale_command_ns;
+                if late && self.late_counted != Some(c.payload.seq) {
+                    self.late_counted = Some(c.payload.seq);
+                    self.report.late_commands += 1;
+                }
+                (!late).then_some(c)
             }
             _ => None,
         };

@@ -235,3 +235,20 @@ fn in_real_time_the_command_for_the_last_state_is_awaited_from_the_moment_that_s
     l.start(T0);
     assert_eq!(l.expected_ns(&none), None);
 }
+
+#[test]
+fn a_fresh_command_that_answers_an_old_state_is_late_and_the_plant_holds() {
+    let mut n = node(Clocking::RealTime, 10.0, false);
+    n.start(T0);
+    // Published just now, but for a state stamped 6 ms ago (a router that delayed it).
+    let mut late = command(1, 0, T0 + 6 * MS);
+    late.payload.state_stamp_ns = T0;
+    assert_eq!(truth(update(&mut n, T0 + 6 * MS, &[late])).holding, 1);
+    assert_eq!(truth(update(&mut n, T0 + 7 * MS, &[])).holding, 1);
+    assert_eq!(n.report().late_commands, 1, "counted once per command");
+    // One for a state 1 ms old is followed.
+    let mut ok = command(2, 6, T0 + 8 * MS);
+    ok.payload.state_stamp_ns = T0 + 7 * MS;
+    assert_eq!(truth(update(&mut n, T0 + 8 * MS, &[ok])).holding, 0);
+    assert_eq!(n.report().late_commands, 1);
+}

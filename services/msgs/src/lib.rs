@@ -243,6 +243,9 @@ pub struct LinkSample {
     pub peer_refused: u64,
     /// Times the peer's address was pinned or changed (the first pin counts).
     pub peer_address_changes: u64,
+    /// Times the autopilot's clock (time_boot_ms) went back or leapt ahead: a reboot, a
+    /// link event that holds until its next heartbeat; the state's time stays continuous.
+    pub autopilot_clock_jumps: u64,
     /// [`link_state`].
     pub link: u8,
     /// Heartbeats are being sent (the controller is alive and fresh).
@@ -262,6 +265,6 @@ mod tests {
         assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 15 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
-        assert_eq!(std::mem::size_of::<LinkSample>(), 18 * 8 + 8);
+        assert_eq!(std::mem::size_of::<LinkSample>(), 19 * 8 + 8);
     }
 }

@@ -185,6 +185,12 @@ pub struct AutopilotNode {
     periods: u64,
     /// The newest state pair sent: its step and send time.
     last_sent: Option<StateSent>,
+    /// A command answering a state older than this is late \[ns\].
+    stale_command_ns: u64,
+    /// The id of the last command counted as late.
+    late_counted: Option<u64>,
+    /// No command for longer than the offboard-loss timeout.
+    offboard_lost: bool,
 }
 
 impl AutopilotNode {
@@ -217,6 +223,9 @@ impl AutopilotNode {
             next_health_ns: 0,
             periods: 0,
             last_sent: None,
+            stale_command_ns: scenario.realtime.stale_command_ns,
+            late_counted: None,
+            offboard_lost: false,
         })
     }
 
@@ -292,6 +301,16 @@ impl AutopilotNode {
             received_ns: now,
             id: self.report.commands,
         });
+    }
+
+    /// How old the state that `c` answers is at `now` (None: it names no state, as the
+    /// bridge's own hold does, or one too old to be remembered).
+    fn answered_state_age(&self, c: &Applied, now: u64) -> Option<u64> {
+        if c.answers_step == 0 {
+            return None;
+        }
+        let (step, sent) = self.sent_ns[(c.answers_step % SENT_RING as u64) as usize];
+        (step == c.answers_step).then(|| now.saturating_sub(sent))
     }
 
     /// The heartbeat, if one is due at `now`.
@@ -379,7 +398,30 @@ impl Node for AutopilotNode {
             return Ok(Step::Publish(out));
         };
         let since = now.saturating_sub(newest.received_ns);
-        let fresh = (since <= self.offboard_loss_timeout_ns).then_some(newest);
+        // A command is followed only while the state it answers is young: one that answers
+        // an old state acts on a drone that has moved since.
+        let state_age = self.answered_state_age(&newest, now);
+        let late = state_age.is_some_and(|a| a > self.stale_command_ns);
+        if late && self.late_counted != Some(newest.id) {
+            self.late_counted = Some(newest.id);
+            self.report.commands_late += 1;
+        }
+        let lost = since > self.offboard_loss_timeout_ns;
+        if lost != self.offboard_lost {
+            self.offboard_lost = lost;
+            if lost {
+                self.report.offboard_loss_events += 1;
+                self.report.offboard_loss_detect_ms.push(since as f64 / 1e6);
+                tracing::warn!(
+                    step = k,
+                    since_last_command_ms = since as f64 / 1e6,
+                    "offboard loss: the autopilot holds"
+                );
+            } else {
+                tracing::info!(step = k, "offboard commands again");
+            }
+        }
+        let fresh = (!lost && !late).then_some(newest);
         let step = self.rig.step(fresh.map(|c| Follow {
             thrust_n: c.thrust_n,
             torque_nm: c.torque_nm,
@@ -388,19 +430,6 @@ impl Node for AutopilotNode {
             received_ns: c.received_ns,
         }));
         let holding = self.rig.holding();
-        match step.hold_changed {
-            Some(true) => {
-                self.report.offboard_loss_events += 1;
-                self.report.offboard_loss_detect_ms.push(since as f64 / 1e6);
-                tracing::warn!(
-                    step = k,
-                    since_last_command_ms = since as f64 / 1e6,
-                    "offboard loss: the autopilot holds"
-                );
-            }
-            Some(false) => tracing::info!(step = k, "offboard commands again"),
-            None => {}
-        }
         self.report.hold_steps = self.rig.hold_steps();
         out.truth = Some(step.truth);
         let k = self.rig.steps();

@@ -55,6 +55,10 @@ pub struct AutopilotReport {
     /// #139 refused: out of range, not finite, other group or target, or answering a step
     /// this autopilot has not reached (another run's).
     pub commands_rejected: u64,
+    /// #139 not followed because the state it answers was older than `[realtime]
+    /// stale_command_ms` when it would have been applied (a link or router that delays the
+    /// round trip): the hold took over.
+    pub commands_late: u64,
     /// State updates sent (pairs of #31 and #32).
     pub states_sent: u64,
     /// Frames that could not be sent (the link's buffer was full).

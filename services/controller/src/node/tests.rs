@@ -5,6 +5,8 @@ use gecko_msgs::command_flags;
 
 const LIMITS: StateLimits = StateLimits {
     max_speed_m_s: 5.0,
+    max_rate_rad_s: 10.0,
+    max_step_s: 0.005,
     max_future_ns: 1_000_000,
 };
 const NOW: u64 = 10_000_000_000;
@@ -12,14 +14,21 @@ const NOW: u64 = 10_000_000_000;
 fn ok_state() -> StateSample {
     StateSample {
         seq: 5,
+        sim_time_s: 2.0,
         gamma: 0.3,
         stamp_ns: NOW,
         ..Default::default()
     }
 }
 
-fn check(s: StateSample, last: Option<u64>) -> Result<WallState, &'static str> {
-    validate_state(&s, last, &LIMITS, NOW)
+/// Checks `s` after a sample of seq `last` (1 ms and one seq before `ok_state`'s time).
+fn check(s: StateSample, last: Option<u64>) -> Result<WallState, StateRejection> {
+    let prev = last.map(|seq| StateSample {
+        seq,
+        sim_time_s: ok_state().sim_time_s - 0.001,
+        ..ok_state()
+    });
+    validate_state(&s, prev.as_ref(), &LIMITS, NOW)
 }
 
 #[test]
@@ -33,7 +42,7 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("not finite")
+        Err(StateRejection::NotFinite)
     );
     assert_eq!(
         check(
@@ -43,7 +52,7 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("not finite")
+        Err(StateRejection::NotFinite)
     );
     assert_eq!(
         check(
@@ -53,7 +62,7 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("not finite")
+        Err(StateRejection::NotFinite)
     );
     assert_eq!(
         check(
@@ -63,7 +72,7 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("not physical")
+        Err(StateRejection::NotPhysical)
     );
     assert_eq!(
         check(
@@ -73,7 +82,7 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("not physical")
+        Err(StateRejection::NotPhysical)
     );
     assert_eq!(
         check(
@@ -84,10 +93,16 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("not physical")
+        Err(StateRejection::NotPhysical)
     );
-    assert_eq!(check(ok_state(), Some(5)), Err("seq not increasing"));
-    assert_eq!(check(ok_state(), Some(9)), Err("seq not increasing"));
+    assert_eq!(
+        check(ok_state(), Some(5)),
+        Err(StateRejection::SeqNotIncreasing)
+    );
+    assert_eq!(
+        check(ok_state(), Some(9)),
+        Err(StateRejection::SeqNotIncreasing)
+    );
     assert_eq!(
         check(
             StateSample {
@@ -96,7 +111,7 @@ fn bad_states_are_rejected() {
             },
             None
         ),
-        Err("stamped in the future")
+        Err(StateRejection::StampedInTheFuture)
     );
     assert!(check(
         StateSample {
@@ -220,6 +235,78 @@ fn n_consecutive_deadline_misses_give_the_failsafe_and_one_good_tick_ends_it() {
 }
 
 #[test]
+fn a_state_that_could_not_follow_the_last_one_is_rejected() {
+    let prev = ok_state();
+    let next = |dt: f64, f: &dyn Fn(&mut StateSample)| {
+        let mut s = StateSample {
+            seq: prev.seq + 1,
+            sim_time_s: prev.sim_time_s + dt,
+            ..prev
+        };
+        f(&mut s);
+        validate_state(&s, Some(&prev), &LIMITS, NOW)
+    };
+    assert!(next(0.001, &|_| {}).is_ok());
+    // Time: back (not to 0), or further ahead than one seq allows (5 ms).
+    assert_eq!(next(-0.001, &|_| {}), Err(StateRejection::TimeWentBack));
+    assert!(next(-2.0, &|_| {}).is_ok(), "back to 0: a new pass");
+    assert!(next(0.005, &|_| {}).is_ok());
+    assert_eq!(next(0.0051, &|_| {}), Err(StateRejection::TimeJumped));
+    assert_eq!(next(60.0, &|_| {}), Err(StateRejection::TimeJumped));
+    // Two seqs later, twice the time.
+    assert!(next(0.0099, &|s| s.seq += 1).is_ok());
+    // Position: 5 m/s for 1 ms is 5 mm, plus the 10 mm slack.
+    assert!(next(0.001, &|s| s.y += 0.0149).is_ok());
+    assert_eq!(
+        next(0.001, &|s| s.y += 0.0151),
+        Err(StateRejection::PositionJumped)
+    );
+    assert_eq!(
+        next(0.001, &|s| s.z -= 0.5),
+        Err(StateRejection::PositionJumped)
+    );
+    assert_eq!(
+        next(0.001, &|s| s.y = 1e6),
+        Err(StateRejection::PositionJumped)
+    );
+    // Heading: 10 rad/s for 1 ms, plus slack; across +-pi it is the short way round.
+    assert!(next(0.001, &|s| s.beta += 0.0199).is_ok());
+    assert_eq!(
+        next(0.001, &|s| s.beta += 0.0201),
+        Err(StateRejection::HeadingJumped)
+    );
+    let near_pi = StateSample { beta: 3.14, ..prev };
+    let across = StateSample {
+        seq: prev.seq + 1,
+        sim_time_s: prev.sim_time_s + 0.001,
+        beta: -3.14,
+        ..prev
+    };
+    assert!(validate_state(&across, Some(&near_pi), &LIMITS, NOW).is_ok());
+}
+
+#[test]
+fn rejections_are_counted_by_reason_and_a_run_of_them_is_a_stale_state() {
+    let (mut n, rt) = node(Clocking::RealTime);
+    command(tick(&mut n, T0, 0, &[state(1, T0, 7)]));
+    // A spoofer's states 0.5 m off, every millisecond: each refused, and the last good
+    // state ages until the failsafe holds.
+    let mut held = false;
+    for k in 2..=(rt.stale_state_ns / MS + 3) {
+        let mut off = state(k, T0 + k * MS, 7);
+        off.payload.y += 0.5;
+        held |= failsafe(&command(tick(&mut n, T0 + k * MS, 0, &[off])));
+    }
+    let c = n.counters();
+    assert!(held, "a run of rejected states did not give the failsafe");
+    assert_eq!(
+        c.rejected_by[StateRejection::PositionJumped as usize],
+        c.rejected
+    );
+    assert!(c.rejected >= rt.stale_state_ns / MS);
+}
+
+#[test]
 fn a_new_publisher_or_time_going_back_restarts_the_law() {
     let (mut n, _) = node(Clocking::Lockstep);
     command(tick(&mut n, T0, 0, &[state(5, T0, 7)]));
@@ -227,7 +314,7 @@ fn a_new_publisher_or_time_going_back_restarts_the_law() {
     // A restarted plant: a new publisher, seq from 0 again.
     command(tick(&mut n, T0 + MS, 0, &[state(0, T0 + MS, 8)]));
     assert_eq!(n.counters().resets, 1);
-    // The same publisher going back in time (a looping plant).
+    // The same publisher going back to time 0 (a looping plant's new pass).
     let mut back = state(10, T0 + 2 * MS, 8);
     back.payload.sim_time_s = 0.0;
     command(tick(&mut n, T0 + 2 * MS, 0, &[state(9, T0 + 2 * MS, 8)]));

@@ -402,3 +402,22 @@ fn without_a_command_within_wait_for_offboard_it_gives_up() {
         other => panic!("{other:?}"),
     }
 }
+
+#[test]
+fn a_command_for_a_state_older_than_the_stale_limit_is_late_and_the_hold_takes_over() {
+    let mut h = Harness::new(|_| {});
+    for n in 1..=20 {
+        assert_eq!(truth(&h.commanded(n)).holding, 0);
+    }
+    // A command that answers the state sent 10 ms ago (a router that delayed it), arrived
+    // just now: the state it acts on is older than stale_command_ms (5 ms).
+    let old_step = h.node.rig.steps() - 10;
+    let c = h.command(old_step * 1000);
+    let t = truth(&h.update(21, &[(c, T0 + 21 * MS - MS / 2)]));
+    assert_eq!(t.holding, 1);
+    assert_eq!(truth(&h.update(22, &[])).holding, 1);
+    assert_eq!(h.node.report().commands_late, 1, "counted once per command");
+    // A fresh answer is followed again.
+    assert_eq!(truth(&h.commanded(23)).holding, 0);
+    assert_eq!(h.node.report().commands_late, 1);
+}
