@@ -275,11 +275,14 @@ fn a_state_that_could_not_follow_the_last_one_is_rejected() {
         next(0.001, &|s| s.beta += 0.0201),
         Err(StateRejection::HeadingJumped)
     );
-    let near_pi = StateSample { beta: 3.14, ..prev };
+    let near_pi = StateSample {
+        beta: std::f64::consts::PI - 0.0015,
+        ..prev
+    };
     let across = StateSample {
         seq: prev.seq + 1,
         sim_time_s: prev.sim_time_s + 0.001,
-        beta: -3.14,
+        beta: -std::f64::consts::PI + 0.0015,
         ..prev
     };
     assert!(validate_state(&across, Some(&near_pi), &LIMITS, NOW).is_ok());
