@@ -542,6 +542,7 @@ fn a_joint_qp_that_clarabel_cannot_solve_falls_back_to_the_paper_cascade_and_is_
     use gecko_control::{Controller, FilterStatus};
     let mut s = gecko_testkit::load("paper.toml");
     s.controller.filter.joint_max_iter = 1;
+    s.controller.filter.joint_fast_path = false;
     // In the process: every tick that calls Clarabel ends at max_iter (MaxIterations, not
     // Solved) and gets the braking paper cascade's answer within the same tick.
     let mut ctl = Controller::new(s.controller.clone()).unwrap_or_else(|e| panic!("{e}"));

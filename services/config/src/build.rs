@@ -109,6 +109,7 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
             slack_linear: j.f64("slack_linear_weight")?,
         },
         joint_max_iter: j.int("max_iter")?,
+        joint_fast_path: j.bool("fast_path")?,
         joint_heading_fraction: j.f64("heading_fraction")?,
         joint_braking_reserve_m_s2: j.f64("braking_reserve_m_s2")?,
     };

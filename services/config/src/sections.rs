@@ -109,6 +109,7 @@ pub const JOINT: SectionSpec = table("filter.joint", false, "The joint filter's 
     k("slack_weight", F, "", D::Float(1e6), R::Positive, "Quadratic penalty of each row's slack."),
     k("slack_linear_weight", F, "", D::Float(1e6), R::NonNegative, "Linear (exact) penalty of each row's slack: no slack while the barriers can hold."),
     k("max_iter", I, "", D::Int(50), R::IntsFrom(1), "The QP solver's iteration limit."),
+    k("fast_path", B, "", D::Bool(true), R::Any, "Answer from the active-set fast path when it passes the KKT check, Clarabel otherwise (false: Clarabel on every solving tick)."),
 ]);
 
 /// `[limits]`.

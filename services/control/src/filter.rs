@@ -7,7 +7,7 @@ use crate::barrier::{
 use crate::model::{
     accel_for_thrust, body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState,
 };
-use crate::qp::{JointOutcome, JointProblem, JointQp, JointWeights};
+use crate::qp::{JointOutcome, JointProblem, JointQp, JointStats, JointWeights};
 
 /// Which safety filter runs after the tracking controller.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -98,6 +98,9 @@ pub struct FilterParams {
     pub joint_weights: JointWeights,
     /// Joint: Clarabel's iteration bound.
     pub joint_max_iter: u32,
+    /// Joint: answer from the active-set fast path when its answer passes the KKT check
+    /// ([`crate::qp::active_set`]); off, every solving tick goes to Clarabel.
+    pub joint_fast_path: bool,
 }
 
 /// Actuator limits, used as the joint QP's box and as a clamp in every mode.
@@ -235,6 +238,8 @@ pub struct SafetyFilter {
     /// starts from this tick.
     last_thrust: Option<f64>,
     qp: Option<JointQp>,
+    /// The last joint tick's problem (its soft rows are `rows`) and answer.
+    last_joint: Option<(JointProblem<'static>, JointOutcome)>,
 }
 
 /// Why the filter could not be built.
@@ -256,11 +261,11 @@ impl SafetyFilter {
         // Joint: one soft row per obstacle (its third-order ECBF), then the grip rows.
         let n_rows = obstacles.len() + N_GRIP_ROWS + N_HEADING_ROWS;
         let qp = match params.mode {
-            FilterMode::Joint => Some(JointQp::new(
-                n_rows,
-                params.joint_weights,
-                params.joint_max_iter,
-            )?),
+            FilterMode::Joint => {
+                let mut qp = JointQp::new(n_rows, params.joint_weights, params.joint_max_iter)?;
+                qp.set_fast_path(params.joint_fast_path);
+                Some(qp)
+            }
             _ => None,
         };
         let inflated = obstacles
@@ -280,6 +285,7 @@ impl SafetyFilter {
             max_heading: max_heading(&params),
             last_thrust: None,
             qp,
+            last_joint: None,
         })
     }
 
@@ -291,6 +297,30 @@ impl SafetyFilter {
     /// The obstacles (true radii).
     pub fn obstacles(&self) -> &[Obstacle] {
         &self.obstacles
+    }
+
+    /// Joint: how the QP's ticks were answered so far (fast path, Clarabel, and why).
+    pub fn joint_stats(&self) -> Option<JointStats> {
+        self.qp.as_ref().map(JointQp::stats)
+    }
+
+    /// Joint: the solver, to read its last path and working set.
+    pub fn joint_qp(&self) -> Option<&JointQp> {
+        self.qp.as_ref()
+    }
+
+    /// Joint: the last tick's QP and the answer it got (to re-solve it elsewhere, e.g. with
+    /// Clarabel alone in the equality test).
+    pub fn last_joint(&self) -> Option<(JointProblem<'_>, JointOutcome)> {
+        self.last_joint.map(|(p, outcome)| {
+            (
+                JointProblem {
+                    soft: &self.rows,
+                    ..p
+                },
+                outcome,
+            )
+        })
     }
 
     /// Filters one tick's nominal input. Allocates nothing (Clarabel's own solve() aside).
@@ -512,6 +542,13 @@ impl SafetyFilter {
         };
         let outcome = qp.solve(&problem);
         let iterations = qp.last_iterations();
+        self.last_joint = Some((
+            JointProblem {
+                soft: &[],
+                ..problem
+            },
+            outcome,
+        ));
         match outcome {
             JointOutcome::Solved {
                 inputs: (tau_beta, tau_gamma, accel),

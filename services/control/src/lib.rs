@@ -86,6 +86,7 @@ impl ControllerParams {
                     slack_linear: 1e6,
                 },
                 joint_max_iter: 50,
+                joint_fast_path: true,
                 joint_heading_fraction: 0.8,
                 joint_braking_reserve_m_s2: 1.0,
             },
@@ -212,6 +213,11 @@ impl Controller {
     /// The parameters.
     pub fn params(&self) -> &ControllerParams {
         &self.params
+    }
+
+    /// The safety filter (its joint solver's counts and last problem).
+    pub fn filter(&self) -> &SafetyFilter {
+        &self.filter
     }
 
     /// The counters so far.

@@ -16,6 +16,16 @@
 //!
 //! The solver is built once (see [`JointQp::new`] for the layout of A) and only its data are
 //! updated per tick.
+//!
+//! Clarabel is the solver of record. Before it is called, the [`active_set`] fast path
+//! guesses the working set (the last tick's), solves the small KKT system it gives, and
+//! returns that answer only when it satisfies the full QP's KKT conditions: the QP is strictly
+//! convex, so that point is its unique solution. Otherwise the tick goes to Clarabel;
+//! [`JointStats`] counts the ticks of each path and why the fast path gave up.
+
+pub mod active_set;
+
+use active_set::{ActiveSet, FastPathFailure, QpData};
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -25,9 +35,13 @@ use clarabel::solver::{
 use crate::barrier::Constraint;
 
 /// Number of input variables (tau_beta~, tau_gamma~, a).
-const N_INPUTS: usize = 3;
+pub(crate) const N_INPUTS: usize = 3;
 /// Acceleration (2), tau_gamma~ (2) and torque (6) rows.
-const N_BOX_ROWS: usize = 10;
+pub(crate) const N_BOX_ROWS: usize = 10;
+
+/// A Clarabel answer's row within this (relative to the size of its terms) of equality, or
+/// slack above it, seeds the fast path's working set for the next tick.
+const SEED_TOL: f64 = 1e-6;
 
 /// Tolerance of our own check of Clarabel's answer (constraint units).
 pub const ACCEPT_TOL: f64 = 1e-6;
@@ -94,12 +108,99 @@ pub enum JointOutcome {
     Rejected(SolverStatus),
 }
 
+/// How one tick's joint QP was answered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SolvePath {
+    /// No tick solved yet.
+    #[default]
+    None,
+    /// The nominal input satisfies every row: it is the answer, nothing was solved.
+    Nominal,
+    /// The fast path's answer passed the KKT check after this many working-set changes.
+    FastPath(u32),
+    /// Clarabel answered (accepted or rejected), because the fast path gave up for this reason.
+    Clarabel(FastPathFailure),
+}
+
+/// Counts of how the joint QP's ticks were answered, since the solver was built.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct JointStats {
+    /// Ticks whose nominal input was feasible (no solve).
+    pub nominal: u64,
+    /// Ticks answered by the fast path (KKT check passed).
+    pub fast_path: u64,
+    /// Working-set changes over those ticks (0 each when the last tick's set was right).
+    pub fast_path_changes: u64,
+    /// Ticks that went to Clarabel, by [`FastPathFailure::index`].
+    pub fallbacks: [u64; FastPathFailure::ALL.len()],
+    /// Of the ticks that went to Clarabel, those whose answer was rejected.
+    pub clarabel_rejected: u64,
+}
+
+impl JointStats {
+    /// Ticks that went to Clarabel, for any reason.
+    pub fn clarabel(&self) -> u64 {
+        self.fallbacks.iter().sum()
+    }
+
+    /// Ticks that needed a solve (fast path or Clarabel).
+    pub fn solved(&self) -> u64 {
+        self.fast_path + self.clarabel()
+    }
+
+    /// One line for reports: hits, fallbacks and their reasons.
+    pub fn describe(&self) -> String {
+        let mut reasons = Vec::new();
+        for reason in FastPathFailure::ALL {
+            let n = self.fallbacks[reason.index()];
+            if n > 0 {
+                reasons.push(format!("{} {n}", reason.name()));
+            }
+        }
+        format!(
+            "{} ticks solved: fast path {} ({:.2} %, {} working-set changes), Clarabel {} ({}), \
+             Clarabel rejected {}; nominal feasible {}",
+            self.solved(),
+            self.fast_path,
+            100.0 * self.fast_path as f64 / self.solved().max(1) as f64,
+            self.fast_path_changes,
+            self.clarabel(),
+            if reasons.is_empty() {
+                "none".to_string()
+            } else {
+                reasons.join(", ")
+            },
+            self.clarabel_rejected,
+            self.nominal,
+        )
+    }
+}
+
 /// Why the joint QP could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum JointQpError {
     /// Clarabel refused the problem or the settings.
     #[error("clarabel could not set up the joint QP: {0}")]
     Setup(String),
+}
+
+/// The fast path's view of the buffers handed to Clarabel: P and q from the weights and q.
+fn qp_data<'a>(
+    a_nz: &'a [f64],
+    b: &'a [f64],
+    q: &[f64],
+    w: JointWeights,
+    n_soft: usize,
+) -> QpData<'a> {
+    QpData {
+        a_inputs: a_nz,
+        b,
+        p_inputs: [2.0 * w.tau_beta, 2.0 * w.tau_gamma, 2.0 * w.accel],
+        q_inputs: [q[0], q[1], q[2]],
+        p_slack: 2.0 * w.slack_quadratic,
+        q_slack: w.slack_linear,
+        n_soft,
+    }
 }
 
 /// A reusable joint QP for a fixed number of soft rows.
@@ -115,6 +216,10 @@ pub struct JointQp {
     weights: JointWeights,
     max_iter: u32,
     iterations: u32,
+    active: ActiveSet,
+    fast_path: bool,
+    stats: JointStats,
+    last_path: SolvePath,
 }
 
 impl std::fmt::Debug for JointQp {
@@ -149,6 +254,36 @@ impl JointQp {
     /// coefficient is dropped as a structural zero when it passes through 0), each slack column
     /// with its two fixed entries (-1 in its soft row and in its `s >= 0` row).
     pub fn new(n_soft: usize, weights: JointWeights, max_iter: u32) -> Result<Self, JointQpError> {
+        Self::with_settings(n_soft, weights, Self::settings(max_iter)?)
+    }
+
+    /// Clarabel settings for a reference solve (tests and audits, not the hot path): the
+    /// hot path's, with tolerances of 1e-12 instead of 1e-8, iterative refinement on and up to
+    /// 200 iterations.
+    pub fn reference_settings() -> Result<DefaultSettings<f64>, JointQpError> {
+        DefaultSettingsBuilder::default()
+            .verbose(false)
+            .presolve_enable(false)
+            .equilibrate_enable(false)
+            .input_sparse_dropzeros(false)
+            .max_iter(200)
+            .tol_gap_abs(1e-14)
+            .tol_gap_rel(1e-14)
+            .tol_feas(1e-13)
+            .tol_ktratio(1e-12)
+            .iterative_refinement_enable(true)
+            .build()
+            .map_err(|e| JointQpError::Setup(e.to_string()))
+    }
+
+    /// [`JointQp::new`] with Clarabel settings of the caller's (data updates must stay allowed:
+    /// presolve off).
+    pub fn with_settings(
+        n_soft: usize,
+        weights: JointWeights,
+        settings: DefaultSettings<f64>,
+    ) -> Result<Self, JointQpError> {
+        let max_iter = settings.max_iter;
         let n = N_INPUTS + n_soft;
         let m = n_soft + N_BOX_ROWS + n_soft;
         let mut p_diag = vec![
@@ -179,7 +314,7 @@ impl JointQp {
         }
         let b = vec![1.0; m];
         let cones = [SupportedConeT::NonnegativeConeT(m)];
-        let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, Self::settings(max_iter)?)
+        let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings)
             .map_err(|e| JointQpError::Setup(e.to_string()))?;
         if !solver.is_data_update_allowed() {
             return Err(JointQpError::Setup("data updates not allowed".into()));
@@ -194,6 +329,10 @@ impl JointQp {
             weights,
             max_iter,
             iterations: 0,
+            active: ActiveSet::new(n_soft),
+            fast_path: true,
+            stats: JointStats::default(),
+            last_path: SolvePath::None,
         };
         // The s_i >= 0 rows never change: input coefficients 0, b = 0, set once here.
         for i in 0..n_soft {
@@ -219,8 +358,14 @@ impl JointQp {
             torque_affine: [[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
             torque_max: [10.0; 3],
         };
+        // Clarabel's warm-up, not the fast path's: its first solve is the one that allocates.
+        qp.fast_path = false;
         qp.solve(&warm_up);
+        qp.fast_path = true;
         qp.iterations = 0;
+        qp.stats = JointStats::default();
+        qp.last_path = SolvePath::None;
+        qp.active.clear();
         Ok(qp)
     }
 
@@ -237,6 +382,53 @@ impl JointQp {
     /// The iteration bound.
     pub fn max_iter(&self) -> u32 {
         self.max_iter
+    }
+
+    /// Switches the active-set fast path on (the default) or off (every tick whose nominal
+    /// is not feasible goes to Clarabel, counted as [`FastPathFailure::Disabled`]).
+    pub fn set_fast_path(&mut self, on: bool) {
+        self.fast_path = on;
+        self.active.clear();
+    }
+
+    /// Whether the fast path is on.
+    pub fn fast_path(&self) -> bool {
+        self.fast_path
+    }
+
+    /// The counts since the solver was built.
+    pub fn stats(&self) -> JointStats {
+        self.stats
+    }
+
+    /// How the last tick was answered.
+    pub fn last_path(&self) -> SolvePath {
+        self.last_path
+    }
+
+    /// The fast path's working set (the last tick's answer's, or Clarabel's seed).
+    pub fn active_set(&self) -> &ActiveSet {
+        &self.active
+    }
+
+    /// The loaded problem as the fast path reads it.
+    pub fn data(&self) -> QpData<'_> {
+        qp_data(&self.a_nz, &self.b, &self.q, self.weights, self.n_soft)
+    }
+
+    /// The answer for inputs `u`: the largest slack the soft rows need there.
+    fn answer(&self, u: [f64; N_INPUTS]) -> JointOutcome {
+        let mut slack = (0.0, None);
+        for i in 0..self.n_soft {
+            let s = self.needed_slack(u, i);
+            if s > SLACK_TOL * self.row_scale[i] && s > slack.0 {
+                slack = (s, Some(i));
+            }
+        }
+        JointOutcome::Solved {
+            inputs: (u[0], u[1], u[2]),
+            slack,
+        }
     }
 
     /// The largest excess of A u over b beyond the acceptance tolerance over the rows in
@@ -329,7 +521,8 @@ impl JointQp {
     }
 
     /// Solves one tick. When the nominal input already satisfies every row it is the QP's
-    /// answer (the QP is a projection) and Clarabel is not called. Allocation: none of ours;
+    /// answer (the QP is a projection) and nothing is solved. Otherwise the fast path answers
+    /// if its answer passes the KKT check, and Clarabel if not. Allocation: none of ours;
     /// Clarabel's `solve()` makes one (its timer stack) when it runs; its first, larger solve
     /// is the warm-up in [`JointQp::new`] (tests/allocations.rs counts).
     pub fn solve(&mut self, p: &JointProblem<'_>) -> JointOutcome {
@@ -337,11 +530,43 @@ impl JointQp {
         self.iterations = 0;
         let (tb0, tg0, a0) = p.nominal;
         if self.satisfies_all([tb0, tg0, a0]) {
+            self.stats.nominal += 1;
+            self.last_path = SolvePath::Nominal;
+            self.active.clear();
             return JointOutcome::Solved {
                 inputs: p.nominal,
                 slack: (0.0, None),
             };
         }
+        let reason = if self.fast_path {
+            let data = qp_data(&self.a_nz, &self.b, &self.q, self.weights, self.n_soft);
+            match self.active.solve(&data) {
+                Ok((u, changes)) if self.satisfies_hard(u) => {
+                    self.stats.fast_path += 1;
+                    self.stats.fast_path_changes += u64::from(changes);
+                    self.last_path = SolvePath::FastPath(changes);
+                    return self.answer(u);
+                }
+                // A KKT point breaks no hard row by more than PRIMAL_TOL; the check is kept so
+                // that no answer skips the acceptance test Clarabel's answers pass.
+                Ok(_) => FastPathFailure::Inaccurate,
+                Err(reason) => reason,
+            }
+        } else {
+            FastPathFailure::Disabled
+        };
+        self.stats.fallbacks[reason.index()] += 1;
+        self.last_path = SolvePath::Clarabel(reason);
+        let outcome = self.solve_clarabel();
+        if matches!(outcome, JointOutcome::Rejected(_)) {
+            self.stats.clarabel_rejected += 1;
+        }
+        outcome
+    }
+
+    /// Clarabel on the loaded problem, and our own check of its answer.
+    fn solve_clarabel(&mut self) -> JointOutcome {
+        self.active.clear();
         let updated = self
             .solver
             .update_q(&self.q)
@@ -353,16 +578,14 @@ impl JointQp {
         self.solver.solve();
         let sol = &self.solver.solution;
         self.iterations = sol.iterations;
-        if !matches!(
-            sol.status,
-            SolverStatus::Solved | SolverStatus::AlmostSolved
-        ) {
-            return JointOutcome::Rejected(sol.status);
+        let status = sol.status;
+        if !matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
+            return JointOutcome::Rejected(status);
         }
         let (n, _) = self.dims();
         let x = &sol.x;
         if x.len() != n || !x.iter().all(|v| v.is_finite()) {
-            return JointOutcome::Rejected(sol.status);
+            return JointOutcome::Rejected(status);
         }
         // Our own check: every hard row within tolerance. The slack of each soft row is what the
         // inputs leave it (not Clarabel's s_i, which an `AlmostSolved` answer can leave a little
@@ -371,19 +594,15 @@ impl JointQp {
         // fallback (the paper cascade, braking: filter.rs) is what the fault matrix tests.
         let u = [x[0], x[1], x[2]];
         if !self.satisfies_hard(u) {
-            return JointOutcome::Rejected(sol.status);
+            return JointOutcome::Rejected(status);
         }
-        let mut slack = (0.0, None);
-        for i in 0..self.n_soft {
-            let s = self.needed_slack(u, i);
-            if s > SLACK_TOL * self.row_scale[i] && s > slack.0 {
-                slack = (s, Some(i));
-            }
+        if self.fast_path {
+            // The next tick's guess: the rows Clarabel's answer holds with equality.
+            let data = qp_data(&self.a_nz, &self.b, &self.q, self.weights, self.n_soft);
+            let slacks = &self.solver.solution.x[N_INPUTS..];
+            self.active.seed_from(&data, &u, slacks, SEED_TOL);
         }
-        JointOutcome::Solved {
-            inputs: (x[0], x[1], x[2]),
-            slack,
-        }
+        self.answer(u)
     }
 }
 
@@ -507,5 +726,280 @@ mod tests {
             (slack.0 - short).abs() < 1e-9 && short > 10.0,
             "{slack:?} {short}"
         );
+    }
+
+    /// A random joint problem: `n` soft rows of mixed scale (some obstacle-like, with a large
+    /// coefficient on a), the box around a random nominal, a nominal that breaks some rows.
+    fn random_problem(
+        r: &mut crate::barrier::tests::Lcg,
+        n: usize,
+    ) -> (Vec<Constraint>, JointProblem<'static>) {
+        let soft = (0..n)
+            .map(|i| {
+                let big = if i % 3 == 0 {
+                    r.next(-3000.0, 3000.0)
+                } else {
+                    r.next(-2.0, 2.0)
+                };
+                c(r.next(-2.0, 6.0), r.next(-1.0, 1.0), r.next(-1.0, 1.0), big)
+            })
+            .collect();
+        let a_mid = r.next(-2.0, 2.0);
+        let g_hi = r.next(-1.0, 30.0);
+        let problem = JointProblem {
+            nominal: (r.next(-20.0, 20.0), r.next(-20.0, 20.0), r.next(-3.0, 3.0)),
+            soft: &[],
+            accel_bounds: (a_mid - r.next(0.0, 0.5), a_mid + r.next(0.0, 0.5)),
+            tau_gamma_bounds: (g_hi - r.next(0.0, 40.0), g_hi),
+            torque_affine: [
+                [
+                    r.next(-0.01, 0.01),
+                    r.next(-0.01, 0.01),
+                    r.next(-0.01, 0.01),
+                ],
+                [r.next(-0.01, 0.01), 0.0, r.next(-0.01, 0.01)],
+                [0.0, 0.003, 0.0],
+            ],
+            torque_max: [0.5, 0.5, 0.5],
+        };
+        (soft, problem)
+    }
+
+    /// The QP's cost at `u` (each slack at what its row needs) and the worst excess of a hard row.
+    fn cost(p: &JointProblem<'_>, u: (f64, f64, f64)) -> (f64, f64) {
+        let w = weights();
+        let (t0, g0, a0) = p.nominal;
+        let mut f = w.tau_beta * (u.0 - t0).powi(2)
+            + w.tau_gamma * (u.1 - g0).powi(2)
+            + w.accel * (u.2 - a0).powi(2);
+        for c in p.soft {
+            let s = (-c.eval(u.0, u.1, u.2)).max(0.0) / soft_row_scale(c);
+            f += w.slack_quadratic * s * s + w.slack_linear * s;
+        }
+        let mut worst = (u.2 - p.accel_bounds.1).max(p.accel_bounds.0 - u.2);
+        worst = worst.max((u.1 - p.tau_gamma_bounds.1).max(p.tau_gamma_bounds.0 - u.1));
+        let [t, tb, tg] = p.torque_affine;
+        for k in 0..3 {
+            worst = worst.max((t[k] + tb[k] * u.0 + tg[k] * u.1).abs() - p.torque_max[k]);
+        }
+        (f, worst)
+    }
+
+    fn solved(o: JointOutcome) -> ((f64, f64, f64), (f64, Option<usize>)) {
+        match o {
+            JointOutcome::Solved { inputs, slack } => (inputs, slack),
+            JointOutcome::Rejected(s) => panic!("rejected: {s:?}"),
+        }
+    }
+
+    #[test]
+    fn the_fast_path_gives_clarabels_answer_on_random_problems() {
+        let mut r = crate::barrier::tests::Lcg(7);
+        let n = 7;
+        let mut fast = JointQp::new(n, weights(), 50).expect("builds");
+        let settings = JointQp::reference_settings().expect("settings");
+        let mut clarabel = JointQp::with_settings(n, weights(), settings).expect("builds");
+        clarabel.set_fast_path(false);
+        let (mut compared, mut cheaper, mut worst) = (0, 0, 0.0_f64);
+        for _ in 0..3000 {
+            let (soft, p) = random_problem(&mut r, n);
+            let p = JointProblem { soft: &soft, ..p };
+            let (a, b) = (fast.solve(&p), clarabel.solve(&p));
+            if matches!(a, JointOutcome::Rejected(_)) || matches!(b, JointOutcome::Rejected(_)) {
+                continue;
+            }
+            if !matches!(fast.last_path(), SolvePath::FastPath(_)) {
+                continue;
+            }
+            let (u, _) = solved(a);
+            let (v, _) = solved(b);
+            let d = (u.0 - v.0)
+                .abs()
+                .max((u.1 - v.1).abs())
+                .max((u.2 - v.2).abs());
+            compared += 1;
+            if d > 1e-6 {
+                // Clarabel stopped short (AlmostSolved): the fast path's answer must then be
+                // feasible and cheaper.
+                let (cu, hard_u) = cost(&p, u);
+                let (cv, _) = cost(&p, v);
+                assert!(
+                    hard_u <= 1e-9 && cu < cv,
+                    "{d:e}: {u:?} (cost {cu}) vs {v:?} (cost {cv})"
+                );
+                cheaper += 1;
+            } else {
+                worst = worst.max(d);
+            }
+        }
+        let st = fast.stats();
+        // Random problems, each cold (no last tick to start from), with up to seven rows broken
+        // at once: the fast path answers about one in ten, Clarabel the others.
+        assert!(
+            compared > 250 && cheaper * 20 < compared,
+            "{compared} compared, {cheaper} cheaper: {}",
+            st.describe()
+        );
+        assert!(worst < 1e-6, "worst difference {worst:e}");
+        assert_eq!(clarabel.stats().fast_path, 0);
+        assert_eq!(
+            clarabel.stats().fallbacks[FastPathFailure::Disabled.index()],
+            clarabel.stats().solved()
+        );
+    }
+
+    /// A problem with two obstacle-like rows broken by the nominal, solved by Clarabel, then
+    /// its working set as the fast path finds it.
+    fn two_active_rows() -> (Vec<Constraint>, JointProblem<'static>) {
+        let soft = vec![
+            c(-1.0, 1.0, 0.0, 0.2),
+            c(-0.5, 0.0, 1.0, -0.1),
+            c(5.0, 1.0, 1.0, 0.0),
+        ];
+        let problem = JointProblem {
+            nominal: (0.0, 0.0, 0.0),
+            soft: &[],
+            accel_bounds: (-1.0, 1.0),
+            tau_gamma_bounds: (-10.0, 10.0),
+            torque_affine: [[0.0; 3], [0.001, 0.0, 0.0], [0.0, 0.001, 0.0]],
+            torque_max: [0.5, 0.5, 0.5],
+        };
+        (soft, problem)
+    }
+
+    #[test]
+    fn a_wrong_working_set_fails_the_kkt_check_and_is_corrected() {
+        use active_set::SoftRow::{Edge, Off, Relaxed};
+        let (soft, p) = two_active_rows();
+        let p = JointProblem { soft: &soft, ..p };
+        let mut clarabel = JointQp::new(3, weights(), 50).expect("builds");
+        clarabel.set_fast_path(false);
+        let (want, _) = solved(clarabel.solve(&p));
+        let mut qp = JointQp::new(3, weights(), 50).expect("builds");
+        let (got, _) = solved(qp.solve(&p));
+        assert!(
+            matches!(qp.last_path(), SolvePath::FastPath(_)),
+            "{:?}",
+            qp.last_path()
+        );
+        assert!(
+            (got.0 - want.0).abs() < 1e-6
+                && (got.1 - want.1).abs() < 1e-6
+                && (got.2 - want.2).abs() < 1e-6
+        );
+        // Both broken rows hold with equality at the answer; the third has room.
+        assert_eq!(qp.active_set().soft(), &[Edge, Edge, Off]);
+        assert!(qp.active_set().is_optimal(&qp.data()));
+        let right = *qp.active_set().boxed();
+        // Wrong sets: a needed row left out (primal), a free row held (its multiplier is
+        // negative), a row relaxed that need not be (its slack would be negative).
+        for wrong in [
+            [Edge, Off, Off],
+            [Edge, Edge, Edge],
+            [Relaxed, Edge, Off],
+            [Off, Off, Off],
+        ] {
+            let mut set = qp.active_set().clone();
+            set.set(&wrong, right);
+            assert!(
+                !set.is_optimal(&qp.data()),
+                "{wrong:?} passed the KKT check"
+            );
+            // From the wrong set the updates find the right one and the same answer.
+            let mut fixed = JointQp::new(3, weights(), 50).expect("builds");
+            fixed.load(&p);
+            fixed.active.set(&wrong, right);
+            let data = qp_data(&fixed.a_nz, &fixed.b, &fixed.q, fixed.weights, fixed.n_soft);
+            let (u, changes) = fixed
+                .active
+                .solve(&data)
+                .unwrap_or_else(|e| panic!("{wrong:?}: {e:?}"));
+            assert!(changes >= 1, "{wrong:?}");
+            assert!(
+                (u[0] - want.0).abs() < 1e-6
+                    && (u[1] - want.1).abs() < 1e-6
+                    && (u[2] - want.2).abs() < 1e-6,
+                "{wrong:?}"
+            );
+            assert_eq!(fixed.active_set().soft(), &[Edge, Edge, Off], "{wrong:?}");
+        }
+    }
+
+    #[test]
+    fn a_relaxed_row_is_solved_by_the_fast_path_with_clarabels_slack() {
+        // The badly scaled case: its slip row cannot hold in the box, so it is relaxed.
+        let (soft, p) = badly_scaled_infeasible();
+        let p = JointProblem { soft: &soft, ..p };
+        let settings = JointQp::reference_settings().expect("settings");
+        let mut clarabel = JointQp::with_settings(soft.len(), weights(), settings).expect("builds");
+        clarabel.set_fast_path(false);
+        let (want, want_slack) = solved(clarabel.solve(&p));
+        let mut qp = JointQp::new(soft.len(), weights(), 50).expect("builds");
+        let (got, slack) = solved(qp.solve(&p));
+        // Cold, it may take Clarabel; warm (the same problem again), the fast path answers.
+        let (again, slack_again) = solved(qp.solve(&p));
+        assert!(
+            matches!(qp.last_path(), SolvePath::FastPath(_)),
+            "{:?}",
+            qp.last_path()
+        );
+        // The first answer may be the hot path's Clarabel (1e-8): its own accuracy.
+        assert!(
+            (got.0 - want.0).abs() < 1e-4 && slack.1 == want_slack.1,
+            "{got:?} {slack:?}"
+        );
+        let (u, s) = (again, slack_again);
+        assert!(
+            (u.0 - want.0).abs() < 1e-6
+                && (u.1 - want.1).abs() < 1e-6
+                && (u.2 - want.2).abs() < 1e-6,
+            "{u:?} {want:?}"
+        );
+        assert_eq!(s.1, want_slack.1);
+        assert!(
+            (s.0 - want_slack.0).abs() < 1e-6 * (1.0 + want_slack.0),
+            "{s:?} {want_slack:?}"
+        );
+        assert!(qp
+            .active_set()
+            .soft()
+            .contains(&active_set::SoftRow::Relaxed));
+    }
+
+    #[test]
+    fn every_tick_is_counted_once_by_its_path() {
+        let mut r = crate::barrier::tests::Lcg(11);
+        let mut qp = JointQp::new(5, weights(), 50).expect("builds");
+        let mut by_path = [0u64; 3];
+        for k in 0..400 {
+            let (soft, p) = random_problem(&mut r, 5);
+            // Every 4th tick the nominal is feasible: rows with room everywhere.
+            let (soft, p) = if k % 4 == 0 {
+                let a = p.accel_bounds;
+                let g = p.tau_gamma_bounds;
+                let inside = (0.0, 0.5 * (g.0 + g.1), 0.5 * (a.0 + a.1));
+                (
+                    vec![c(1.0, 0.0, 0.0, 0.0); 5],
+                    JointProblem {
+                        nominal: inside,
+                        ..p
+                    },
+                )
+            } else {
+                (soft, p)
+            };
+            let p = JointProblem { soft: &soft, ..p };
+            qp.solve(&p);
+            match qp.last_path() {
+                SolvePath::Nominal => by_path[0] += 1,
+                SolvePath::FastPath(_) => by_path[1] += 1,
+                SolvePath::Clarabel(_) => by_path[2] += 1,
+                SolvePath::None => panic!("tick {k} not recorded"),
+            }
+        }
+        let st = qp.stats();
+        assert_eq!([st.nominal, st.fast_path, st.clarabel()], by_path);
+        assert!(st.nominal >= 100);
+        assert_eq!(st.nominal + st.solved(), 400);
     }
 }
