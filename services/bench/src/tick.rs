@@ -34,10 +34,22 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
     report
         .settings
         .push(("config".into(), scenario.source.display().to_string()));
-    for mode in [FilterMode::None, FilterMode::Paper, FilterMode::Joint] {
+    // The joint filter twice: with its active-set fast path (the default) and with Clarabel
+    // on every solving tick (the joint solve before the fast path).
+    let runs = [
+        ("none", FilterMode::None, true),
+        ("paper", FilterMode::Paper, true),
+        ("joint", FilterMode::Joint, true),
+        ("joint-clarabel", FilterMode::Joint, false),
+    ];
+    for (name, mode, joint_fast_path) in runs {
         let p = &scenario.controller;
         let mut filter = SafetyFilter::new(
-            gecko_control::FilterParams { mode, ..p.filter },
+            gecko_control::FilterParams {
+                mode,
+                joint_fast_path,
+                ..p.filter
+            },
             p.model,
             p.limits,
             &p.obstacles,
@@ -91,7 +103,11 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
             t_pub.push(t3 - t2);
             t_all.push(t3 - t0);
         }
-        let name = mode.name();
+        if let Some(stats) = filter.joint_stats() {
+            report
+                .settings
+                .push((format!("{name} solves"), stats.describe()));
+        }
         report.rows.push(row(format!("{name}: controller"), t_ctl));
         report
             .rows
@@ -101,8 +117,10 @@ pub fn run(scenario: &Scenario, n: usize) -> Result<Report, BenchError> {
     }
     report.notes.push(
         "controller = tracking law (9)-(14), 3.5; safety filter = filter + feedback linearisation to (f, tau^b); \
-         publish = iceoryx2 loan + write + send of the 168-byte command. The joint filter skips Clarabel \
-         when the nominal input already satisfies every barrier, so its distribution is bimodal."
+         publish = iceoryx2 loan + write + send of the 168-byte command. The joint filter solves nothing \
+         when the nominal input already satisfies every barrier, so its distribution is bimodal; \
+         joint-clarabel is the joint filter with its active-set fast path off (Clarabel on every \
+         solving tick)."
             .into(),
     );
     Ok(report)
