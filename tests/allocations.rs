@@ -5,8 +5,9 @@
 //!
 //! Clarabel's `solve()` allocates once per call (its timers, as of 0.11.1); its first solve
 //! allocates more, and `JointQp::new` does that one at start-up (a warm-up). The joint QP
-//! calls it only on ticks where the nominal input is not already safe; this test counts those
-//! ticks and allows exactly that, none of ours.
+//! calls it only on ticks where the nominal input is not already safe and the active-set fast
+//! path gave up; this test counts those ticks (from the solver's counts) and allows exactly
+//! one allocation on each, none on the fast path's ticks and none of ours.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -60,56 +61,91 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// What [`count`] counted.
+#[derive(Debug, Default, PartialEq, Eq)]
+struct Counted {
+    /// Allocations in controller ticks.
+    in_ticks: u64,
+    /// Ticks that called Clarabel.
+    clarabel: u64,
+    /// Ticks the active-set fast path answered.
+    fast_path: u64,
+    /// Allocations in plant steps.
+    in_plant: u64,
+}
+
+/// Ticks that called Clarabel and ticks the fast path answered, so far.
+fn solves_of(c: &Controller) -> (u64, u64) {
+    c.filter()
+        .joint_stats()
+        .map_or((0, 0), |s| (s.clarabel(), s.fast_path))
+}
+
 /// Runs the paper's scenario by hand, counting allocations inside `step`s only.
-/// Returns (allocations in controller ticks, ticks that called Clarabel, allocations in plant steps).
-fn count(mode: FilterMode) -> (u64, u64, u64) {
-    let s = gecko_sim::with_filter(gecko_testkit::load("paper.toml"), mode);
+fn count(mode: FilterMode, fast_path: bool) -> Counted {
+    let mut s = gecko_sim::with_filter(gecko_testkit::load("paper.toml"), mode);
+    s.controller.filter.joint_fast_path = fast_path;
     let mut controller = Controller::new(s.controller.clone()).unwrap_or_else(|e| panic!("{e}"));
     let mut plant = Plant::new(s.plant, s.initial);
     let dt = s.controller.dt_s;
-    let (mut in_ticks, mut solves, mut in_plant) = (0, 0, 0);
+    let mut c = Counted::default();
     for k in 0..20_000u32 {
         let x = plant.state().measure();
+        let (clarabel, fast) = solves_of(&controller);
         let before = allocations();
         let cmd = controller.step(f64::from(k) * dt, &x);
         let mid = allocations();
         let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
         let after = allocations();
-        in_ticks += mid - before;
-        let solved = u64::from(cmd.qp_iterations > 0);
-        // Exactly Clarabel's one per solve (its first, larger solve is done at start-up).
+        let (clarabel_after, fast_after) = solves_of(&controller);
+        let called = clarabel_after - clarabel;
+        assert_eq!(called, u64::from(cmd.qp_iterations > 0), "tick {k}");
+        // Exactly Clarabel's one per solve (its first, larger solve is done at start-up);
+        // none on a fast-path tick.
         assert_eq!(
             mid - before,
-            solved,
-            "tick {k}: allocations beyond Clarabel's own"
+            called,
+            "tick {k}: allocations beyond Clarabel's own (fast path: {})",
+            fast_after - fast
         );
-        in_plant += after - mid;
-        solves += solved;
+        c.in_ticks += mid - before;
+        c.clarabel += called;
+        c.fast_path += fast_after - fast;
+        c.in_plant += after - mid;
         assert!(!truth.detached);
     }
-    (in_ticks, solves, in_plant)
+    c
 }
 
 #[test]
 fn paper_and_none_ticks_and_plant_steps_allocate_nothing() {
     for mode in [FilterMode::None, FilterMode::Paper] {
-        let (ticks, solves, plant) = count(mode);
-        assert_eq!((ticks, solves, plant), (0, 0, 0), "{}", mode.name());
+        assert_eq!(count(mode, true), Counted::default(), "{}", mode.name());
     }
 }
 
 #[test]
-fn joint_ticks_allocate_only_clarabels_one_per_solve() {
-    let (ticks, solves, plant) = count(FilterMode::Joint);
+fn joint_fast_path_ticks_allocate_nothing_and_clarabel_ticks_only_its_one() {
+    let c = count(FilterMode::Joint, true);
     assert!(
-        solves > 1000,
-        "the scenario should exercise the QP ({solves} solves)"
+        c.fast_path > 1000,
+        "the scenario should exercise the fast path ({c:?})"
     );
     assert_eq!(
-        ticks, solves,
+        c.in_ticks, c.clarabel,
         "allocations in joint ticks beyond Clarabel's one per solve"
     );
-    assert_eq!(plant, 0);
+    assert_eq!(c.in_plant, 0);
+}
+
+#[test]
+fn joint_ticks_with_the_fast_path_off_allocate_only_clarabels_one_per_solve() {
+    let c = count(FilterMode::Joint, false);
+    assert!(
+        c.clarabel > 1000,
+        "the scenario should exercise the QP ({c:?})"
+    );
+    assert_eq!((c.fast_path, c.in_ticks, c.in_plant), (0, c.clarabel, 0));
 }
 
 #[test]
@@ -126,12 +162,15 @@ fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
     .unwrap_or_else(|e| panic!("{e}"));
     let mut plant = Plant::new(s.plant, s.initial);
     let dt = s.controller.dt_s;
-    let mut solves = 0;
+    let (mut solves, mut fast_path) = (0, 0);
     for k in 0..20_000u32 {
         let x = plant.state().measure();
+        let (clarabel, fast) = solves_of(pilot.controller());
         let before = allocations();
         let cmd = pilot.step(f64::from(k) * dt, &x);
-        let solved = u64::from(cmd.qp_iterations > 0);
+        let after = solves_of(pilot.controller());
+        let solved = after.0 - clarabel;
+        fast_path += after.1 - fast;
         assert_eq!(
             allocations() - before,
             solved,
@@ -141,7 +180,7 @@ fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
         assert!(!plant.step(cmd.thrust_n, cmd.torque_nm).detached);
     }
     assert!(pilot.report().adopted >= 1, "the plan was adopted");
-    assert!(solves > 0);
+    assert!(solves + fast_path > 0, "no joint QP solved");
 }
 
 // ---- the bridge
