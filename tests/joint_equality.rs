@@ -4,7 +4,7 @@
 //! path gives up) and solved again by Clarabel alone at tolerances of 1e-14
 //! ([`JointQp::reference_settings`]; at the hot path's 1e-8 Clarabel's own answer is off by
 //! more than 1e-6 on a few percent of these ticks); the inputs and the slack must agree to
-//! 1e-6. Where they do not, the tick's answer must satisfy every hard row and cost less than
+//! 1e-6. Where they do not, the tick's answer must satisfy every hard row (to 1e-12) and cost less than
 //! Clarabel's (Clarabel stopped short of the optimum), on at most 1 problem in 10,000. Ticks
 //! whose nominal input is feasible solve nothing and are not counted.
 
@@ -113,18 +113,20 @@ fn compare(name: &str, s: &Scenario, tally: &mut Tally) {
                     tally.worst_slack = tally.worst_slack.max(ds);
                     let (cost_tick, worst_tick) = cost(&problem, &p.filter.joint_weights, u);
                     let (cost_ref, _) = cost(&problem, &p.filter.joint_weights, v);
-                    if (d > TOL || ds > TOL) && worst_tick <= 1e-9 && cost_tick < cost_ref {
+                    if (d > TOL || ds > TOL) && worst_tick <= 1e-12 && cost_tick < cost_ref {
                         // Clarabel's answer is the less accurate one: the tick's satisfies
                         // every hard row and costs less.
                         tally.clarabel_worse += 1;
-                        eprintln!(
+                        if tally.clarabel_worse <= 5 {
+                            eprintln!(
                             "{name} tick {k} ({path:?}): {d:.2e} from Clarabel's answer, whose \
                              cost is {:.2e} higher (inputs {u:?} vs {v:?})",
                             cost_ref - cost_tick
                         );
+                        }
                     } else if d > TOL || ds > TOL {
                         tally.beyond += 1;
-                        if tally.beyond <= 5 || d > 1e-2 {
+                        if tally.beyond <= 5 {
                             eprintln!(
                                 "{name} tick {k} ({path:?}): inputs {u:?} vs Clarabel's {v:?}, \
                                  slack {s1} vs {s2}; cost, worst hard row: {:?} vs {:?}; clarabel iters {}",
@@ -213,5 +215,35 @@ fn every_joint_tick_equals_clarabels_answer_on_100k_recorded_problems() {
         "fast path answered {} of {}",
         tally.fast_path,
         tally.problems
+    );
+}
+
+/// With the fast path off (every solving tick to Clarabel at the hot path's 1e-8 tolerances,
+/// as before the fast path), the same comparison on the paper's scenario: Clarabel's own
+/// answers are off the reference by more than 1e-6 on many ticks. This is the size of the
+/// change the fast path makes to a run's commands.
+#[test]
+fn with_the_fast_path_off_the_hot_clarabels_answers_are_within_its_tolerance_of_the_optimum() {
+    let mut s = gecko_testkit::load("paper.toml");
+    s.controller.filter.joint_fast_path = false;
+    let mut tally = Tally::default();
+    compare("paper.toml, fast path off", &s, &mut tally);
+    eprintln!(
+        "paper.toml, fast path off: {} joint QPs, all Clarabel; {} beyond {TOL:e} of the \
+         reference, worst {:.2e} ({})",
+        tally.problems,
+        tally.beyond + tally.clarabel_worse,
+        tally.worst_input,
+        tally.worst_at
+    );
+    assert_eq!(tally.fast_path, 0);
+    assert!(tally.problems > 5000, "{} problems", tally.problems);
+    // The hot path's Clarabel is not the reference: its gap tolerance is 1e-8 of a cost of
+    // about 3e4, and on the flat direction of the cost (w_g = 0.1) that leaves tau_gamma~ up
+    // to 7.3e-3 off (measured); the fast path's answers are the reference's to 1e-6.
+    assert!(
+        tally.worst_input > TOL && tally.worst_input < 1e-2,
+        "{}",
+        tally.worst_input
     );
 }
