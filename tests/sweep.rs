@@ -339,10 +339,15 @@ fn the_speed_limit_keeps_the_held_out_sweeps_turns_from_sliding() {
     // The two slides of the held-out seed-3 sweep at filter.joint.max_speed_m_s = 0.5: the drone
     // ran at 0.46-0.48 m/s, turned past its heading bound with the pitch at 60 deg, and
     // m V beta' needed more grip than the wall gave. At the shipped 0.35 both stay on the wall.
+    // The slides at 0.5 are with Clarabel alone (the fast path off, as when the limit was
+    // chosen), which rejects 163-410 of those ticks (the braking cascade answers them); with
+    // the fast path's exact answers the same runs use slack but do not slide (docs/solver.md).
     let shipped = gecko_testkit::load("paper.toml");
     assert!(shipped.controller.filter.max_speed_m_s <= 0.35);
     let mut fast = gecko_testkit::load("paper.toml");
     fast.controller.filter.max_speed_m_s = 0.5;
+    let mut clarabel_only = fast.clone();
+    clarabel_only.controller.filter.joint_fast_path = false;
     let ranges = Ranges::defaults().unwrap();
     for seed in [14018639855258606446, 15143773506365346502] {
         let r = gecko_sweep::run_one(&shipped, &ranges, seed, FilterMode::Joint).unwrap();
@@ -351,8 +356,18 @@ fn the_speed_limit_keeps_the_held_out_sweeps_turns_from_sliding() {
             "seed {seed}: {:?}",
             r.outcome
         );
+        let r = gecko_sweep::run_one(&clarabel_only, &ranges, seed, FilterMode::Joint).unwrap();
+        assert!(
+            r.outcome.slide,
+            "seed {seed} at 0.5 m/s, Clarabel alone: {:?}",
+            r.outcome
+        );
         let r = gecko_sweep::run_one(&fast, &ranges, seed, FilterMode::Joint).unwrap();
-        assert!(r.outcome.slide, "seed {seed} at 0.5 m/s: {:?}", r.outcome);
+        assert!(
+            !r.outcome.slide && r.outcome.slack_used,
+            "seed {seed} at 0.5 m/s, fast path: {:?}",
+            r.outcome
+        );
     }
 }
 
