@@ -24,7 +24,8 @@
 
 use super::{N_BOX_ROWS, N_INPUTS};
 
-/// Working sets tried per tick before the tick goes to Clarabel.
+/// Working sets checked per tick before the tick goes to Clarabel (the trial solves of a
+/// swap, [`ActiveSet::solve`], aside).
 pub const MAX_SOLVES: u32 = 8;
 
 /// A row's residual may exceed 0 by this, relative to the size of its terms
@@ -243,7 +244,15 @@ impl ActiveSet {
     /// and the answer is the inputs and the number of changes made.
     pub fn solve(&mut self, d: &QpData<'_>) -> Result<([f64; N_INPUTS], u32), FastPathFailure> {
         let mut solves = 0;
-        let mut c = self.solve_working_set(d)?;
+        // A guess that does not solve (its rows dependent) is dropped: from the empty set the
+        // system is H alone, positive definite.
+        let mut c = match self.solve_working_set(d) {
+            Ok(c) => c,
+            Err(_) => {
+                self.clear();
+                self.solve_working_set(d)?
+            }
+        };
         while solves < MAX_SOLVES {
             solves += 1;
             let change = match self.check(d, &c) {
