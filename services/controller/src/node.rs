@@ -5,6 +5,7 @@ use gecko_control::{Command, ControllerParams, FilterStatus, WallState};
 use gecko_msgs::{command_flags, node_kind, run_state, CommandSample, HealthSample, StateSample};
 use gecko_planner::pilot::{Pilot, PlanWait};
 use gecko_runtime::executor::{Clocking, Inbox, Node, Step, Tick};
+use gecko_runtime::ratelimit::RateLimit;
 use gecko_runtime::Received;
 
 use crate::ControllerError;
@@ -120,6 +121,8 @@ pub struct ControllerNode {
     consecutive_misses: u32,
     next_health_ns: u64,
     logged_fallbacks: u64,
+    /// One "state rejected" line a second under a flood.
+    rejected_log: RateLimit,
 }
 
 impl ControllerNode {
@@ -152,6 +155,7 @@ impl ControllerNode {
             consecutive_misses: 0,
             next_health_ns: 0,
             logged_fallbacks: 0,
+            rejected_log: RateLimit::per_second(),
         })
     }
 
@@ -180,7 +184,15 @@ impl ControllerNode {
                 }
                 Err(why) => {
                     self.c.rejected += 1;
-                    tracing::warn!(seq = s.seq, why, "state rejected");
+                    if let Some(more) = self.rejected_log.allow(now_ns) {
+                        tracing::warn!(
+                            seq = s.seq,
+                            why,
+                            more_since_last_line = more,
+                            total = self.c.rejected,
+                            "state rejected"
+                        );
+                    }
                 }
             }
         }

@@ -7,6 +7,7 @@
 //! * [`rt`]: absolute-deadline sleep, SCHED_FIFO, CPU pinning, mlockall;
 //! * [`notify`]: systemd's sd_notify (ready, watchdog, stopping);
 //! * [`preflight`]: the start-up checks every node runs when it is created ([`make_node`]);
+//! * [`ratelimit`]: one log line per reason per second for warnings that fire per event;
 //! * [`process`]: stopping child processes; [`main_loop::main`]: logging and exit codes of
 //!   every binary.
 //!
@@ -19,6 +20,7 @@ pub mod notify;
 pub mod ports;
 pub mod preflight;
 pub mod process;
+pub mod ratelimit;
 pub mod rt;
 
 pub use ports::{

@@ -22,6 +22,7 @@ use gecko_mavlink::BRIDGE_COMPONENT_ID;
 use gecko_msgs::{node_kind, run_state, HealthSample, StateSample, TruthSample};
 use gecko_plant::{Follow, Rig};
 use gecko_runtime::executor::{Node, Step, Tick};
+use gecko_runtime::ratelimit::RateLimit;
 use hdrhistogram::Histogram;
 use mavlink::dialects::common::MavMessage;
 
@@ -183,6 +184,11 @@ pub struct AutopilotNode {
     next_heartbeat_ns: u64,
     next_health_ns: u64,
     periods: u64,
+    /// One line a second per reason under a flood: frames dropped, commands not for us or
+    /// out of range, commands answering a state not sent.
+    dropped_log: RateLimit,
+    invalid_log: RateLimit,
+    unsent_log: RateLimit,
 }
 
 impl AutopilotNode {
@@ -214,6 +220,9 @@ impl AutopilotNode {
             next_heartbeat_ns: 0,
             next_health_ns: 0,
             periods: 0,
+            dropped_log: RateLimit::per_second(),
+            invalid_log: RateLimit::per_second(),
+            unsent_log: RateLimit::per_second(),
         })
     }
 
@@ -228,7 +237,7 @@ impl AutopilotNode {
 
     /// Takes what arrived: the last state's send time first (a command answering it can
     /// only come after it), then the frames in their order.
-    fn take_inputs(&mut self, inputs: &mut AutopilotInputs) {
+    fn take_inputs(&mut self, now: u64, inputs: &mut AutopilotInputs) {
         if let Some(s) = inputs.state_sent.take() {
             self.sent_ns[(s.step % SENT_RING as u64) as usize] = (s.step, s.sent_ns);
         }
@@ -237,10 +246,13 @@ impl AutopilotNode {
         }
         inputs.frames.clear();
         if inputs.dropped > 0 {
-            tracing::warn!(
-                dropped = inputs.dropped,
-                "frames dropped: the inbox was full"
-            );
+            if let Some(more) = self.dropped_log.allow(now) {
+                tracing::warn!(
+                    dropped = inputs.dropped,
+                    more_since_last_line = more,
+                    "frames dropped: the inbox was full"
+                );
+            }
             inputs.dropped = 0;
         }
     }
@@ -261,6 +273,15 @@ impl AutopilotNode {
             .flatten()
         else {
             self.report.commands_rejected += 1;
+            if let Some(more) = self.invalid_log.allow(now) {
+                tracing::warn!(
+                    from_system = f.header.system_id,
+                    from_component = f.header.component_id,
+                    more_since_last_line = more,
+                    total = self.report.commands_rejected,
+                    "command refused: not for this autopilot, not from the bridge, or out of range"
+                );
+            }
             return;
         };
         let answers_step = c.time_usec / 1000 / self.dt_ms;
@@ -269,6 +290,15 @@ impl AutopilotNode {
             // forwarding, for a moment, what the controller said to the autopilot before
             // a restart). Applied here, it would act on a state it was not computed for.
             self.report.commands_rejected += 1;
+            if let Some(more) = self.unsent_log.allow(now) {
+                tracing::warn!(
+                    answers_step,
+                    step = self.rig.steps(),
+                    more_since_last_line = more,
+                    total = self.report.commands_rejected,
+                    "command refused: it answers a state this autopilot has not sent"
+                );
+            }
             return;
         }
         self.report.commands += 1;
@@ -342,7 +372,7 @@ impl Node for AutopilotNode {
         inputs: &mut AutopilotInputs,
     ) -> Result<Step<AutopilotOutputs>, AutopilotError> {
         let now = tick.now_ns;
-        self.take_inputs(inputs);
+        self.take_inputs(now, inputs);
         let k = self.rig.steps();
         let mut out = AutopilotOutputs::default();
 
