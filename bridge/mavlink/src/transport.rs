@@ -1,6 +1,12 @@
 //! The byte links under MAVLink: UDP (`udpin:`, `udpout:`), a serial port (the serialport
 //! crate), and a pseudo-terminal that the sim-autopilot creates to stand in for its UART.
 //!
+//! Device paths are trusted only in directories nobody else can write: the pty's link is
+//! made in a directory the sim-autopilot creates itself (mode 0700) or that is already its
+//! own and not group/world-writable; a serial port is opened only from a directory owned by
+//! root or the running user that others cannot write (so nobody can plant a symlink to a
+//! fake autopilot there). See [`check_dir`].
+//!
 //! Every operation is non-blocking: `recv` returns `None` when nothing is there, and `send`
 //! drops a whole frame (the caller counts it) rather than wait for a full buffer; a stream
 //! link queues what a write did not take ([`TxQueue`]) so that frames are never cut.
@@ -61,6 +67,8 @@ pub enum Link {
         _slave: OwnedFd,
         /// The symlink to the slave, removed on drop.
         path: PathBuf,
+        /// The directory made for it, removed on drop (if it is empty then).
+        made_dir: Option<PathBuf>,
         /// Bytes not yet written.
         tx: TxQueue,
     },
@@ -165,6 +173,9 @@ impl Link {
                 })
             }
             LinkAddress::Serial { path, baud } => {
+                let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
+                check_dir(dir.unwrap_or(Path::new(".")), Owner::RootOrUs)
+                    .map_err(|e| open_err(addr, e))?;
                 let port = serialport::new(path.to_string_lossy(), *baud)
                     .data_bits(serialport::DataBits::Eight)
                     .parity(serialport::Parity::None)
@@ -274,10 +285,71 @@ impl Link {
 
 impl Drop for Link {
     fn drop(&mut self) {
-        if let Link::Pty { path, .. } = self {
+        if let Link::Pty { path, made_dir, .. } = self {
             let _ = std::fs::remove_file(path);
+            if let Some(d) = made_dir {
+                let _ = std::fs::remove_dir(d);
+            }
         }
     }
+}
+
+/// Whose directory a device path may be in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Owner {
+    /// The running user's only (where the sim-autopilot links its pty).
+    Us,
+    /// Root's (`/dev`) or the running user's (a pty link of the same user).
+    RootOrUs,
+}
+
+/// Refuses a directory that someone else could put a device or a symlink in: a symlink
+/// itself, not a directory, owned by another user (or, for [`Owner::RootOrUs`], other than
+/// root or us), or writable by group or others.
+pub fn check_dir(dir: &Path, owner: Owner) -> Result<(), String> {
+    use std::os::unix::fs::MetadataExt;
+    let m = std::fs::symlink_metadata(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let euid = nix::unistd::geteuid().as_raw();
+    let why = if m.file_type().is_symlink() {
+        Some("is a symlink".to_string())
+    } else if !m.is_dir() {
+        Some("is not a directory".to_string())
+    } else if !(m.uid() == euid || (owner == Owner::RootOrUs && m.uid() == 0)) {
+        Some(format!(
+            "belongs to uid {}, not to this process's user (uid {euid})",
+            m.uid()
+        ))
+    } else if m.mode() & 0o022 != 0 {
+        Some(format!(
+            "mode {:04o}: group or others can write it",
+            m.mode() & 0o7777
+        ))
+    } else {
+        None
+    };
+    match why {
+        Some(why) => Err(format!(
+            "directory {} {why}: another user could plant a device or a symlink to a fake \
+             autopilot there; use a directory of your own (mode 0700), e.g. under \
+             $XDG_RUNTIME_DIR, or a missing one the sim-autopilot creates",
+            dir.display()
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The pty link's directory: created with mode 0700 if missing (`Some(dir)`: made here),
+/// else checked to be ours ([`check_dir`]).
+fn pty_dir(dir: &Path) -> Result<Option<PathBuf>, String> {
+    use std::os::unix::fs::DirBuilderExt;
+    let made = match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => true,
+        Err(e) if e.kind() == ErrorKind::AlreadyExists => false,
+        Err(e) => return Err(format!("cannot create {}: {e}", dir.display())),
+    };
+    // Checked also when just made: it may have been replaced in between.
+    check_dir(dir, Owner::Us)?;
+    Ok(made.then(|| dir.to_path_buf()))
 }
 
 /// 1 MiB socket buffers: at 2000 datagrams/s the default (about 200 KiB) overflows within
@@ -310,9 +382,14 @@ fn open_pty(path: &Path) -> Result<Link, String> {
     let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
     nix::fcntl::fcntl(&pty.master, nix::fcntl::FcntlArg::F_SETFL(flags))
         .map_err(|e| format!("fcntl: {e}"))?;
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
+    // Only this user may open the slave (openpty leaves it writable by group tty).
+    nix::sys::stat::fchmod(&pty.slave, nix::sys::stat::Mode::from_bits_truncate(0o600))
+        .map_err(|e| format!("fchmod {}: {e}", name.display()))?;
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let made_dir = pty_dir(dir)?;
     match std::fs::symlink_metadata(path) {
         Ok(m) if m.file_type().is_symlink() => {
             std::fs::remove_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -326,6 +403,7 @@ fn open_pty(path: &Path) -> Result<Link, String> {
         master: std::fs::File::from(pty.master),
         _slave: pty.slave,
         path: path.to_path_buf(),
+        made_dir,
         tx: TxQueue::new(),
     })
 }
@@ -333,6 +411,86 @@ fn open_pty(path: &Path) -> Result<Link, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("gecko-transport-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::set_permissions(&d, std::fs::Permissions::from_mode(0o700)).unwrap();
+        d
+    }
+
+    fn pty(path: &Path) -> Result<Link, LinkError> {
+        Link::open(&LinkAddress::Pty(path.to_path_buf()))
+    }
+
+    fn refusal(r: Result<Link, LinkError>) -> String {
+        match r {
+            Ok(_) => panic!("opened"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn the_pty_is_linked_in_a_directory_it_makes_mode_0700_and_removes() {
+        use std::os::unix::fs::MetadataExt;
+        let d = scratch("pty-made");
+        let dir = d.join("run");
+        let link = pty(&dir.join("ttyAP")).unwrap();
+        let m = std::fs::symlink_metadata(&dir).unwrap();
+        assert_eq!(m.mode() & 0o777, 0o700);
+        let slave = std::fs::canonicalize(dir.join("ttyAP")).unwrap();
+        assert_eq!(std::fs::metadata(&slave).unwrap().mode() & 0o777, 0o600);
+        drop(link);
+        assert!(!dir.exists(), "the directory it made is left behind");
+    }
+
+    #[test]
+    fn a_pty_directory_that_is_not_ours_is_refused() {
+        let d = scratch("pty-refused");
+        // Writable by others (a shared temporary directory).
+        let open = d.join("open");
+        std::fs::create_dir(&open).unwrap();
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let e = refusal(pty(&open.join("ttyAP")));
+        assert!(e.contains("group or others can write"), "{e}");
+        assert!(!open.join("ttyAP").exists());
+        // A symlink to a directory (someone else's, or ours: either way not what was named).
+        let real = d.join("real");
+        std::fs::create_dir(&real).unwrap();
+        let sym = d.join("sym");
+        std::os::unix::fs::symlink(&real, &sym).unwrap();
+        let e = refusal(pty(&sym.join("ttyAP")));
+        assert!(e.contains("is a symlink"), "{e}");
+        // Another user's (the test can chown only as root, as in CI).
+        if nix::unistd::geteuid().is_root() {
+            let theirs = d.join("theirs");
+            std::fs::create_dir(&theirs).unwrap();
+            std::fs::set_permissions(&theirs, std::fs::Permissions::from_mode(0o700)).unwrap();
+            nix::unistd::chown(&theirs, Some(nix::unistd::Uid::from_raw(4242)), None).unwrap();
+            let e = refusal(pty(&theirs.join("ttyAP")));
+            assert!(e.contains("belongs to uid 4242"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_serial_port_in_a_directory_others_can_write_is_refused() {
+        let d = scratch("serial");
+        let open = d.join("open");
+        std::fs::create_dir(&open).unwrap();
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o1777)).unwrap();
+        let e = refusal(Link::open(&LinkAddress::Serial {
+            path: open.join("ttyAP"),
+            baud: 921_600,
+        }));
+        assert!(e.contains("group or others can write"), "{e}");
+        // /dev is root's and nobody else's to write: checked, then the open itself fails.
+        assert!(check_dir(Path::new("/dev"), Owner::RootOrUs).is_ok());
+        assert!(
+            check_dir(Path::new("/dev"), Owner::Us).is_ok() == nix::unistd::geteuid().is_root()
+        );
+    }
 
     /// A device that takes `per_call` bytes, then says it is full until `open` again.
     struct Slow {
