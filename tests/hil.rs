@@ -21,7 +21,9 @@ use gecko_runtime::{make_node, subscriber, topic};
 use gecko_testkit::{exe, free_udp_port, scratch};
 
 /// A shipped HIL config with its `[mavlink]` links, its duration and `extra` (TOML) set:
-/// a config in `dir` that extends it.
+/// a config in `dir` that extends it. Unless `extra` says how it signs, it signs with
+/// `dir/hil.key` (made by `gecko hil` on first use, or by [`with_key`]), so that each test
+/// has its own key and signing state files.
 fn hil_config(
     dir: &Path,
     base: &str,
@@ -29,15 +31,51 @@ fn hil_config(
     duration_s: f64,
     extra: &str,
 ) -> PathBuf {
+    let signing = if extra.contains("signing_key_file") || extra.contains("insecure_unsigned") {
+        String::new()
+    } else {
+        format!(
+            "signing_key_file = {:?}\n",
+            dir.join("hil.key").display().to_string()
+        )
+    };
     gecko_testkit::extending(
         dir,
         base,
         &gecko_testkit::config_path(base),
         &format!(
-            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\nbridge_link = {:?}\nautopilot_link = {:?}\n{extra}",
+            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\nbridge_link = {:?}\nautopilot_link = {:?}\n{signing}{extra}",
             links.0, links.1
         ),
     )
+}
+
+/// `text` without its terminal colour codes (ESC [ ... m).
+fn strip_ansi(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// Makes `dir/hil.key` (the key [`hil_config`] names) for a test that runs a process
+/// without `gecko hil`; returns the key.
+fn with_key(dir: &Path) -> [u8; 32] {
+    let path = dir.join("hil.key");
+    if !path.exists() {
+        gecko_mavlink::keygen(&path).unwrap();
+    }
+    gecko_mavlink::load_key(&path).unwrap()
 }
 
 fn udp_config(dir: &Path, duration_s: f64) -> PathBuf {
@@ -94,24 +132,44 @@ fn check_hop(s: &serde_json::Value) {
         lat["max"].as_f64().unwrap(),
     );
     assert!(p50 > 0.0 && p50 <= p99 && p99 <= max, "{lat}");
-    // Clean links: nothing corrupted, nothing refused.
+    // Clean links: nothing corrupted, nothing refused. Signed, as shipped.
+    assert_eq!(s["transport"]["signed"], true, "{s}");
     for end in ["bridge", "autopilot"] {
         let l = &s["link"][end];
         assert_eq!(l["crc_errors"], 0, "{end}: {l}");
         assert_eq!(l["unknown_ids"], 0, "{end}: {l}");
         assert_eq!(l["signature_failures"], 0, "{end}: {l}");
     }
+    // Every command the bridge sent was stamped after the sim-autopilot started. (The bridge
+    // may refuse as replays the states a pty buffered before it opened it: stamped before
+    // its start.)
+    assert_eq!(s["link"]["autopilot"]["replays"], 0, "{s}");
     assert!(s["link"]["bridge"]["commands_sent"].as_u64().unwrap() > 1000);
     assert!(s["link"]["bridge"]["timesync_rtt_us"].as_f64().unwrap() > 0.0);
 }
 
 #[test]
 fn hil_over_udp_passes_the_safety_checks() {
+    // As on a fresh clone: no key yet, `gecko hil` makes it (mode 0600) and signs with it.
     let dir = scratch("udp");
+    let key = dir.join("hil.key");
+    assert!(!key.exists());
     let (s, o) = hil(&udp_config(&dir, 20.0), &dir.join("out"), &[]);
     assert_safe(&s, &o);
     check_hop(&s);
     assert_eq!(s["duration_s"].as_f64(), Some(20.0), "{s}");
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(&key).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600);
+    // Both ends kept their signing timestamps beside the key.
+    for role in ["bridge", "sim-autopilot"] {
+        let state = std::fs::read_to_string(dir.join(format!("{role}.signing-state"))).unwrap();
+        assert!(
+            state.starts_with("gecko-signing-state 1\nsent 1 "),
+            "{role}: {state}"
+        );
+        assert!(state.contains("\naccepted 1 1 "), "{role}: {state}");
+    }
 }
 
 #[test]
@@ -223,6 +281,7 @@ fn hil_without_a_mavlink_table_is_refused() {
 #[test]
 fn a_serial_link_too_slow_for_the_command_rate_is_refused_at_start_up() {
     let dir = scratch("slow-serial");
+    with_key(&dir);
     let config = hil_config(
         &dir,
         "hil-serial.toml",
@@ -237,8 +296,9 @@ fn a_serial_link_too_slow_for_the_command_rate_is_refused_at_start_up() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
+    // Signed, as shipped: 68-byte frames (94 Hz would fit unsigned 55-byte ones).
     assert!(
-        err.contains("57600 baud") && err.contains("at most 94 Hz"),
+        err.contains("57600 baud") && err.contains("68 B") && err.contains("at most 76 Hz"),
         "{err}"
     );
 }
@@ -270,9 +330,17 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
         .arg(&config)
         .arg("--prefix")
         .arg(&prefix)
+        .env("RUST_LOG", "info")
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // Read as it comes, so that a chatty bridge can never block on a full pipe.
+    let mut stderr = bridge.stderr.take().unwrap();
+    let log = std::thread::spawn(move || {
+        let mut text = String::new();
+        std::io::Read::read_to_string(&mut stderr, &mut text).unwrap();
+        text
+    });
 
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let to = format!("127.0.0.1:{port}");
@@ -311,6 +379,12 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
         sock.send_to(&a, &to).unwrap();
         sock.send_to(&p, &to).unwrap();
         sent_states.push(x.y);
+        // A flood of well-signed but impossible states (not finite): each is refused and
+        // counted; the log says so once a second, not once a sample.
+        let nan = WallState { y: f64::NAN, ..x };
+        let (bad_att, bad_pos) = messages::state_messages(&frame, &nan, k);
+        sock.send_to(good.encode(&bad_att), &to).unwrap();
+        sock.send_to(good.encode(&bad_pos), &to).unwrap();
         // One bad datagram per good pair, of every kind in turn.
         let bad: Vec<u8> = match k % 6 {
             0 => (0..(next() % 300)).map(|_| next() as u8).collect(),
@@ -343,6 +417,8 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
     }
     assert!(bridge.try_wait().unwrap().is_none(), "the bridge died");
     gecko_runtime::process::terminate(&mut bridge, Duration::from_secs(3));
+    let log = strip_ansi(&log.join().unwrap());
+    let flood_s = t0.elapsed().as_secs_f64();
     // Nearly every good pair passed (the link comes up with the first heartbeat).
     assert!(
         got.len() as f64 >= 0.95 * sent_states.len() as f64,
@@ -360,9 +436,36 @@ fn the_bridge_drops_and_counts_bad_input_and_keeps_passing_good_frames() {
     let rounds = u64::from(k / 6);
     assert!(last.crc_errors >= rounds, "{last:?}"); // bit flips and truncations
     assert!(last.unknown_ids >= rounds / 2, "{last:?}");
-    // Unsigned frames and replays.
+    // Unsigned frames, and replays (each counted under its own reason).
     assert!(last.signature_failures >= rounds, "{last:?}");
+    assert!(last.replays + 1 >= rounds, "{last:?}");
     assert_eq!(last.link, gecko_msgs::link_state::UP);
+    // Every impossible state refused and counted, but logged at most once a second.
+    assert!(
+        last.rejected as f64 >= 0.95 * f64::from(k),
+        "{} of {k} impossible states counted",
+        last.rejected
+    );
+    let refused: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("WARN") && l.contains("state messages refused"))
+        .collect();
+    let bound = flood_s.ceil() as usize + 1;
+    assert!(
+        !refused.is_empty() && refused.len() <= bound,
+        "{} WARN lines for {} refused states in {flood_s:.1} s (at most {bound}):\n{log}",
+        refused.len(),
+        last.rejected
+    );
+    // After the first, each line says how many it stands for.
+    assert!(
+        refused[1..]
+            .iter()
+            .all(|l| l.contains("more_since_last_line") && !l.contains("more_since_last_line=0")),
+        "{log}"
+    );
+    let warn_lines = log.lines().filter(|l| l.contains("WARN")).count();
+    assert!(warn_lines <= bound + 5, "{warn_lines} WARN lines:\n{log}");
 }
 
 /// gecko-bridge.service is Type=notify with WatchdogSec: the bridge says READY=1 once its
@@ -372,6 +475,7 @@ fn the_bridge_speaks_sd_notify() {
     use std::os::unix::net::UnixDatagram;
     let dir = scratch("notify");
     let path = dir.join("notify.sock");
+    with_key(&dir);
     let sock = UnixDatagram::bind(&path).unwrap();
     sock.set_read_timeout(Some(Duration::from_secs(10)))
         .unwrap();
@@ -499,4 +603,114 @@ fn a_hung_bridge_fires_the_offboard_loss_failsafe_until_it_continues() {
     let holds = a["hold_steps"].as_u64().unwrap();
     assert!((500..2500).contains(&holds), "{a}");
     assert!(a["commands"].as_u64().unwrap() > 4000, "{a}");
+}
+
+/// Replay across a restart: a test peer plays the bridge against a real gecko-sim-autopilot,
+/// records the signed commands it sends, and replays them to the sim-autopilot restarted. The
+/// peer's signing clock runs 30 s ahead, so the recorded frames are newer than the restarted
+/// end's start: only the timestamps it saved at exit can refuse them, and they do.
+#[test]
+fn commands_recorded_before_a_restart_are_refused_and_counted_by_the_restarted_sim_autopilot() {
+    use gecko_mavlink::codec::{signing_now, Signer, SigningState};
+    let dir = scratch("replay-restart");
+    let key = with_key(&dir);
+    let port = free_udp_port();
+    let config = hil_config(
+        &dir,
+        "hil-udp.toml",
+        ("udpin:127.0.0.1:9", &format!("udpout:127.0.0.1:{port}")),
+        1.0,
+        "",
+    );
+    let scenario = gecko_config::Scenario::from_file(&config).unwrap();
+    let hover = messages::normalise(9.0, [0.0; 3], &scenario.controller.limits).unwrap();
+    let command = messages::actuator_message(&hover, 0, 1, 1);
+    let sock = std::net::UdpSocket::bind(("127.0.0.1", port)).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(20)))
+        .unwrap();
+    let ahead = SigningState {
+        sent: Some((1, signing_now() + 3_000_000)),
+        ..Default::default()
+    };
+    let mut peer = Encoder::with_signer(1, 191, Some(Signer::new(key, 1, &ahead, signing_now)));
+    let prefix = format!("gecko-hil-{}-replay", std::process::id());
+    let started = Instant::now();
+
+    // Runs the sim-autopilot once: `first` go out as soon as it sends its first state, then
+    // fresh commands until it ends. Returns its report and the fresh frames sent.
+    let mut run = |n: u32, first: &[Vec<u8>], record: &mut Vec<Vec<u8>>| {
+        let report = dir.join(format!("autopilot-{n}.json"));
+        let mut ap = Command::new(exe("gecko-sim-autopilot"))
+            .arg("--config")
+            .arg(&config)
+            .args(["--prefix", &prefix])
+            .arg("--report")
+            .arg(&report)
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut buf = [0u8; 512];
+        let t0 = Instant::now();
+        let ap_addr = loop {
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "no state from the sim-autopilot"
+            );
+            if let Ok((_, from)) = sock.recv_from(&mut buf) {
+                break from;
+            }
+        };
+        for f in first {
+            sock.send_to(f, ap_addr).unwrap();
+        }
+        // Give the replays time to be read and refused before anything fresh arrives.
+        std::thread::sleep(Duration::from_millis(100));
+        let mut fresh = 0u64;
+        sock.set_nonblocking(true).unwrap();
+        while ap.try_wait().unwrap().is_none() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "the sim-autopilot did not end"
+            );
+            let f = peer.encode(&command).to_vec();
+            sock.send_to(&f, ap_addr).unwrap();
+            if record.len() < 50 {
+                record.push(f);
+            }
+            fresh += 1;
+            // The states are not needed: drained so the socket never fills.
+            while sock.recv_from(&mut buf).is_ok() {}
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        sock.set_nonblocking(false).unwrap();
+        let text = std::fs::read_to_string(&report).unwrap();
+        let r: serde_json::Value = serde_json::from_str(&text).unwrap();
+        (r, fresh)
+    };
+
+    let mut recorded = Vec::new();
+    let (first, _) = run(1, &[], &mut recorded);
+    assert!(first["commands"].as_u64().unwrap() >= 50, "{first}");
+    assert_eq!(first["replays"], 0, "{first}");
+    let state = std::fs::read_to_string(dir.join("sim-autopilot.signing-state")).unwrap();
+    assert!(state.contains("\naccepted 1 1 191 "), "{state}");
+
+    let (second, fresh) = run(2, &recorded, &mut Vec::new());
+    // The recorded frames were stamped after the restarted end's start (the peer's clock is
+    // 30 s ahead): had the state not been kept, they would have passed.
+    assert!(
+        started.elapsed() < Duration::from_secs(25),
+        "too slow for the 30 s lead of the peer's clock: the test proves nothing"
+    );
+    assert!(
+        second["replays"].as_u64().unwrap() >= recorded.len() as u64,
+        "{} recorded commands replayed: {second}",
+        recorded.len()
+    );
+    let applied = second["commands"].as_u64().unwrap();
+    assert!(
+        applied >= 1 && applied <= fresh,
+        "{applied} of {fresh} fresh: {second}"
+    );
+    assert_eq!(second["signature_failures"], 0, "{second}");
 }

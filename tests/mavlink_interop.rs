@@ -143,11 +143,13 @@ struct Setup {
 
 /// configs/hil-udp.toml with the bridge on a free port, distinct torque limits per axis (so
 /// that an axis mix-up shows), a command timeout that a loaded machine keeps, the given wall
-/// azimuth and optionally a signing key file.
+/// azimuth and a signing key file, or none and `insecure_unsigned = true`.
 fn setup(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>) -> Setup {
     let dir = scratch(name);
     let port = free_udp_port();
-    let signing = key_file.map_or(String::new(), |k| {
+    // hil-udp.toml signs with the user's hil.key: these tests sign with their own key, or
+    // say explicitly that they run unsigned.
+    let signing = key_file.map_or("insecure_unsigned = true\n".to_string(), |k| {
         format!("signing_key_file = {:?}\n", k.display().to_string())
     });
     let config = gecko_testkit::extending(

@@ -59,11 +59,12 @@ mod ports;
 pub use node::{
     ActuatorCommand, Arrived, BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox, TimesyncAnswer,
     TimesyncRequest, FRAMES_PER_UPDATE, HEARTBEAT_PERIOD_NS, STATES_PER_UPDATE, TIMESYNC_PERIOD_NS,
+    UNSIGNED_WARNING_PERIOD_NS,
 };
 pub use ports::BridgePorts;
 
 use gecko_config::Scenario;
-use gecko_mavlink::{load_key, mavlink_params, SetupError};
+use gecko_mavlink::{mavlink_params, SetupError, SigningSetup};
 use gecko_msgs::LinkSample;
 use gecko_runtime::executor::{self, Clocking, LoopFaults, Schedule};
 use gecko_runtime::{now_ns, PortError};
@@ -113,12 +114,13 @@ pub struct BridgeReport {
 }
 
 /// Checks what the bridge checks before it opens anything: the `[mavlink]` table, the
-/// signing key file, and that a serial link can carry the command rate. Returns the key.
-pub fn preflight(scenario: &Scenario) -> Result<Option<[u8; 32]>, BridgeError> {
+/// signing key file and the signing state file, and that a serial link can carry the
+/// command rate. Returns the signing (`None`: `insecure_unsigned`).
+pub fn preflight(scenario: &Scenario) -> Result<Option<SigningSetup>, BridgeError> {
     let m = mavlink_params(scenario)?;
-    let key = m.signing_key_file.as_deref().map(load_key).transpose()?;
+    let signing = SigningSetup::load(m, "bridge")?;
     if let Some(baud) = m.bridge_link.baud() {
-        let bytes = gecko_mavlink::codec::actuator_frame_bytes(key.is_some());
+        let bytes = gecko_mavlink::codec::actuator_frame_bytes(signing.is_some());
         gecko_mavlink::codec::check_serial_budget(
             baud,
             m.command_rate_hz,
@@ -130,21 +132,21 @@ pub fn preflight(scenario: &Scenario) -> Result<Option<[u8; 32]>, BridgeError> {
             reason,
         })?;
     }
-    Ok(key)
+    Ok(signing)
 }
 
 /// Runs the bridge until SIGTERM/SIGINT.
 pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeError> {
-    let key = preflight(scenario)?;
+    let signing = preflight(scenario)?;
     let m = mavlink_params(scenario)?;
     let mut node = BridgeNode::new(scenario)?;
-    let mut ports = BridgePorts::open(m, key, prefix)?;
+    let mut ports = BridgePorts::open(m, signing.as_ref(), prefix)?;
     let rt = scenario.realtime;
     let got = gecko_runtime::rt::apply(rt.sched_fifo_priority, rt.cpu, rt.mlockall);
     tracing::info!(
         prefix,
         link = %m.bridge_link,
-        signing = key.is_some(),
+        signing = signing.is_some(),
         command_rate_hz = m.command_rate_hz,
         policy = got.policy,
         "bridge running"
@@ -156,14 +158,17 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         idle_ns: 0,
     };
     let mut inputs = BridgeInputs::default();
-    executor::run(
+    let ran = executor::run(
         &mut node,
         &mut ports,
         &mut inputs,
         schedule,
         LoopFaults::default(),
         now_ns,
-    )?;
+    );
+    // The signing timestamps are saved however the loop ended.
+    ports.save_signing_state();
+    ran?;
     let link = ports.with_link_counters(node.link_sample());
     tracing::info!(
         counters = ?ports.rx_counters(),

@@ -14,6 +14,7 @@ use gecko_msgs::{
     link_state, node_kind, run_state, CommandSample, HealthSample, LinkSample, StateSample,
 };
 use gecko_runtime::executor::{Inbox, Node, Step, Tick};
+use gecko_runtime::ratelimit::RateLimit;
 use gecko_runtime::Received;
 use mavlink::dialects::common::{
     MavMessage, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA, TIMESYNC_DATA,
@@ -31,6 +32,8 @@ pub const STATES_PER_UPDATE: usize = FRAMES_PER_UPDATE / 2 + 1;
 pub const HEARTBEAT_PERIOD_NS: u64 = 1_000_000_000;
 /// The period of the bridge's TIMESYNC requests \[ns\].
 pub const TIMESYNC_PERIOD_NS: u64 = 500_000_000;
+/// How often a bridge running unsigned (`insecure_unsigned`) says so \[ns\].
+pub const UNSIGNED_WARNING_PERIOD_NS: u64 = 60_000_000_000;
 /// State seqs remembered with their autopilot time, to stamp the commands that answer them.
 const SEQ_RING: usize = 1024;
 /// The commands kept between two updates (the port takes the newest; two is plenty).
@@ -260,6 +263,11 @@ pub struct BridgeNode {
     heartbeat_on: bool,
     timesync_ts1: i64,
     frames_dropped: u64,
+    /// One "state refused" line a second under a flood.
+    refused_log: RateLimit,
+    /// When the next "running unsigned" warning is due (unsigned links only).
+    next_unsigned_warning_ns: Option<u64>,
+    unsigned_warnings: u64,
 }
 
 impl BridgeNode {
@@ -293,6 +301,10 @@ impl BridgeNode {
             heartbeat_on: false,
             timesync_ts1: 0,
             frames_dropped: 0,
+            refused_log: RateLimit::per_second(),
+            // Due at the first update: the warning comes at start.
+            next_unsigned_warning_ns: m.insecure_unsigned.then_some(0),
+            unsigned_warnings: 0,
             m,
         })
     }
@@ -310,6 +322,29 @@ impl BridgeNode {
     /// Frames dropped because an update's inbox was full.
     pub fn frames_dropped(&self) -> u64 {
         self.frames_dropped
+    }
+
+    /// How many times it warned that the link runs unsigned.
+    pub fn unsigned_warnings(&self) -> u64 {
+        self.unsigned_warnings
+    }
+
+    /// An unsigned link is said at start and once a minute: anyone who reaches it can send
+    /// the bridge states and the autopilot commands.
+    fn warn_if_unsigned(&mut self, now: u64) {
+        let Some(due) = self.next_unsigned_warning_ns else {
+            return;
+        };
+        if now >= due {
+            self.next_unsigned_warning_ns = Some(now.saturating_add(UNSIGNED_WARNING_PERIOD_NS));
+            self.unsigned_warnings += 1;
+            tracing::warn!(
+                link = %self.m.bridge_link,
+                "MAVLink link UNSIGNED (mavlink.insecure_unsigned = true): anyone who can reach \
+                 it can spoof the autopilot's state and command the drone; sign it \
+                 (mavlink.signing_key_file, `gecko keygen`)"
+            );
+        }
     }
 
     /// Takes the arrived commands: keeps the newest valid one.
@@ -408,10 +443,14 @@ impl BridgeNode {
         };
         let Some(x) = messages::wall_state(&self.frame, &att, &pos) else {
             self.ls.rejected += 1;
-            tracing::warn!(
-                time_boot_ms = att.time_boot_ms,
-                "state messages refused: not finite or not a rotation"
-            );
+            if let Some(more) = self.refused_log.allow(now) {
+                tracing::warn!(
+                    time_boot_ms = att.time_boot_ms,
+                    more_since_last_line = more,
+                    total = self.ls.rejected,
+                    "state messages refused: not finite or not a rotation"
+                );
+            }
             return;
         };
         self.newest_state = Some(x);
@@ -539,6 +578,7 @@ impl Node for BridgeNode {
             health: now,
         });
         self.health.ticks += 1;
+        self.warn_if_unsigned(now);
         let mut out = BridgeOutputs::default();
         self.take_commands(&mut inputs.commands);
         self.watch_heartbeat(now);

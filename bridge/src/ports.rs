@@ -3,10 +3,11 @@
 //! reopened every second, and the node is told.
 
 use gecko_config::{LinkAddress, MavlinkParams};
-use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::codec::{signing_now, Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
 use gecko_mavlink::messages;
+use gecko_mavlink::signing_state::Store;
 use gecko_mavlink::transport::{Link, Sent};
-use gecko_mavlink::BRIDGE_COMPONENT_ID;
+use gecko_mavlink::{SigningSetup, BRIDGE_COMPONENT_ID};
 use gecko_msgs::LinkSample;
 use gecko_runtime::executor::Ports;
 use gecko_runtime::{make_node, publisher, subscriber, topic, IpcNode, Publisher, Subscriber};
@@ -41,6 +42,8 @@ pub struct BridgePorts {
     failed: bool,
     decoder: Decoder,
     encoder: Encoder,
+    /// The signing timestamps' file (signed links only).
+    signing_store: Option<Store>,
     buf: Box<[u8]>,
     commands_sent: u64,
     send_dropped: u64,
@@ -48,13 +51,16 @@ pub struct BridgePorts {
 
 impl BridgePorts {
     /// Opens the link of `m` (first: a UDP port is bound before any topic exists), then the
-    /// bridge's topics under `prefix`. With `key`, frames are signed and only frames signed
-    /// with it are accepted.
+    /// bridge's topics under `prefix`. With `signing`, frames are signed and only frames
+    /// signed with its key, stamped after this start and after its saved timestamps, are
+    /// accepted.
     pub fn open(
         m: &MavlinkParams,
-        key: Option<[u8; 32]>,
+        signing: Option<&SigningSetup>,
         prefix: &str,
     ) -> Result<Self, BridgeError> {
+        // Before the link opens: whatever it then reads was stamped after this.
+        let start = signing_now();
         let link = Link::open(&m.bridge_link)?;
         let node = make_node("gecko-bridge")?;
         Ok(BridgePorts {
@@ -67,8 +73,12 @@ impl BridgePorts {
             link: Some(link),
             reopen_at_ns: 0,
             failed: false,
-            decoder: Decoder::new(key),
-            encoder: Encoder::new(m.system_id, BRIDGE_COMPONENT_ID, key, m.signing_link_id),
+            decoder: signing.map_or_else(|| Decoder::new(None), |s| s.decoder(start)),
+            encoder: signing.map_or_else(
+                || Encoder::new(m.system_id, BRIDGE_COMPONENT_ID, None, 0),
+                |s| s.encoder(m.system_id, BRIDGE_COMPONENT_ID),
+            ),
+            signing_store: signing.map(SigningSetup::store),
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             commands_sent: 0,
             send_dropped: 0,
@@ -78,6 +88,15 @@ impl BridgePorts {
     /// What the receive path counted.
     pub fn rx_counters(&self) -> RxCounters {
         self.decoder.counters
+    }
+
+    /// Saves the signing timestamps now (at exit); a failure is logged.
+    pub fn save_signing_state(&mut self) {
+        if let Some(store) = &mut self.signing_store {
+            if let Err(e) = store.save_now(&self.decoder, &self.encoder) {
+                tracing::error!("{e}: the next start will not know the newest timestamps");
+            }
+        }
     }
 
     /// Frames the link refused for want of room (a full buffer, or udpin before a peer).
@@ -93,6 +112,7 @@ impl BridgePorts {
         ls.unknown_ids = c.unknown_ids;
         ls.seq_lost = c.seq_lost;
         ls.signature_failures = c.signature_failures;
+        ls.replays = c.replays;
         ls.commands_sent = self.commands_sent;
         ls
     }
@@ -210,6 +230,9 @@ impl Ports<BridgeNode> for BridgePorts {
         }
         if let Some(h) = out.health {
             self.health.publish(h)?;
+        }
+        if let Some(store) = &mut self.signing_store {
+            store.tick(now_ns, &self.decoder, &self.encoder);
         }
         Ok(())
     }

@@ -165,6 +165,7 @@ pub(crate) fn check_clean_link(o: &Outcome) {
     let l = &o.link;
     let sent = o.report["sent"]["frames"].as_u64().unwrap();
     assert_eq!(l.signature_failures, 0, "{l:?}");
+    assert_eq!(l.replays, 0, "{l:?}");
     assert_eq!(l.crc_errors, 0, "{l:?}");
     assert_eq!(l.unknown_ids, 0, "{l:?}");
     assert_eq!(

@@ -2,17 +2,22 @@
 //! messages, and the send path that numbers and (optionally) signs frames.
 //!
 //! The mavlink crate's own readers drop bad frames silently; the bridge must count what it
-//! drops (CRC errors, unknown ids, lost frames, signature failures), so it scans the bytes
-//! itself and leaves everything else to the crate: header fields, CRC with the dialect's
-//! extra CRC, signature checks (with replay protection) and payload decoding.
+//! drops (CRC errors, unknown ids, lost frames, signature failures, replays), so it scans the
+//! bytes itself and leaves the rest to the crate: header fields, CRC with the dialect's extra
+//! CRC, the signature's SHA-256 and payload decoding.
 //!
-//! Nothing here allocates per frame: the scan buffer is allocated once, and decoded messages
-//! live on the stack. (The crate's signing state keeps one map entry per signed stream.)
+//! Signing timestamps are gecko's ([`Signer`], [`Verifier`]) rather than the crate's, so that
+//! they can be kept across restarts ([`SigningState`], saved by [`crate::signing_state`]): a
+//! frame is accepted only if its timestamp is newer than the last one accepted from its stream
+//! (link id, system, component) and than the receiver's start, and the sent timestamp resumes
+//! above the saved one. (The crate's state starts from zero at each start and accepts any new
+//! stream stamped within the last minute: a frame recorded before a restart passes after it.)
+//!
+//! Nothing here allocates per frame: the scan buffer is allocated once, decoded messages live
+//! on the stack, and the signing streams are a fixed table.
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::{
-    MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, SigningConfig, SigningData,
-};
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 
 /// MAVLink 2's start-of-frame marker.
 pub const STX_V2: u8 = 0xFD;
@@ -35,8 +40,11 @@ pub struct RxCounters {
     pub unknown_ids: u64,
     /// Frames with incompatibility flags other than "signed" (not MAVLink 2 as we speak it).
     pub bad_flags: u64,
-    /// Frames refused by signing: unsigned, wrongly signed or replayed.
+    /// Frames refused by signing: unsigned, or not signed with the key.
     pub signature_failures: u64,
+    /// Frames signed with the key but not newer than the last accepted one of their stream
+    /// (or than the receiver's start): replayed, or delayed past that.
+    pub replays: u64,
     /// Frames that passed CRC but whose payload did not decode (e.g. a bad enum value).
     pub decode_errors: u64,
     /// Frames cut short at the end of a datagram.
@@ -45,6 +53,210 @@ pub struct RxCounters {
     pub seq_lost: u64,
     /// Bytes outside any frame (noise, MAVLink 1, or the rest of a refused candidate).
     pub junk_bytes: u64,
+}
+
+/// MAVLink 2 signing's epoch, 2015-01-01T00:00:00Z, in Unix seconds.
+const SIGNING_EPOCH_UNIX_S: u64 = 1_420_070_400;
+
+/// Now in MAVLink 2 signing's unit: 10 us since 2015-01-01 (wall clock; 0 before that date).
+pub fn signing_now() -> u64 {
+    let unix_us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros());
+    let since = unix_us.saturating_sub(u128::from(SIGNING_EPOCH_UNIX_S) * 1_000_000) / 10;
+    u64::try_from(since).unwrap_or(u64::MAX)
+}
+
+/// The largest signing timestamp: 48 bits.
+pub const MAX_SIGNING_TIMESTAMP: u64 = (1 << 48) - 1;
+
+/// Signed streams tracked per receiver (the bridge has one autopilot; a few more components
+/// on the link are tolerated).
+pub const MAX_STREAMS: usize = 8;
+
+/// The last accepted signing timestamp of one stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamStamp {
+    /// The link id in the sender's signatures.
+    pub link_id: u8,
+    /// The sender's system id.
+    pub system_id: u8,
+    /// The sender's component id.
+    pub component_id: u8,
+    /// The newest timestamp accepted from it (10 us since 2015).
+    pub timestamp: u64,
+}
+
+/// The signing timestamps one end keeps across restarts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SigningState {
+    /// The link id this end signs with, and the last timestamp it sent (0: none).
+    pub sent: Option<(u8, u64)>,
+    /// The newest timestamp accepted per stream.
+    pub accepted: [Option<StreamStamp>; MAX_STREAMS],
+}
+
+/// Why a signed frame was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// Not signed, or not signed with the key.
+    Signature,
+    /// Signed with the key, but not newer than its stream's last or the receiver's start.
+    Replay,
+}
+
+/// The receive side of signing: checks signatures and refuses what is not newer than the
+/// last accepted timestamp of its stream, or than the start (`floor`): a missing state means
+/// "from now", never "from 0".
+#[derive(Clone)]
+pub struct Verifier {
+    key: [u8; 32],
+    /// Nothing stamped at or before this is accepted from any stream.
+    floor: u64,
+    streams: [Option<StreamStamp>; MAX_STREAMS],
+}
+
+impl std::fmt::Debug for Verifier {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The key stays out of logs.
+        f.debug_struct("Verifier")
+            .field("floor", &self.floor)
+            .field("streams", &self.streams)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Verifier {
+    /// A verifier started at `start` (signing units, normally [`signing_now`]) that resumes
+    /// the streams of `saved`.
+    pub fn new(key: [u8; 32], start: u64, saved: &SigningState) -> Self {
+        Verifier {
+            key,
+            floor: start,
+            streams: saved.accepted,
+        }
+    }
+
+    /// Checks a frame's signature and timestamp; on success its stream's timestamp advances.
+    pub fn verify(&mut self, raw: &MAVLinkV2MessageRaw) -> Result<(), Refusal> {
+        if raw.incompatibility_flags() & IFLAG_SIGNED == 0 {
+            return Err(Refusal::Signature);
+        }
+        let mut sig = [0u8; 6];
+        raw.calculate_signature(&self.key, &mut sig);
+        if sig != raw.signature_value() {
+            return Err(Refusal::Signature);
+        }
+        let stamp = StreamStamp {
+            link_id: raw.signature_link_id(),
+            // A one-byte field on the wire, widened by the crate.
+            system_id: raw.system_id() as u8,
+            component_id: raw.component_id(),
+            timestamp: raw.signature_timestamp(),
+        };
+        let same = |s: &StreamStamp| {
+            (s.link_id, s.system_id, s.component_id)
+                == (stamp.link_id, stamp.system_id, stamp.component_id)
+        };
+        let slot = match self
+            .streams
+            .iter()
+            .position(|s| s.as_ref().is_some_and(same))
+        {
+            Some(i) => i,
+            None => match self.streams.iter().position(Option::is_none) {
+                Some(i) => i,
+                None => {
+                    // Full: forget the stream heard from longest ago, and raise the floor to
+                    // its timestamp, so that none of its old frames can pass as a new stream.
+                    let (i, oldest) = self
+                        .streams
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(i, s)| s.map(|s| (i, s.timestamp)))
+                        .min_by_key(|&(_, t)| t)
+                        .unwrap_or((0, 0));
+                    self.floor = self.floor.max(oldest);
+                    self.streams[i] = None;
+                    i
+                }
+            },
+        };
+        let last = self.streams[slot].map_or(0, |s| s.timestamp);
+        if stamp.timestamp <= last.max(self.floor) {
+            return Err(Refusal::Replay);
+        }
+        self.streams[slot] = Some(stamp);
+        Ok(())
+    }
+
+    /// The newest timestamps accepted, per stream.
+    pub fn accepted(&self) -> [Option<StreamStamp>; MAX_STREAMS] {
+        self.streams
+    }
+}
+
+/// The send side of signing: each frame's timestamp is the clock's, and always above the
+/// last sent (and, after a restart, above the saved one).
+#[derive(Clone)]
+pub struct Signer {
+    key: [u8; 32],
+    link_id: u8,
+    last: u64,
+    clock: fn() -> u64,
+}
+
+impl std::fmt::Debug for Signer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Signer")
+            .field("link_id", &self.link_id)
+            .field("last", &self.last)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Signer {
+    /// A signer on `link_id` whose timestamps come from `clock` (signing units, normally
+    /// [`signing_now`]) and start above `max(saved, clock())`.
+    pub fn new(key: [u8; 32], link_id: u8, saved: &SigningState, clock: fn() -> u64) -> Self {
+        let saved_sent = match saved.sent {
+            Some((link, t)) if link == link_id => t,
+            _ => 0,
+        };
+        Signer {
+            key,
+            link_id,
+            last: saved_sent.max(clock()),
+            clock,
+        }
+    }
+
+    /// The next frame's timestamp.
+    pub fn next_timestamp(&mut self) -> u64 {
+        let t = self
+            .last
+            .saturating_add(1)
+            .max((self.clock)())
+            .min(MAX_SIGNING_TIMESTAMP);
+        self.last = t;
+        t
+    }
+
+    /// Signs a frame serialised for signing.
+    fn sign(&mut self, raw: &mut MAVLinkV2MessageRaw) {
+        let t = self.next_timestamp();
+        *raw.signature_link_id_mut() = self.link_id;
+        raw.signature_timestamp_bytes_mut()
+            .copy_from_slice(&t.to_le_bytes()[..6]);
+        let mut sig = [0u8; 6];
+        raw.calculate_signature(&self.key, &mut sig);
+        raw.signature_value_mut().copy_from_slice(&sig);
+    }
+
+    /// The link id and the last timestamp sent.
+    pub fn sent(&self) -> (u8, u64) {
+        (self.link_id, self.last)
+    }
 }
 
 /// A decoded frame.
@@ -66,7 +278,7 @@ const TRACKED_SENDERS: usize = 8;
 pub struct Decoder {
     buf: Box<[u8]>,
     len: usize,
-    signing: Option<SigningData>,
+    signing: Option<Verifier>,
     last_seq: [Option<(u32, u8, u8)>; TRACKED_SENDERS],
     raw: Box<MAVLinkV2MessageRaw>,
     /// What was counted so far.
@@ -74,17 +286,28 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    /// A decoder; with a key, only frames signed with it are accepted (unsigned ones are
-    /// refused and counted).
+    /// A decoder; with a key, only frames signed with it and stamped after now are accepted
+    /// (the others are refused and counted). See [`Decoder::with_verifier`] to resume saved
+    /// timestamps.
     pub fn new(key: Option<[u8; 32]>) -> Self {
+        Self::with_verifier(key.map(|k| Verifier::new(k, signing_now(), &SigningState::default())))
+    }
+
+    /// A decoder that checks signatures with `verifier`; `None`: no signing.
+    pub fn with_verifier(verifier: Option<Verifier>) -> Self {
         Decoder {
             buf: vec![0; 4 * MAX_FRAME].into_boxed_slice(),
             len: 0,
-            signing: key.map(|k| SigningData::from_config(SigningConfig::new(k, 0, false, false))),
+            signing: verifier,
             last_seq: [None; TRACKED_SENDERS],
             raw: Box::new(MAVLinkV2MessageRaw::new()),
             counters: RxCounters::default(),
         }
+    }
+
+    /// The signing streams' newest accepted timestamps (`None`: no signing).
+    pub fn accepted(&self) -> Option<[Option<StreamStamp>; MAX_STREAMS]> {
+        self.signing.as_ref().map(Verifier::accepted)
     }
 
     /// Feeds bytes from a stream (serial): a frame may be split over calls.
@@ -169,10 +392,17 @@ impl Decoder {
             }
             // A real frame from here on: it is consumed whole, whatever happens to it.
             pos += frame_len;
-            if let Some(signing) = &self.signing {
-                if !signing.verify_signature(raw) {
-                    self.counters.signature_failures += 1;
-                    continue;
+            if let Some(signing) = &mut self.signing {
+                match signing.verify(raw) {
+                    Ok(()) => {}
+                    Err(Refusal::Signature) => {
+                        self.counters.signature_failures += 1;
+                        continue;
+                    }
+                    Err(Refusal::Replay) => {
+                        self.counters.replays += 1;
+                        continue;
+                    }
                 }
             }
             let header = MavHeader {
@@ -229,21 +459,32 @@ pub struct Encoder {
     system_id: u8,
     component_id: u8,
     sequence: u8,
-    signing: Option<SigningData>,
+    signing: Option<Signer>,
     raw: Box<MAVLinkV2MessageRaw>,
 }
 
 impl Encoder {
-    /// An encoder for frames from (`system_id`, `component_id`).
+    /// An encoder for frames from (`system_id`, `component_id`), signed on `link_id` when a
+    /// key is given, its timestamps from now on (see [`Encoder::with_signer`] to resume).
     pub fn new(system_id: u8, component_id: u8, key: Option<[u8; 32]>, link_id: u8) -> Self {
+        let signer = key.map(|k| Signer::new(k, link_id, &SigningState::default(), signing_now));
+        Self::with_signer(system_id, component_id, signer)
+    }
+
+    /// An encoder that signs with `signer`; `None`: unsigned.
+    pub fn with_signer(system_id: u8, component_id: u8, signer: Option<Signer>) -> Self {
         Encoder {
             system_id,
             component_id,
             sequence: 0,
-            signing: key
-                .map(|k| SigningData::from_config(SigningConfig::new(k, link_id, true, false))),
+            signing: signer,
             raw: Box::new(MAVLinkV2MessageRaw::new()),
         }
+    }
+
+    /// The link id and the last signing timestamp sent (`None`: unsigned).
+    pub fn sent(&self) -> Option<(u8, u64)> {
+        self.signing.as_ref().map(Signer::sent)
     }
 
     /// Serialises (and signs) the next frame; the slice is valid until the next call.
@@ -255,10 +496,10 @@ impl Encoder {
         };
         self.sequence = self.sequence.wrapping_add(1);
         let raw = &mut *self.raw;
-        match &self.signing {
+        match &mut self.signing {
             Some(signing) => {
                 raw.serialize_message_for_signing(header, message);
-                signing.sign_message(raw);
+                signing.sign(raw);
             }
             None => raw.serialize_message(header, message),
         }
@@ -404,10 +645,14 @@ mod tests {
     #[test]
     fn signing_accepts_the_key_and_refuses_others_unsigned_and_replays() {
         let key = [7u8; 32];
+        // The receiver started a moment before (what is stamped at or before its start is
+        // refused).
+        let start = signing_now() - 1;
+        let mut d =
+            Decoder::with_verifier(Some(Verifier::new(key, start, &SigningState::default())));
         let mut signed = Encoder::new(1, 1, Some(key), 1);
         let mut wrong = Encoder::new(1, 1, Some([8u8; 32]), 1);
         let mut plain = Encoder::new(1, 1, None, 0);
-        let mut d = Decoder::new(Some(key));
         let f1 = signed.encode(&actuator(1)).to_vec();
         assert_eq!(f1.len(), actuator_frame_bytes(true));
         let got = collect(&mut d, &f1, true);
@@ -416,8 +661,120 @@ mod tests {
         assert!(collect(&mut d, wrong.encode(&actuator(2)), true).is_empty());
         assert!(collect(&mut d, plain.encode(&actuator(3)), true).is_empty());
         assert!(collect(&mut d, &f1, true).is_empty(), "a replay passed");
-        assert_eq!(d.counters.signature_failures, 3);
+        assert_eq!(d.counters.signature_failures, 2);
+        assert_eq!(d.counters.replays, 1);
         assert_eq!(collect(&mut d, signed.encode(&actuator(4)), true).len(), 1);
+    }
+
+    /// A fake signing clock for the tests below: a fixed instant, 2026 or so.
+    const T0: u64 = 35_000_000_000_000;
+    fn clock_t0() -> u64 {
+        T0
+    }
+    fn clock_t0_plus_1s() -> u64 {
+        T0 + 100_000
+    }
+
+    fn signed_frame(signer: Signer, system_id: u8, component_id: u8, t: u64) -> Vec<u8> {
+        let mut e = Encoder::with_signer(system_id, component_id, Some(signer));
+        e.encode(&actuator(t)).to_vec()
+    }
+
+    #[test]
+    fn a_missing_state_starts_from_now_so_frames_stamped_before_the_start_are_refused() {
+        let key = [3u8; 32];
+        let none = SigningState::default();
+        // Stamped at T0 (the sender's clock), received by a verifier started a second later.
+        let old = signed_frame(Signer::new(key, 1, &none, clock_t0), 1, 1, 1);
+        let fresh = signed_frame(Signer::new(key, 1, &none, clock_t0_plus_1s), 1, 1, 2);
+        let mut d = Decoder::with_verifier(Some(Verifier::new(key, T0 + 50_000, &none)));
+        assert!(collect(&mut d, &old, true).is_empty());
+        assert_eq!(d.counters.replays, 1);
+        assert_eq!(collect(&mut d, &fresh, true).len(), 1);
+        let accepted = d.accepted().unwrap();
+        assert_eq!(
+            accepted[0],
+            Some(StreamStamp {
+                link_id: 1,
+                system_id: 1,
+                component_id: 1,
+                timestamp: T0 + 100_001
+            })
+        );
+    }
+
+    #[test]
+    fn saved_timestamps_refuse_after_a_restart_what_was_accepted_before_it() {
+        let key = [4u8; 32];
+        let none = SigningState::default();
+        // A sender whose clock runs a second ahead of the receiver's: its frames are newer
+        // than the receiver's start, so only the saved stream timestamp refuses them.
+        let mut sender = Signer::new(key, 2, &none, clock_t0_plus_1s);
+        let mut e = Encoder::with_signer(1, 191, Some(sender.clone()));
+        let recorded: Vec<Vec<u8>> = (0..3).map(|t| e.encode(&actuator(t)).to_vec()).collect();
+        let mut before = Decoder::with_verifier(Some(Verifier::new(key, T0, &none)));
+        for f in &recorded {
+            assert_eq!(collect(&mut before, f, true).len(), 1);
+        }
+        let saved = SigningState {
+            sent: None,
+            accepted: before.accepted().unwrap(),
+        };
+        // Restarted at T0 again (a clock that did not move, the worst case).
+        let mut after = Decoder::with_verifier(Some(Verifier::new(key, T0, &saved)));
+        for f in &recorded {
+            assert!(collect(&mut after, f, true).is_empty(), "a replay passed");
+        }
+        assert_eq!(after.counters.replays, 3);
+        // Without the saved state the same frames would pass: the state is what refuses them.
+        let mut forgetful = Decoder::with_verifier(Some(Verifier::new(key, T0, &none)));
+        assert_eq!(collect(&mut forgetful, &recorded[0], true).len(), 1);
+        // The sender's next frame is newer and passes.
+        let next = {
+            sender.last = e.sent().unwrap().1;
+            signed_frame(sender, 1, 191, 9)
+        };
+        assert_eq!(collect(&mut after, &next, true).len(), 1);
+    }
+
+    #[test]
+    fn the_sent_timestamp_resumes_above_the_saved_one_and_the_clock() {
+        let key = [5u8; 32];
+        let saved = SigningState {
+            sent: Some((1, T0 + 7_000_000)),
+            accepted: [None; MAX_STREAMS],
+        };
+        let mut s = Signer::new(key, 1, &saved, clock_t0);
+        assert_eq!(s.next_timestamp(), T0 + 7_000_001);
+        assert_eq!(s.next_timestamp(), T0 + 7_000_002);
+        // Another link id's saved timestamp is not this one's.
+        let mut other = Signer::new(key, 2, &saved, clock_t0);
+        assert_eq!(other.next_timestamp(), T0 + 1);
+        assert_eq!(other.next_timestamp(), T0 + 2);
+        // Without a saved state: from the clock, never from 0.
+        let mut fresh = Signer::new(key, 1, &SigningState::default(), clock_t0_plus_1s);
+        assert_eq!(fresh.next_timestamp(), T0 + 100_001);
+    }
+
+    #[test]
+    fn a_full_stream_table_forgets_the_oldest_stream_without_letting_its_frames_replay() {
+        let key = [6u8; 32];
+        let none = SigningState::default();
+        let mut d = Decoder::with_verifier(Some(Verifier::new(key, T0 - 1, &none)));
+        let mut first = Vec::new();
+        for c in 0..MAX_STREAMS as u8 {
+            let f = signed_frame(Signer::new(key, 1, &none, clock_t0), 1, 10 + c, 0);
+            assert_eq!(collect(&mut d, &f, true).len(), 1);
+            first.push(f);
+        }
+        // A ninth stream, stamped later, takes the oldest slot.
+        let ninth = signed_frame(Signer::new(key, 1, &none, clock_t0_plus_1s), 1, 99, 0);
+        assert_eq!(collect(&mut d, &ninth, true).len(), 1);
+        // The forgotten stream's old frame comes back as a "new" stream: still refused.
+        for f in &first {
+            assert!(collect(&mut d, f, true).is_empty());
+        }
+        assert_eq!(d.counters.replays, MAX_STREAMS as u64);
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //!
 //! * [`transport`]: UDP, serial and pseudo-terminal links, non-blocking;
 //! * [`codec`]: MAVLink 2 framing with counters (CRC, unknown ids, lost frames, signing);
+//! * [`signing_state`]: the signing timestamps kept across restarts;
 //! * [`frames`]: the wall frame and body axes against NED and FRD;
 //! * [`messages`]: gecko's values as MAVLink messages and back.
 //!
@@ -12,8 +13,9 @@ pub mod codec;
 pub mod frames;
 pub mod messages;
 pub mod setup;
+pub mod signing_state;
 pub mod transport;
 
-pub use setup::{load_key, mavlink_params, SetupError};
+pub use setup::{keygen, load_key, mavlink_params, Key, SetupError, SigningSetup};
 
 pub use gecko_config::mavlink::BRIDGE_COMPONENT_ID;

@@ -81,14 +81,11 @@ fn each_kind_of_bad_frame_is_counted_under_its_reason() {
     assert_eq!((c.signature_failures, f), (1, 0), "{c:?}");
     let (c, f) = run("wrong_key");
     assert_eq!((c.signature_failures, f), (1, 0), "{c:?}");
-    // The same signed frame twice: the copy never passes. (The first passes only while the
-    // file is younger than a minute: signing refuses a new stream stamped older than that,
-    // as the MAVLink spec asks, so a committed signed frame ages into a refusal.)
+    // The same signed frame twice: both are stamped when the corpus was made, before this
+    // decoder started, so both are refused as replays (a missing signing state means "from
+    // now"), never as bad signatures.
     let (c, f) = run("replay");
-    assert!(
-        f <= 1 && c.signature_failures >= 1 && c.signature_failures + f == 2,
-        "{c:?}"
-    );
+    assert_eq!((c.replays, c.signature_failures, f), (2, 0, 0), "{c:?}");
     let (c, f) = run("huge_len_cut");
     assert_eq!((c.truncated, f), (1, 0), "{c:?}");
     let (_, f) = run("markers_only");

@@ -615,3 +615,60 @@ fn the_frame_inbox_keeps_its_room_and_counts_what_it_drops() {
     assert!(b.is_empty());
     assert_eq!(b.room(), FRAMES_PER_UPDATE);
 }
+
+/// configs/hil-udp.toml with its key replaced by `insecure_unsigned = true`.
+fn unsigned_node() -> BridgeNode {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/hil-udp.toml");
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{e}"));
+    let signed = "signing_key_file = \"hil.key\"";
+    assert!(
+        text.contains(signed),
+        "hil-udp.toml no longer signs with hil.key"
+    );
+    let text = text.replace(signed, "insecure_unsigned = true");
+    let s =
+        Scenario::from_toml(&text, std::path::Path::new(path)).unwrap_or_else(|e| panic!("{e}"));
+    BridgeNode::new(&s).unwrap_or_else(|e| panic!("{e}"))
+}
+
+#[test]
+fn an_unsigned_bridge_warns_at_start_and_once_a_minute() {
+    let mut n = unsigned_node();
+    let mut inputs = BridgeInputs::default();
+    let mut t = T0;
+    // 150 s of updates, one every 10 ms.
+    while t <= T0 + 150_000 * MS {
+        let _ = n.update(
+            Tick {
+                now_ns: t,
+                lateness_ns: 0,
+            },
+            &mut inputs,
+        );
+        if t == T0 {
+            assert_eq!(n.unsigned_warnings(), 1, "no warning at start");
+        }
+        if t == T0 + UNSIGNED_WARNING_PERIOD_NS - 10 * MS {
+            assert_eq!(n.unsigned_warnings(), 1, "warned again within the minute");
+        }
+        t += 10 * MS;
+    }
+    // At 0, 60 and 120 s.
+    assert_eq!(n.unsigned_warnings(), 3);
+}
+
+#[test]
+fn a_signed_bridge_never_warns_about_signing() {
+    let mut n = node();
+    let mut inputs = BridgeInputs::default();
+    for k in 0..200 {
+        let _ = n.update(
+            Tick {
+                now_ns: T0 + k * 1_000 * MS,
+                lateness_ns: 0,
+            },
+            &mut inputs,
+        );
+    }
+    assert_eq!(n.unsigned_warnings(), 0);
+}

@@ -77,6 +77,29 @@ fn spawn(exe: &Path, args: &[&std::ffi::OsStr]) -> Result<Child> {
         .with_context(|| format!("cannot start {}", exe.display()))
 }
 
+/// HIL signs like the drone, with a key of this user's that is never committed: a missing
+/// key file is made here with `gecko keygen`'s code (mode 0600, never overwriting one), so
+/// that a fresh clone runs with no manual step. Both ends read it; they keep their signing
+/// timestamps beside it, so a replay across runs is refused too. (A deployment never makes
+/// its key: gecko-bridge refuses to start without one.)
+fn make_hil_key(m: &gecko_config::MavlinkParams) -> Result<()> {
+    let Some(key) = &m.signing_key_file else {
+        return Ok(());
+    };
+    if std::fs::symlink_metadata(key).is_ok() {
+        return Ok(());
+    }
+    match gecko_mavlink::keygen(key) {
+        Ok(()) => {
+            tracing::info!(key = %key.display(), "made a fresh HIL signing key");
+            Ok(())
+        }
+        // Another run made it in the meantime: theirs is as good.
+        Err(_) if key.exists() => Ok(()),
+        Err(e) => Err(e).context("gecko hil signs its link and could not make the key"),
+    }
+}
+
 /// What the recorder kept, besides a [`Recording`].
 struct HilRecording {
     /// The controller's view: the bridge's state samples.
@@ -99,6 +122,7 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     })?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
+    make_hil_key(m)?;
     let autopilot_exe = sibling("gecko-sim-autopilot")?;
     let bridge_exe = sibling("gecko-bridge")?;
     let gecko_exe = std::env::current_exe().context("cannot find the gecko executable")?;
@@ -394,6 +418,7 @@ fn write(
             "unknown_ids": last_link.unknown_ids,
             "seq_lost": last_link.seq_lost,
             "signature_failures": last_link.signature_failures,
+            "replays": last_link.replays,
             "rejected": last_link.rejected,
             "commands_sent": last_link.commands_sent,
             "clamped": last_link.clamped,
@@ -410,6 +435,7 @@ fn write(
             "unknown_ids": report["unknown_ids"],
             "seq_lost": report["seq_lost"],
             "signature_failures": report["signature_failures"],
+            "replays": report["replays"],
             "truncated": report["truncated"],
             "commands": report["commands"],
             "commands_rejected": report["commands_rejected"],

@@ -186,6 +186,13 @@ enum Command {
     /// rates, worst case of each failure and the command that reruns it: `--only SEED`),
     /// scenarios.csv and failures.png. Exit 1 if any scenario broke a barrier.
     Sweep(sweep::SweepArgs),
+    /// Write a fresh random MAVLink 2 signing key (32 bytes from the kernel's random source,
+    /// as 64 hex digits) to PATH, mode 0600; refuses to overwrite an existing file. Give the
+    /// same key to the flight controller.
+    Keygen {
+        /// The key file to create, e.g. /etc/gecko/mavlink.key.
+        path: PathBuf,
+    },
     /// Validate a config without running anything; prints the error the services would give.
     CheckConfig {
         /// The config file.
@@ -450,6 +457,14 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             Ok(std::process::ExitCode::SUCCESS)
         }
         Command::Sweep(args) => sweep::run(args),
+        Command::Keygen { path } => {
+            gecko_mavlink::keygen(&path)?;
+            println!(
+                "wrote a fresh signing key to {} (mode 0600)",
+                path.display()
+            );
+            Ok(std::process::ExitCode::SUCCESS)
+        }
         Command::CheckConfig { file, explain } => {
             if explain {
                 print!("{}", gecko_config::explain(&file)?);
@@ -465,7 +480,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                     if m.signing_key_file.is_some() {
                         "signed"
                     } else {
-                        "unsigned"
+                        "UNSIGNED (insecure_unsigned = true: anyone on the link can command the drone)"
                     }
                 );
             }

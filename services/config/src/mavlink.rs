@@ -1,7 +1,7 @@
 //! The `[mavlink]` table: the MAVLink link between the bridge and the autopilot (or the
 //! sim-autopilot in HIL): its types, its schema and its reader; the bridge does the I/O.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::read::{Checker, Section};
 use crate::schema::{k, Default as D, Kind, Range as R, SectionSpec};
@@ -110,10 +110,30 @@ pub struct MavlinkParams {
     /// Azimuth of the wall's e2 axis, clockwise from north \[rad\] (the wall frame in NED).
     pub wall_azimuth_rad: f64,
     /// MAVLink 2 signing key file (32 bytes, mode 0600 or stricter), resolved against the
-    /// config's directory; `None`: no signing.
+    /// config's directory; `None` only with `insecure_unsigned`.
     pub signing_key_file: Option<PathBuf>,
     /// The link id written into signed frames.
     pub signing_link_id: u8,
+    /// Where each end keeps its signing timestamps across restarts (one file per process
+    /// in it); `None`: the key file's directory.
+    pub signing_state_dir: Option<PathBuf>,
+    /// Run without signing: anyone on the link can send commands and states. Must be said
+    /// explicitly; the bridge warns about it at start and once a minute.
+    pub insecure_unsigned: bool,
+}
+
+impl MavlinkParams {
+    /// The directory of the signing state files: `signing_state_dir`, else the key's
+    /// directory; `None` when unsigned.
+    pub fn signing_state_dir(&self) -> Option<PathBuf> {
+        let key = self.signing_key_file.as_ref()?;
+        Some(match &self.signing_state_dir {
+            Some(d) => d.clone(),
+            None => key
+                .parent()
+                .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+        })
+    }
 }
 
 /// The period of MAVLink HEARTBEAT messages \[ms\]: 1 Hz, the protocol's convention, which
@@ -154,8 +174,16 @@ pub const MAVLINK: SectionSpec = SectionSpec {
         k("wall_azimuth_deg", Kind::Float, "deg", D::Float(90.0), R::Any,
           "Azimuth of the wall's e2 axis, clockwise from north (the wall frame in NED)."),
         k("signing_key_file", Kind::Text, "", D::Absent, R::Syntax("a file path, relative to the file that gives it"),
-          "MAVLink 2 signing key (32 bytes, mode 0600 or stricter); none: no signing."),
+          "MAVLink 2 signing key (32 raw bytes or 64 hex digits; a regular file of the running user, \
+           mode 0600 or stricter; `gecko keygen FILE` makes one); none: only with insecure_unsigned."),
         k("signing_link_id", Kind::Int, "", D::Int(1), R::Ints(0, 255), "The link id written into signed frames."),
+        k("signing_state_dir", Kind::Text, "", D::Absent, R::Syntax("a directory path, relative to the file that gives it"),
+          "Where each end keeps its last sent and accepted signing timestamps across restarts \
+           (bridge.signing-state, sim-autopilot.signing-state); none: the key file's directory."),
+        k("insecure_unsigned", Kind::Bool, "", D::Bool(false), R::Any,
+          "Run the link unsigned: anyone who can reach it can command the drone. Required (true) \
+           when there is no signing_key_file, refused beside one in the same file (a file's own \
+           choice overrides its base's); the bridge warns every minute."),
     ],
 };
 
@@ -187,14 +215,51 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         ));
     }
     let ns = |key: &str| -> Result<u64, ConfigError> { Ok((m.f64(key)? * 1e6) as u64) };
-    let signing_key_file = m.opt_str("signing_key_file")?.map(|p| {
-        let p = PathBuf::from(p);
-        if p.is_absolute() {
-            p
-        } else {
-            c.dir_of("mavlink.signing_key_file").join(p)
+    let path = |key: &str| -> Result<Option<PathBuf>, ConfigError> {
+        Ok(m.opt_str(key)?.map(|p| {
+            let p = PathBuf::from(p);
+            if p.is_absolute() {
+                p
+            } else {
+                c.dir_of(&m.dotted(key)).join(p)
+            }
+        }))
+    };
+    let mut signing_key_file = path("signing_key_file")?;
+    let mut insecure_unsigned = m.bool("insecure_unsigned")?;
+    if signing_key_file.is_some() && insecure_unsigned {
+        // A file that extends another may choose the other way: the loaded file's own choice
+        // wins over its base's (a test config running a signed base unsigned, or the other
+        // way round). Both in one file, or both from bases, contradict each other.
+        let own = |key: &str| c.origins.of(&m.dotted(key)) == Some(c.file);
+        match (own("signing_key_file"), own("insecure_unsigned")) {
+            (false, true) => signing_key_file = None,
+            (true, false) => insecure_unsigned = false,
+            _ => {}
         }
-    });
+    }
+    match (&signing_key_file, insecure_unsigned) {
+        (None, false) => {
+            return Err(c.fail(
+                "mavlink.signing_key_file",
+                "none",
+                "the link must be signed: name a key file (`gecko keygen FILE` makes one), or \
+                 say `insecure_unsigned = true` to let anyone who reaches the link command the drone",
+            ))
+        }
+        (Some(k), true) => {
+            return Err(c.fail(
+                "mavlink.insecure_unsigned",
+                true,
+                &format!(
+                    "contradicts signing_key_file = {:?}: give one or the other",
+                    k.display().to_string()
+                ),
+            ))
+        }
+        _ => {}
+    }
+    let signing_state_dir = path("signing_state_dir")?;
     Ok(MavlinkParams {
         bridge_link,
         autopilot_link: link("autopilot_link")?,
@@ -208,6 +273,8 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         wall_azimuth_rad: m.f64("wall_azimuth_deg")?.to_radians(),
         signing_key_file,
         signing_link_id: m.int("signing_link_id")?,
+        signing_state_dir,
+        insecure_unsigned,
     })
 }
 

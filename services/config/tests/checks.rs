@@ -204,3 +204,27 @@ fn the_older_pairs_still_name_both_keys() {
         "filter.joint.max_speed_m_s",
     );
 }
+
+#[test]
+fn a_link_with_neither_a_key_nor_insecure_unsigned_is_refused() {
+    let key = "signing_key_file = \"hil.key\"";
+    refused(
+        true,
+        &[(key, "")],
+        "mavlink.signing_key_file",
+        "insecure_unsigned = true",
+    );
+    // Both at once contradict each other.
+    refused(
+        true,
+        &[(
+            key,
+            "signing_key_file = \"hil.key\"\ninsecure_unsigned = true",
+        )],
+        "mavlink.insecure_unsigned",
+        "hil.key",
+    );
+    // Unsigned only when said.
+    accepted(true, &[(key, "insecure_unsigned = true")]);
+    accepted(true, &[]);
+}

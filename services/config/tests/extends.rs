@@ -196,3 +196,35 @@ fn a_relative_signing_key_is_resolved_against_the_file_that_names_it() {
     let m = s.mavlink.unwrap_or_else(|| panic!("no [mavlink]"));
     assert_eq!(m.signing_key_file, Some(d.join("base").join("hil.key")));
 }
+
+#[test]
+fn a_file_choosing_unsigned_overrides_its_signed_base_and_the_other_way_round() {
+    let d = common::scratch("unsigned-over-signed");
+    let hil_udp = common::configs().join("hil-udp.toml");
+    let base = hil_udp.display().to_string();
+    // hil-udp.toml signs; a test config extending it runs unsigned by saying so.
+    let unsigned = load(&common::write(
+        &d,
+        "unsigned.toml",
+        &format!("extends = {base:?}\n\n[mavlink]\ninsecure_unsigned = true\n"),
+    ));
+    let m = unsigned.mavlink.unwrap_or_else(|| panic!("no [mavlink]"));
+    assert_eq!((m.signing_key_file, m.insecure_unsigned), (None, true));
+    // And a file signing over an unsigned base signs.
+    common::write(
+        &d,
+        "base.toml",
+        &format!("extends = {base:?}\n\n[mavlink]\ninsecure_unsigned = true\n"),
+    );
+    let signed = load(&common::write(
+        &d,
+        "signed.toml",
+        "extends = \"base.toml\"\n\n[mavlink]\nsigning_key_file = \"k\"\n",
+    ));
+    let m = signed.mavlink.unwrap_or_else(|| panic!("no [mavlink]"));
+    assert_eq!(
+        (m.signing_key_file.clone(), m.insecure_unsigned),
+        (Some(d.join("k")), false)
+    );
+    assert_eq!(m.signing_state_dir(), Some(d.clone()));
+}

@@ -216,8 +216,11 @@ pub struct LinkSample {
     pub unknown_ids: u64,
     /// Frames lost, from gaps in the sender's sequence numbers.
     pub seq_lost: u64,
-    /// Frames refused by signing (unsigned, wrong key, or replayed).
+    /// Frames refused by signing: unsigned, or not signed with the key.
     pub signature_failures: u64,
+    /// Frames signed with the key but refused as not newer than the last accepted one of
+    /// their stream, or than the bridge's start: replayed (or delayed past that).
+    pub replays: u64,
     /// Frames that decoded but whose values were refused (not finite, out of range).
     pub rejected: u64,
     /// Commands sent to the autopilot.
@@ -257,6 +260,6 @@ mod tests {
         assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 15 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
-        assert_eq!(std::mem::size_of::<LinkSample>(), 16 * 8 + 8);
+        assert_eq!(std::mem::size_of::<LinkSample>(), 17 * 8 + 8);
     }
 }

@@ -40,7 +40,7 @@ pub use report::{AutopilotReport, Percentiles};
 use gecko_config::mavlink::{LinkAddress, MavlinkParams};
 use gecko_config::Scenario;
 use gecko_mavlink::transport::LinkError;
-use gecko_mavlink::SetupError;
+use gecko_mavlink::{SetupError, SigningSetup};
 use gecko_runtime::executor::{self, Clocking, LoopFaults, Schedule};
 use gecko_runtime::{now_ns, PortError};
 
@@ -93,8 +93,8 @@ pub struct Settings {
     pub mavlink: MavlinkParams,
     /// The autopilot's end of the link.
     pub link: LinkAddress,
-    /// The signing key, if signing is configured.
-    pub key: Option<[u8; 32]>,
+    /// The signing (key, saved timestamps), unless the config runs unsigned.
+    pub signing: Option<SigningSetup>,
     /// The step \[ms\] (MAVLink's `time_boot_ms` counts whole milliseconds).
     pub dt_ms: u64,
     /// A state pair is sent every this many steps (`mavlink.state_rate_hz`).
@@ -111,7 +111,7 @@ impl std::fmt::Debug for Settings {
         f.debug_struct("Settings")
             .field("mavlink", &self.mavlink)
             .field("link", &self.link)
-            .field("signed", &self.key.is_some())
+            .field("signing", &self.signing)
             .field("dt_ms", &self.dt_ms)
             .field("state_every", &self.state_every)
             .field("steps", &self.steps)
@@ -141,18 +141,14 @@ impl Settings {
                 scenario.source.display()
             )));
         }
-        let key = m
-            .signing_key_file
-            .as_deref()
-            .map(gecko_mavlink::load_key)
-            .transpose()?;
+        let signing = SigningSetup::load(&m, "sim-autopilot")?;
         let state_every = ((1.0 / dt) / m.state_rate_hz).round().max(1.0) as u64;
         if let Some(baud) = link.baud() {
             let rate = 1.0 / dt / state_every as f64;
             gecko_mavlink::codec::check_serial_budget(
                 baud,
                 rate,
-                gecko_mavlink::codec::state_frames_bytes(key.is_some()),
+                gecko_mavlink::codec::state_frames_bytes(signing.is_some()),
                 "ATTITUDE_QUATERNION + LOCAL_POSITION_NED",
             )
             .map_err(AutopilotError::Config)?;
@@ -160,7 +156,7 @@ impl Settings {
         Ok(Settings {
             mavlink: m,
             link,
-            key,
+            signing,
             dt_ms: dt_ms.round() as u64,
             state_every,
             steps: (scenario.duration_s / dt).round() as u64,
@@ -175,7 +171,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut ports = AutopilotPorts::open(&settings, prefix)?;
     tracing::info!(
         link = %settings.link,
-        signing = settings.key.is_some(),
+        signing = settings.signing.is_some(),
         state_rate_hz = 1.0 / scenario.controller.dt_s / settings.state_every as f64,
         steps = settings.steps,
         "sim-autopilot running"
@@ -195,7 +191,10 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         schedule,
         LoopFaults::default(),
         now_ns,
-    )?;
+    );
+    // The signing timestamps are saved however the loop ended.
+    ports.save_signing_state();
+    let ended = ended?;
     let mut report = node.report();
     report.send_dropped = ports.send_dropped();
     report.take_counters(ports.rx_counters());

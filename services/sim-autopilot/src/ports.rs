@@ -2,7 +2,8 @@
 //! recorder's iceoryx2 topics. No decisions but one protocol echo: a TIMESYNC request is
 //! answered as it arrives ([`timesync_reply`]).
 
-use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::codec::{signing_now, Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::signing_state::Store;
 use gecko_mavlink::transport::{Link, Sent};
 use gecko_runtime::executor::Ports;
 use gecko_runtime::{make_node, now_ns, publisher, topic, IpcNode, Publisher};
@@ -27,6 +28,8 @@ pub struct AutopilotPorts {
     link: Link,
     decoder: Decoder,
     encoder: Encoder,
+    /// The signing timestamps' file (signed links only).
+    signing_store: Option<Store>,
     buf: Box<[u8]>,
     rig_state: Publisher<topic::State>,
     truth: Publisher<topic::Truth>,
@@ -39,6 +42,8 @@ impl AutopilotPorts {
     /// Opens the link of `settings` and the topics under `prefix`.
     pub fn open(settings: &Settings, prefix: &str) -> Result<Self, AutopilotError> {
         let m = &settings.mavlink;
+        // Before the link opens: whatever it then reads was stamped after this.
+        let start = signing_now();
         let link = Link::open(&settings.link)?;
         let rig_prefix = format!("{prefix}/rig");
         let node = make_node("gecko-sim-autopilot")?;
@@ -48,13 +53,15 @@ impl AutopilotPorts {
             health: publisher::<topic::Health>(&node, prefix)?,
             node,
             link,
-            decoder: Decoder::new(settings.key),
-            encoder: Encoder::new(
-                m.system_id,
-                m.autopilot_component_id,
-                settings.key,
-                m.signing_link_id,
+            decoder: settings
+                .signing
+                .as_ref()
+                .map_or_else(|| Decoder::new(None), |s| s.decoder(start)),
+            encoder: settings.signing.as_ref().map_or_else(
+                || Encoder::new(m.system_id, m.autopilot_component_id, None, 0),
+                |s| s.encoder(m.system_id, m.autopilot_component_id),
             ),
+            signing_store: settings.signing.as_ref().map(|s| s.store()),
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             state_sent: None,
             send_dropped: 0,
@@ -64,6 +71,15 @@ impl AutopilotPorts {
     /// The receive path's counters.
     pub fn rx_counters(&self) -> &RxCounters {
         &self.decoder.counters
+    }
+
+    /// Saves the signing timestamps now (at exit); a failure is logged.
+    pub fn save_signing_state(&mut self) {
+        if let Some(store) = &mut self.signing_store {
+            if let Err(e) = store.save_now(&self.decoder, &self.encoder) {
+                tracing::error!("{e}: the next start will not know the newest timestamps");
+            }
+        }
     }
 
     /// Frames that could not be sent (the link's buffer was full).
@@ -117,7 +133,10 @@ impl Ports<AutopilotNode> for AutopilotPorts {
         Ok(())
     }
 
-    fn write(&mut self, _now_ns: u64, out: &AutopilotOutputs) -> Result<(), AutopilotError> {
+    fn write(&mut self, tick_ns: u64, out: &AutopilotOutputs) -> Result<(), AutopilotError> {
+        if let Some(store) = &mut self.signing_store {
+            store.tick(tick_ns, &self.decoder, &self.encoder);
+        }
         if let Some(s) = &out.state {
             self.send(&s.attitude)?;
             self.send(&s.position)?;

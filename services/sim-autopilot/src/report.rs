@@ -71,6 +71,8 @@ pub struct AutopilotReport {
     pub seq_lost: u64,
     /// See [`RxCounters`].
     pub signature_failures: u64,
+    /// See [`RxCounters`]: signed with the key but not newer than the stream's last.
+    pub replays: u64,
     /// See [`RxCounters`].
     pub truncated: u64,
     /// The drone left the wall.
@@ -88,6 +90,7 @@ impl AutopilotReport {
         self.unknown_ids = c.unknown_ids;
         self.seq_lost = c.seq_lost;
         self.signature_failures = c.signature_failures;
+        self.replays = c.replays;
         self.truncated = c.truncated;
     }
 

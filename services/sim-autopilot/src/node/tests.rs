@@ -13,9 +13,16 @@ use mavlink::MavHeader;
 const MS: u64 = 1_000_000;
 const T0: u64 = 1_000 * MS;
 
+/// configs/hil-udp.toml, unsigned: the decisions here do not depend on signing (the codec's
+/// tests cover it), and the key file is the user's, not the repo's.
 fn scenario() -> Scenario {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/hil-udp.toml");
-    Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"))
+    let mut s = Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+    if let Some(m) = s.mavlink.as_mut() {
+        m.signing_key_file = None;
+        m.insecure_unsigned = true;
+    }
+    s
 }
 
 /// The node of the hil-udp scenario, changed by `edit`.
