@@ -169,6 +169,8 @@ impl BridgePorts {
             } else {
                 self.decoder.push_stream(&self.buf[..n], &mut handle);
             }
+            // Signing: stamp above the newest timestamp accepted (a peer ahead of our clock).
+            self.encoder.follow(self.decoder.newest_accepted());
         }
         Ok(())
     }

@@ -194,6 +194,16 @@ impl Verifier {
     pub fn accepted(&self) -> [Option<StreamStamp>; MAX_STREAMS] {
         self.streams
     }
+
+    /// The newest timestamp accepted from any stream (0: none).
+    pub fn newest(&self) -> u64 {
+        self.streams
+            .iter()
+            .flatten()
+            .map(|s| s.timestamp)
+            .max()
+            .unwrap_or(0)
+    }
 }
 
 /// The send side of signing: each frame's timestamp is the clock's, and always above the
@@ -257,6 +267,13 @@ impl Signer {
     pub fn sent(&self) -> (u8, u64) {
         (self.link_id, self.last)
     }
+
+    /// Sends above `timestamp` from now on: the spec's rule that an end's timestamp follows
+    /// the newest it accepted, so that an end whose clock lags (no RTC at boot) still stamps
+    /// above what its peer has seen, and a restarted peer accepts it.
+    pub fn follow(&mut self, timestamp: u64) {
+        self.last = self.last.max(timestamp.min(MAX_SIGNING_TIMESTAMP));
+    }
 }
 
 /// A decoded frame.
@@ -308,6 +325,11 @@ impl Decoder {
     /// The signing streams' newest accepted timestamps (`None`: no signing).
     pub fn accepted(&self) -> Option<[Option<StreamStamp>; MAX_STREAMS]> {
         self.signing.as_ref().map(Verifier::accepted)
+    }
+
+    /// The newest signing timestamp accepted from any stream (0: none, or no signing).
+    pub fn newest_accepted(&self) -> u64 {
+        self.signing.as_ref().map_or(0, Verifier::newest)
     }
 
     /// Feeds bytes from a stream (serial): a frame may be split over calls.
@@ -485,6 +507,14 @@ impl Encoder {
     /// The link id and the last signing timestamp sent (`None`: unsigned).
     pub fn sent(&self) -> Option<(u8, u64)> {
         self.signing.as_ref().map(Signer::sent)
+    }
+
+    /// Signs above `timestamp` from now on ([`Signer::follow`]; pass the decoder's
+    /// [`Decoder::newest_accepted`]).
+    pub fn follow(&mut self, timestamp: u64) {
+        if let Some(s) = &mut self.signing {
+            s.follow(timestamp);
+        }
     }
 
     /// Serialises (and signs) the next frame; the slice is valid until the next call.
@@ -754,6 +784,23 @@ mod tests {
         // Without a saved state: from the clock, never from 0.
         let mut fresh = Signer::new(key, 1, &SigningState::default(), clock_t0_plus_1s);
         assert_eq!(fresh.next_timestamp(), T0 + 100_001);
+    }
+
+    #[test]
+    fn the_sent_timestamp_follows_the_newest_accepted_from_a_peer_whose_clock_is_ahead() {
+        let key = [8u8; 32];
+        let none = SigningState::default();
+        // Our clock lags (T0); the peer's runs a second ahead.
+        let mut d = Decoder::with_verifier(Some(Verifier::new(key, T0 - 1, &none)));
+        let theirs = signed_frame(Signer::new(key, 1, &none, clock_t0_plus_1s), 1, 1, 0);
+        assert_eq!(collect(&mut d, &theirs, true).len(), 1);
+        let mut ours = Encoder::with_signer(1, 191, Some(Signer::new(key, 1, &none, clock_t0)));
+        ours.follow(d.newest_accepted());
+        let f = ours.encode(&actuator(1)).to_vec();
+        // A peer that restarted with its clock (T0 + 1 s) as its floor accepts it.
+        let mut peer = Decoder::with_verifier(Some(Verifier::new(key, T0 + 100_000, &none)));
+        assert_eq!(collect(&mut peer, &f, true).len(), 1);
+        assert_eq!(ours.sent(), Some((1, T0 + 100_002)));
     }
 
     #[test]

@@ -123,6 +123,8 @@ impl Ports<AutopilotNode> for AutopilotPorts {
             } else {
                 self.decoder.push_stream(&self.buf[..n], &mut take);
             }
+            // Signing: stamp above the newest timestamp accepted (a peer ahead of our clock).
+            self.encoder.follow(self.decoder.newest_accepted());
             if decoded {
                 self.link.follow_last_sender();
             }
