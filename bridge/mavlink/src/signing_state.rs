@@ -11,8 +11,8 @@
 //! ```
 //!
 //! (timestamps in 10 us since 2015-01-01). It is written atomically (a temporary file in the
-//! same directory, fsync, rename, fsync of the directory), once a second while running and at
-//! exit ([`Store`]). A missing file means "start from now". A file that does not parse, or
+//! same directory, fsync, rename, fsync of the directory), once a second while running (by a
+//! writer thread, off the loop) and at exit ([`Store`]). A missing file means "start from now". A file that does not parse, or
 //! that someone else could have written, is an error: it is not ours to trust, and starting
 //! from now instead would silently give up protection for frames stamped ahead of our clock.
 //! The error says to remove the file, which then means "start from now".
@@ -20,6 +20,7 @@
 use std::io::{Read, Write};
 use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 
 use nix::fcntl::OFlag;
 
@@ -216,17 +217,22 @@ pub fn save(path: &Path, state: &SigningState) -> Result<(), StateFileError> {
 }
 
 /// A running end's state file: saved once a second and at exit.
+///
+/// A save (write, two fsyncs, rename) takes about 12 ms on the ext4 disk of the test machine:
+/// far more than a 1 kHz loop has. So the loop only hands a snapshot (a `Copy` value, no
+/// allocation) to a writer thread through a one-slot channel; if the writer is still busy,
+/// the snapshot is skipped and the next second's supersedes it. At exit the writer is joined
+/// and the final state written from the caller's thread.
 #[derive(Debug)]
 pub struct Store {
     path: PathBuf,
     next_save_ns: Option<u64>,
-    last_saved: Option<SigningState>,
-    /// A failed save is logged at most once a minute.
-    next_failure_log_ns: Option<u64>,
+    last_handed: Option<SigningState>,
+    writer: Option<(SyncSender<SigningState>, std::thread::JoinHandle<()>)>,
 }
 
-/// How often a failing save is logged \[ns\].
-const FAILURE_LOG_PERIOD_NS: u64 = 60_000_000_000;
+/// How often a failing save is logged \[s\].
+const FAILURE_LOG_PERIOD_S: u64 = 60;
 
 /// The state a decoder and an encoder hold now.
 pub fn snapshot(decoder: &Decoder, encoder: &Encoder) -> SigningState {
@@ -236,14 +242,37 @@ pub fn snapshot(decoder: &Decoder, encoder: &Encoder) -> SigningState {
     }
 }
 
+/// The writer thread: saves each snapshot it is given; a failure is logged at most once a
+/// minute and the end runs on (the timestamps in memory still protect this run; only the
+/// next start would know less).
+fn writer(path: PathBuf, rx: Receiver<SigningState>) {
+    let mut last_failure_log: Option<std::time::Instant> = None;
+    for state in rx {
+        if let Err(e) = save(&path, &state) {
+            if last_failure_log.is_none_or(|t| t.elapsed().as_secs() >= FAILURE_LOG_PERIOD_S) {
+                last_failure_log = Some(std::time::Instant::now());
+                tracing::warn!("{e}: a restart will not know the newest timestamps");
+            }
+        }
+    }
+}
+
 impl Store {
-    /// The store of the state file at `path`.
+    /// The store of the state file at `path`, with its writer thread.
     pub fn new(path: PathBuf) -> Self {
+        let (tx, rx) = sync_channel(1);
+        let for_writer = path.clone();
+        let writer = std::thread::Builder::new()
+            .name("signing-state".into())
+            .spawn(move || writer(for_writer, rx))
+            .map_err(|e| tracing::warn!("no signing-state writer thread ({e}): saved only at exit"))
+            .ok()
+            .map(|h| (tx, h));
         Store {
             path,
             next_save_ns: None,
-            last_saved: None,
-            next_failure_log_ns: None,
+            last_handed: None,
+            writer,
         }
     }
 
@@ -252,34 +281,43 @@ impl Store {
         &self.path
     }
 
-    /// Saves the state if a second has passed since the last save and it changed. A failure
-    /// is logged (once a minute) and the end runs on: the timestamps in memory still protect
-    /// this run, only the next start would be less protected.
-    pub fn tick(&mut self, now_ns: u64, decoder: &Decoder, encoder: &Encoder) {
+    /// The state to save at `now_ns`, if a second has passed since the last one and it
+    /// changed.
+    pub fn due(&mut self, now_ns: u64, state: SigningState) -> Option<SigningState> {
         if self.next_save_ns.is_some_and(|n| now_ns < n) {
-            return;
+            return None;
         }
         self.next_save_ns = Some(now_ns.saturating_add(SAVE_PERIOD_NS));
-        let state = snapshot(decoder, encoder);
-        if self.last_saved == Some(state) {
+        (self.last_handed != Some(state)).then_some(state)
+    }
+
+    /// Hands the state to the writer if it is due ([`Store::due`]); never blocks.
+    pub fn tick(&mut self, now_ns: u64, decoder: &Decoder, encoder: &Encoder) {
+        let Some(state) = self.due(now_ns, snapshot(decoder, encoder)) else {
             return;
-        }
-        match save(&self.path, &state) {
-            Ok(()) => self.last_saved = Some(state),
-            Err(e) => {
-                if self.next_failure_log_ns.is_none_or(|n| now_ns >= n) {
-                    self.next_failure_log_ns = Some(now_ns.saturating_add(FAILURE_LOG_PERIOD_NS));
-                    tracing::warn!("{e}: a restart will not know the newest timestamps");
+        };
+        if let Some((tx, _)) = &self.writer {
+            match tx.try_send(state) {
+                Ok(()) => self.last_handed = Some(state),
+                // Busy with the last one: this one is superseded a second later.
+                Err(TrySendError::Full(_)) => {}
+                Err(TrySendError::Disconnected(_)) => {
+                    tracing::warn!("the signing-state writer stopped: saved only at exit");
+                    self.writer = None;
                 }
             }
         }
     }
 
-    /// Saves the state now (at exit).
+    /// Stops the writer and saves the state now (at exit).
     pub fn save_now(&mut self, decoder: &Decoder, encoder: &Encoder) -> Result<(), StateFileError> {
+        if let Some((tx, handle)) = self.writer.take() {
+            drop(tx);
+            let _ = handle.join();
+        }
         let state = snapshot(decoder, encoder);
         save(&self.path, &state)?;
-        self.last_saved = Some(state);
+        self.last_handed = Some(state);
         Ok(())
     }
 }
@@ -371,6 +409,23 @@ mod tests {
 
     #[test]
     fn the_store_saves_at_most_once_a_second_and_only_changes() {
+        let mut store = Store::new(std::env::temp_dir().join("unused"));
+        let a = example();
+        let mut b = a;
+        b.sent = Some((1, 35_000_000_000_999));
+        assert_eq!(store.due(0, a), Some(a));
+        store.last_handed = Some(a);
+        assert_eq!(
+            store.due(SAVE_PERIOD_NS - 1, b),
+            None,
+            "saved within the second"
+        );
+        assert_eq!(store.due(SAVE_PERIOD_NS, a), None, "saved again unchanged");
+        assert_eq!(store.due(2 * SAVE_PERIOD_NS, b), Some(b));
+    }
+
+    #[test]
+    fn the_writer_thread_saves_and_the_exit_save_has_the_last_word() {
         let d = scratch("store");
         let p = state_path(&d, "sim-autopilot");
         let key = [1u8; 32];
@@ -378,24 +433,21 @@ mod tests {
         let mut encoder = Encoder::new(1, 1, Some(key), 1);
         let mut store = Store::new(p.clone());
         store.tick(0, &decoder, &encoder);
-        let first = load(&p).unwrap().unwrap();
-        encoder.encode(&mavlink::dialects::common::MavMessage::HEARTBEAT(
-            Default::default(),
-        ));
-        store.tick(SAVE_PERIOD_NS - 1, &decoder, &encoder);
-        assert_eq!(
-            load(&p).unwrap().unwrap(),
-            first,
-            "saved before a second passed"
-        );
-        store.tick(SAVE_PERIOD_NS, &decoder, &encoder);
-        let second = load(&p).unwrap().unwrap();
-        assert_eq!(second.sent, encoder.sent());
-        assert!(second.sent.unwrap().1 > first.sent.unwrap().1);
+        let t0 = std::time::Instant::now();
+        let first = loop {
+            if let Ok(Some(s)) = load(&p) {
+                break s;
+            }
+            assert!(t0.elapsed().as_secs() < 10, "the writer never saved");
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        };
+        assert_eq!(first.sent, encoder.sent());
         encoder.encode(&mavlink::dialects::common::MavMessage::HEARTBEAT(
             Default::default(),
         ));
         store.save_now(&decoder, &encoder).unwrap();
-        assert_eq!(load(&p).unwrap().unwrap().sent, encoder.sent());
+        let last = load(&p).unwrap().unwrap();
+        assert_eq!(last.sent, encoder.sent());
+        assert!(last.sent.unwrap().1 > first.sent.unwrap().1);
     }
 }
