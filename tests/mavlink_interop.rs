@@ -459,6 +459,14 @@ fn pymavlink_decodes_the_commands_and_the_bridge_republishes_its_states() {
     check_clean_link(&o);
     assert!(o.report["signing"].is_null());
     assert!(actuator_frames(&o).iter().all(|f| f["signed"] == false));
+    // Unsigned only because the config says so, and the bridge says it (at start; once a
+    // minute after, which the node's unit test steps through).
+    let warned = o
+        .bridge_log
+        .lines()
+        .filter(|l| l.contains("MAVLink link UNSIGNED"))
+        .count();
+    assert_eq!(warned, 1, "{}", o.bridge_log);
 }
 
 #[test]
@@ -491,6 +499,11 @@ fn signed_link_with_the_right_key_verifies_both_ways() {
     check_commands(&s, &o);
     check_states(&s, &o);
     check_clean_link(&o);
+    assert!(
+        !o.bridge_log.contains("UNSIGNED"),
+        "a signed bridge warned about signing:\n{}",
+        o.bridge_log
+    );
 }
 
 #[test]
