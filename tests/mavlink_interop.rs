@@ -143,11 +143,13 @@ struct Setup {
 
 /// configs/hil-udp.toml with the bridge on a free port, distinct torque limits per axis (so
 /// that an axis mix-up shows), a command timeout that a loaded machine keeps, the given wall
-/// azimuth and optionally a signing key file.
+/// azimuth and a signing key file, or none and `insecure_unsigned = true`.
 fn setup(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>) -> Setup {
     let dir = scratch(name);
     let port = free_udp_port();
-    let signing = key_file.map_or(String::new(), |k| {
+    // hil-udp.toml signs with the user's hil.key: these tests sign with their own key, or
+    // say explicitly that they run unsigned.
+    let signing = key_file.map_or("insecure_unsigned = true\n".to_string(), |k| {
         format!("signing_key_file = {:?}\n", k.display().to_string())
     });
     let config = gecko_testkit::extending(
@@ -457,6 +459,14 @@ fn pymavlink_decodes_the_commands_and_the_bridge_republishes_its_states() {
     check_clean_link(&o);
     assert!(o.report["signing"].is_null());
     assert!(actuator_frames(&o).iter().all(|f| f["signed"] == false));
+    // Unsigned only because the config says so, and the bridge says it (at start; once a
+    // minute after, which the node's unit test steps through).
+    let warned = o
+        .bridge_log
+        .lines()
+        .filter(|l| l.contains("MAVLink link UNSIGNED"))
+        .count();
+    assert_eq!(warned, 1, "{}", o.bridge_log);
 }
 
 #[test]
@@ -489,6 +499,11 @@ fn signed_link_with_the_right_key_verifies_both_ways() {
     check_commands(&s, &o);
     check_states(&s, &o);
     check_clean_link(&o);
+    assert!(
+        !o.bridge_log.contains("UNSIGNED"),
+        "a signed bridge warned about signing:\n{}",
+        o.bridge_log
+    );
 }
 
 #[test]

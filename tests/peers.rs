@@ -23,7 +23,9 @@ use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::messages;
 use gecko_testkit::{free_udp_port, scratch};
 
-/// A shipped HIL config over UDP on a free port, for `duration_s`: (config, bridge port).
+/// A shipped HIL config over UDP on a free port, for `duration_s`, unsigned: (config,
+/// bridge port). Unsigned is where the peer rules alone stand between the attacker and the
+/// stack (with signing, the attacker's frames fail their signature first).
 fn udp_config(dir: &Path, duration_s: f64) -> (PathBuf, u16) {
     let port = free_udp_port();
     let config = gecko_testkit::extending(
@@ -31,7 +33,7 @@ fn udp_config(dir: &Path, duration_s: f64) -> (PathBuf, u16) {
         "hil-udp.toml",
         &gecko_testkit::config_path("hil-udp.toml"),
         &format!(
-            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\nbridge_link = \"udpin:127.0.0.1:{port}\"\nautopilot_link = \"udpout:127.0.0.1:{port}\"\n"
+            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\ninsecure_unsigned = true\nbridge_link = \"udpin:127.0.0.1:{port}\"\nautopilot_link = \"udpout:127.0.0.1:{port}\"\n"
         ),
     );
     (config, port)

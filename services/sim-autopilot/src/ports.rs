@@ -3,8 +3,9 @@
 //! frames, from its address, pass: [`gecko_mavlink::peer::PeerGate`]) and one protocol
 //! echo: a TIMESYNC request is answered as it arrives ([`timesync_reply`]).
 
-use gecko_mavlink::codec::{Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::codec::{signing_now, Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
 use gecko_mavlink::peer::{PeerCounters, PeerGate, PeerIdentity, Verdict};
+use gecko_mavlink::signing_state::Store;
 use gecko_mavlink::transport::{Link, Sent};
 use gecko_mavlink::BRIDGE_COMPONENT_ID;
 use gecko_runtime::executor::Ports;
@@ -31,6 +32,8 @@ pub struct AutopilotPorts {
     gate: PeerGate,
     decoder: Decoder,
     encoder: Encoder,
+    /// The signing timestamps' file (signed links only).
+    signing_store: Option<Store>,
     buf: Box<[u8]>,
     rig_state: Publisher<topic::State>,
     truth: Publisher<topic::Truth>,
@@ -43,6 +46,8 @@ impl AutopilotPorts {
     /// Opens the link of `settings` and the topics under `prefix`.
     pub fn open(settings: &Settings, prefix: &str) -> Result<Self, AutopilotError> {
         let m = &settings.mavlink;
+        // Before the link opens: whatever it then reads was stamped after this.
+        let start = signing_now();
         let link = Link::open(&settings.link)?;
         let rig_prefix = format!("{prefix}/rig");
         let node = make_node("gecko-sim-autopilot")?;
@@ -55,16 +60,18 @@ impl AutopilotPorts {
             gate: PeerGate::new(PeerIdentity {
                 peer: (m.system_id, BRIDGE_COMPONENT_ID),
                 own: (m.system_id, m.autopilot_component_id),
-                signed: settings.key.is_some(),
+                signed: settings.signing.is_some(),
                 silence_ns: m.offboard_loss_timeout_ns,
             }),
-            decoder: Decoder::new(settings.key),
-            encoder: Encoder::new(
-                m.system_id,
-                m.autopilot_component_id,
-                settings.key,
-                m.signing_link_id,
+            decoder: settings
+                .signing
+                .as_ref()
+                .map_or_else(|| Decoder::new(None), |s| s.decoder(start)),
+            encoder: settings.signing.as_ref().map_or_else(
+                || Encoder::new(m.system_id, m.autopilot_component_id, None, 0),
+                |s| s.encoder(m.system_id, m.autopilot_component_id),
             ),
+            signing_store: settings.signing.as_ref().map(|s| s.store()),
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             state_sent: None,
             send_dropped: 0,
@@ -79,6 +86,15 @@ impl AutopilotPorts {
     /// What the peer gate refused, by reason.
     pub fn peer_counters(&self) -> PeerCounters {
         self.gate.counters
+    }
+
+    /// Saves the signing timestamps now (at exit); a failure is logged.
+    pub fn save_signing_state(&mut self) {
+        if let Some(store) = &mut self.signing_store {
+            if let Err(e) = store.save_now(&self.decoder, &self.encoder) {
+                tracing::error!("{e}: the next start will not know the newest timestamps");
+            }
+        }
     }
 
     /// Frames that could not be sent (the link's buffer was full).
@@ -132,6 +148,8 @@ impl Ports<AutopilotNode> for AutopilotPorts {
             if let Some(a) = follow {
                 self.link.follow(a);
             }
+            // Signing: stamp above the newest timestamp accepted (a peer ahead of our clock).
+            self.encoder.follow(self.decoder.newest_accepted());
             if let Some(r) = reply {
                 self.send(&r)?;
             }
@@ -139,7 +157,10 @@ impl Ports<AutopilotNode> for AutopilotPorts {
         Ok(())
     }
 
-    fn write(&mut self, _now_ns: u64, out: &AutopilotOutputs) -> Result<(), AutopilotError> {
+    fn write(&mut self, tick_ns: u64, out: &AutopilotOutputs) -> Result<(), AutopilotError> {
+        if let Some(store) = &mut self.signing_store {
+            store.tick(tick_ns, &self.decoder, &self.encoder);
+        }
         if let Some(s) = &out.state {
             self.send(&s.attitude)?;
             self.send(&s.position)?;
