@@ -570,8 +570,9 @@ impl BridgeNode {
 
     /// The link's jobs: the command slot, the heartbeat, the TIMESYNC request.
     ///
-    /// A new controller command is sent the moment it arrives; without one, the slot comes
-    /// a command period after the last (the newest command again, or the hold). The rate
+    /// A new controller command is sent the moment it arrives; without one, a slot comes two
+    /// command periods after a new command and one after a repeat (the newest command again,
+    /// or the hold). The rate
     /// stays within `command_rate_hz` on average, in bursts of at most two frames (what
     /// the serial budget was checked for, plus one).
     fn link_jobs(&mut self, now: u64, due: &mut Due, out: &mut BridgeOutputs) {
@@ -585,7 +586,11 @@ impl BridgeNode {
             out.command = self.command_slot(now);
             self.sent_publish_ns = self.newest_cmd.map_or(0, |c| c.publish_ns);
             self.credit_ns -= period;
-            due.command = now + period;
+            // After a new command the next one is due about a period later: a repeat slot
+            // at exactly a period would race it and spend its budget, so it waits two. A
+            // repeat or a hold is followed by the next slot a period later.
+            let sent_new = new_command && out.command.is_some_and(|c| !c.hold);
+            due.command = now + if sent_new { 2 * period } else { period };
         }
         if now >= due.heartbeat {
             due.heartbeat = now + HEARTBEAT_PERIOD_NS;

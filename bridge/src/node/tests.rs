@@ -158,18 +158,17 @@ fn a_stale_command_gives_the_hold_from_the_first_slot_past_command_timeout_and_a
             }
         }
     }
-    // The command of T0 + 50 us goes out as it arrives, then again in a slot every 1 ms; it
-    // is 20 ms old (fresh) at the slot of T0 + 20.05 ms and 21 ms old (stale) at the one of
-    // T0 + 21.05 ms. The fresh one of T0 + 30 ms goes out as it arrives, and so on.
-    assert_eq!(
-        forwarded[..21],
-        (0..=20).map(|k| k * 1000 + 50).collect::<Vec<_>>()
-    );
+    // The command of T0 + 50 us goes out as it arrives, then again in a slot 2 ms later and
+    // every 1 ms after; it is 20 ms old (fresh) at the slot of T0 + 20.05 ms and 21 ms old
+    // (stale) at the one of T0 + 21.05 ms. The fresh one of T0 + 30 ms goes out as it
+    // arrives, then at 32 ms and every 1 ms.
+    let mut expected: Vec<u64> = vec![50];
+    expected.extend((2..=20).map(|k| k * 1000 + 50));
+    assert_eq!(forwarded[..20], expected[..]);
     assert_eq!(holds, (21..30).map(|k| k * 1000 + 50).collect::<Vec<_>>());
-    assert_eq!(
-        forwarded[21..],
-        (30..=40).map(|k| k * 1000).collect::<Vec<_>>()
-    );
+    let mut expected: Vec<u64> = vec![30_000];
+    expected.extend((32..=40).map(|k| k * 1000));
+    assert_eq!(forwarded[20..], expected[..]);
     let ls = n.link_sample();
     assert_eq!(ls.command_stale_events, 1);
     assert_eq!(ls.command_stale_since_ns, T0 + 21 * MS + 50 * US);
