@@ -111,6 +111,7 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
         joint_max_iter: j.int("max_iter")?,
         joint_heading_fraction: j.f64("heading_fraction")?,
         joint_braking_reserve_m_s2: j.f64("braking_reserve_m_s2")?,
+        joint_cull: j.bool("cull_obstacles")?,
     };
 
     let l = open(&c, root, &s::LIMITS, &[])?;

@@ -109,6 +109,9 @@ pub const JOINT: SectionSpec = table("filter.joint", false, "The joint filter's 
     k("slack_weight", F, "", D::Float(1e6), R::Positive, "Quadratic penalty of each row's slack."),
     k("slack_linear_weight", F, "", D::Float(1e6), R::NonNegative, "Linear (exact) penalty of each row's slack: no slack while the barriers can hold."),
     k("max_iter", I, "", D::Int(50), R::IntsFrom(1), "The QP solver's iteration limit."),
+    k("cull_obstacles", B, "", D::Bool(true), R::Any,
+      "Only the obstacles that can bind this tick enter the QP, found through a grid (exact: the \
+       QP's solution is unchanged; docs/joint-filter.md); false: every obstacle, every tick."),
 ]);
 
 /// `[limits]`.

@@ -4,10 +4,11 @@ use crate::barrier::{
     heading_range_constraints, obstacle_constraint, pitch_range_constraints, slip_constraint,
     slip_next_tick_constraint, speed_limit_accel_bounds, AccelModel, Constraint, Frozen, Obstacle,
 };
+use crate::cull::{self, Bounds, Interval, ObstacleGrid};
 use crate::model::{
     accel_for_thrust, body_torque_affine, grip_force, thrust_for_accel, ModelParams, WallState,
 };
-use crate::qp::{JointOutcome, JointProblem, JointQp, JointWeights};
+use crate::qp::{JointOutcome, JointProblem, JointQp, JointWeights, ACCEPT_TOL};
 
 /// Which safety filter runs after the tracking controller.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -98,6 +99,9 @@ pub struct FilterParams {
     pub joint_weights: JointWeights,
     /// Joint: Clarabel's iteration bound.
     pub joint_max_iter: u32,
+    /// Joint: only the obstacles that can bind this tick enter the QP ([`crate::cull`]: exact,
+    /// the QP's solution is unchanged); false: every obstacle, every tick.
+    pub joint_cull: bool,
 }
 
 /// Actuator limits, used as the joint QP's box and as a clamp in every mode.
@@ -220,6 +224,111 @@ pub fn project_1d(u0: f64, constraints: impl IntoIterator<Item = (f64, f64)>) ->
     }
 }
 
+/// Heading and pitch rates [rad/s] of the state envelope the joint filter's obstacle-row
+/// capacity is sized for ([`capacity_radius`]). Only the capacity depends on it: a tick whose
+/// state lies outside and finds more obstacles than the capacity solves the full QP (counted in
+/// [`CullStats::full_fallbacks`]), never a truncated one.
+pub const CAPACITY_RATE_RAD_S: f64 = 2.0;
+
+/// Room [m/s^2] beyond the speed limit's bounds on a, 2 x [`SPEED_LIMIT_RATE`] x max_speed at
+/// |V| <= max_speed, in the capacity's envelope: the jerk window can hold a outside those
+/// bounds while it moves towards them.
+pub const CAPACITY_ACCEL_ROOM_M_S2: f64 = 1.0;
+
+/// What the culling did so far (plain counters, no allocation).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CullStats {
+    /// Joint ticks that culled.
+    pub ticks: u64,
+    /// Ticks that found more obstacles within their D than the capacity and solved the full QP.
+    pub full_fallbacks: u64,
+    /// The most obstacle rows a tick needed.
+    pub max_rows: usize,
+    /// The largest per-tick D [m] ([`cull::radius`]).
+    pub max_radius_m: f64,
+}
+
+/// The joint filter's culled QPs: the grid, the capacity, and one solver per size.
+#[derive(Debug)]
+struct Culled {
+    grid: ObstacleGrid,
+    /// The largest inflated radius \[m\].
+    radius_m: f64,
+    /// The most obstacles any disk of radius [`capacity_radius`] can hold on the map.
+    capacity: usize,
+    /// Solvers with 0, 1, 2, 4, .. and `capacity` obstacle rows (ascending): a tick takes the
+    /// smallest that holds its obstacles and pads the rest with always-satisfied rows, so the
+    /// cost follows the obstacles near the drone, not the densest part of the map.
+    rungs: Vec<(usize, JointQp)>,
+    /// This tick's obstacles (indices, ascending); room for capacity + 1, never more.
+    found: Vec<usize>,
+    stats: CullStats,
+}
+
+/// The joint filter's D [m] for the capacity: [`cull::radius`] over the state envelope
+/// |V| <= max_speed, |beta'|, |gamma'| <= [`CAPACITY_RATE_RAD_S`], pitch in [0, max_pitch],
+/// any heading, |a| <= 2 [`SPEED_LIMIT_RATE`] max_speed + [`CAPACITY_ACCEL_ROOM_M_S2`], the step
+/// of a at most max_jerk, and |tau_beta~| what the body-x torque limit allows there:
+/// |t0_x + J1 cos(gamma) tau_beta~| <= tau_max_x with |t0_x| <= (J1 + |J3 - J2|) w^2 at
+/// rates up to w ([`body_torque_affine`]). `radius_m` is the largest inflated radius.
+pub fn capacity_radius(
+    p: &FilterParams,
+    model: &ModelParams,
+    limits: &ActuatorLimits,
+    radius_m: f64,
+) -> f64 {
+    let w = CAPACITY_RATE_RAD_S;
+    let [j1, j2, j3] = model.inertia_kg_m2;
+    let t0x = (j1 + (j3 - j2).abs()) * w * w;
+    let tau_beta = (limits.torque_max_nm[0] + t0x) / (j1 * p.max_pitch.cos());
+    let bounds = Bounds {
+        speed: Interval::sym(p.max_speed_m_s),
+        beta_dot: Interval::sym(w),
+        gamma_dot: Interval::sym(w),
+        tan_gamma: Interval::new(0.0, p.max_pitch.tan()),
+        sin_beta: Interval::sym(1.0),
+        cos_beta: Interval::sym(1.0),
+        accel: Interval::sym(2.0 * SPEED_LIMIT_RATE * p.max_speed_m_s + CAPACITY_ACCEL_ROOM_M_S2),
+        accel_step: Interval::sym(p.max_jerk_m_s3),
+        tau_beta: Interval::sym(tau_beta),
+    };
+    cull::radius(&bounds, p.obstacle_alphas, radius_m, model.gravity_m_s2)
+}
+
+/// The tau_beta~ that the joint QP's hard rows admit, widened by the tolerance with which the
+/// QP accepts a point (`ACCEPT_TOL (1 + |b|)` on each row `k . u <= b`): for each body axis
+/// with a tau_beta~ coefficient, |t0 + tb tau_beta~ + tg tau_gamma~| <= max over the
+/// tau_gamma~ range; `None` when the rows admit none (no input is in the box).
+fn tau_beta_interval(
+    torque_affine: [[f64; 3]; 3],
+    torque_max: [f64; 3],
+    tau_gamma_bounds: (f64, f64),
+) -> Option<Interval> {
+    let widen = |b: f64| b + ACCEPT_TOL * (1.0 + b.abs());
+    let g = Interval::new(-widen(-tau_gamma_bounds.0), widen(tau_gamma_bounds.1));
+    let [t0, tb, tg] = torque_affine;
+    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+    for k in 0..3 {
+        if tb[k].abs() < 1e-12 {
+            continue;
+        }
+        // -widen(max + t0) <= tb tau_beta~ + tg tau_gamma~ <= widen(max - t0).
+        let (g_lo, g_hi) = if tg[k] >= 0.0 {
+            (tg[k] * g.lo, tg[k] * g.hi)
+        } else {
+            (tg[k] * g.hi, tg[k] * g.lo)
+        };
+        let (u_lo, u_hi) = (
+            -widen(torque_max[k] + t0[k]) - g_hi,
+            widen(torque_max[k] - t0[k]) - g_lo,
+        );
+        let (a, b) = (u_lo / tb[k], u_hi / tb[k]);
+        lo = lo.max(a.min(b));
+        hi = hi.min(a.max(b));
+    }
+    (lo <= hi && lo.is_finite() && hi.is_finite()).then(|| Interval::new(lo, hi))
+}
+
 /// The safety filter with its solver, built once.
 #[derive(Debug)]
 pub struct SafetyFilter {
@@ -234,7 +343,12 @@ pub struct SafetyFilter {
     /// The thrust chosen last tick \[N\]; the held thrust's V' at the current state is where a
     /// starts from this tick.
     last_thrust: Option<f64>,
+    /// The QP with one row per obstacle: the joint filter without culling, and a culling
+    /// tick's fallback when it finds more obstacles than the capacity (then built only if
+    /// the map has more obstacles than the capacity).
     qp: Option<JointQp>,
+    /// The culled QPs (joint, `joint_cull`).
+    culled: Option<Culled>,
 }
 
 /// Why the filter could not be built.
@@ -245,31 +359,75 @@ pub enum FilterError {
     Qp(#[from] crate::qp::JointQpError),
 }
 
+/// The soft rows besides the obstacles': grip, then heading range.
+const N_OTHER_ROWS: usize = N_GRIP_ROWS + N_HEADING_ROWS;
+
 impl SafetyFilter {
-    /// Builds the filter; for `joint` this sets up Clarabel once.
+    /// Builds the filter; for `joint` this sets up Clarabel once (with `joint_cull`: the
+    /// obstacle grid and one solver per row count up to the capacity).
     pub fn new(
         params: FilterParams,
         model: ModelParams,
         limits: ActuatorLimits,
         obstacles: &[Obstacle],
     ) -> Result<Self, FilterError> {
-        // Joint: one soft row per obstacle (its third-order ECBF), then the grip rows.
-        let n_rows = obstacles.len() + N_GRIP_ROWS + N_HEADING_ROWS;
-        let qp = match params.mode {
-            FilterMode::Joint => Some(JointQp::new(
-                n_rows,
-                params.joint_weights,
-                params.joint_max_iter,
-            )?),
-            _ => None,
-        };
-        let inflated = obstacles
+        let inflated: Vec<Obstacle> = obstacles
             .iter()
             .map(|o| Obstacle {
                 centre: o.centre,
                 radius_m: o.radius_m + params.joint_margin_m,
             })
             .collect();
+        let joint = params.mode == FilterMode::Joint;
+        let culled = if joint && params.joint_cull {
+            let radius_m = inflated.iter().map(|o| o.radius_m).fold(0.0, f64::max);
+            let d = capacity_radius(&params, &model, &limits, radius_m);
+            let grid = ObstacleGrid::new(&inflated, 0.25 * d);
+            let capacity = grid.max_within(d);
+            let mut sizes = vec![0];
+            let mut k = 1;
+            while k < capacity {
+                sizes.push(k);
+                k *= 2;
+            }
+            if capacity > 0 {
+                sizes.push(capacity);
+            }
+            let mut rungs = Vec::with_capacity(sizes.len());
+            for n in sizes {
+                let qp = JointQp::new(
+                    n + N_OTHER_ROWS,
+                    params.joint_weights,
+                    params.joint_max_iter,
+                )?;
+                rungs.push((n, qp));
+            }
+            Some(Culled {
+                grid,
+                radius_m,
+                capacity,
+                rungs,
+                found: Vec::with_capacity(capacity + 1),
+                stats: CullStats::default(),
+            })
+        } else {
+            None
+        };
+        // The full QP: one soft row per obstacle (its third-order ECBF), then the others.
+        let n_rows = obstacles.len() + N_OTHER_ROWS;
+        let needs_full = match &culled {
+            Some(c) => obstacles.len() > c.capacity,
+            None => joint,
+        };
+        let qp = if needs_full {
+            Some(JointQp::new(
+                n_rows,
+                params.joint_weights,
+                params.joint_max_iter,
+            )?)
+        } else {
+            None
+        };
         Ok(SafetyFilter {
             params,
             model,
@@ -280,7 +438,18 @@ impl SafetyFilter {
             max_heading: max_heading(&params),
             last_thrust: None,
             qp,
+            culled,
         })
+    }
+
+    /// The culling's counters (joint with `joint_cull`), or `None`.
+    pub fn cull_stats(&self) -> Option<CullStats> {
+        self.culled.as_ref().map(|c| c.stats)
+    }
+
+    /// The obstacle-row capacity (joint with `joint_cull`), or `None`.
+    pub fn cull_capacity(&self) -> Option<usize> {
+        self.culled.as_ref().map(|c| c.capacity)
     }
 
     /// The parameters.
@@ -397,6 +566,76 @@ impl SafetyFilter {
         }
     }
 
+    /// Culling (joint with `joint_cull`): finds the obstacles within this tick's D
+    /// ([`cull::radius`] over the QP's hard box) in ascending index order and returns the
+    /// smallest solver that holds them; `None` (the full QP) when not culling or when they
+    /// are more than the capacity (counted).
+    fn cull(
+        &mut self,
+        x: &WallState,
+        step_from: Option<(f64, f64)>,
+        accel_bounds: (f64, f64),
+        tau_gamma_bounds: (f64, f64),
+        torque_affine: [[f64; 3]; 3],
+    ) -> Option<usize> {
+        let c = self.culled.as_mut()?;
+        c.stats.ticks += 1;
+        c.found.clear();
+        let widen = |b: f64| b + ACCEPT_TOL * (1.0 + b.abs());
+        let accel = Interval::new(-widen(-accel_bounds.0), widen(accel_bounds.1));
+        let accel_step = match step_from {
+            Some((prev, dt)) => Interval::new((accel.lo - prev) / dt, (accel.hi - prev) / dt),
+            None => Interval::point(0.0),
+        };
+        let d = match tau_beta_interval(torque_affine, self.limits.torque_max_nm, tau_gamma_bounds)
+        {
+            Some(tau_beta) => {
+                let (sb, cb) = x.beta.sin_cos();
+                let bounds = Bounds {
+                    speed: Interval::point(x.speed()),
+                    beta_dot: Interval::point(x.beta_dot),
+                    gamma_dot: Interval::point(x.gamma_dot),
+                    tan_gamma: Interval::point(x.gamma.tan()),
+                    sin_beta: Interval::point(sb),
+                    cos_beta: Interval::point(cb),
+                    accel,
+                    accel_step,
+                    tau_beta,
+                };
+                cull::radius(
+                    &bounds,
+                    self.params.obstacle_alphas,
+                    c.radius_m,
+                    self.model.gravity_m_s2,
+                )
+            }
+            None => f64::INFINITY,
+        };
+        c.stats.max_radius_m = c.stats.max_radius_m.max(d);
+        let capacity = c.capacity;
+        let found = &mut c.found;
+        // An infinite D visits every cell; past the capacity the search stops.
+        let mut overflow = false;
+        c.grid.for_each_within([x.y, x.z], d, |i| {
+            if found.len() == capacity {
+                overflow = true;
+                return false;
+            }
+            found.push(i);
+            true
+        });
+        if overflow {
+            c.stats.full_fallbacks += 1;
+            c.found.clear();
+            return None;
+        }
+        // Ascending index order, as in the full QP (the grid gives them cell by cell).
+        c.found.sort_unstable();
+        c.stats.max_rows = c.stats.max_rows.max(c.found.len());
+        let n = c.found.len();
+        c.rungs.iter().position(|(size, _)| *size >= n)
+    }
+
     fn joint(&mut self, input: &FilterInput<'_>) -> FilterOutput {
         let x = input.state;
         let (tb0, tg0, a0) = input.nominal;
@@ -406,21 +645,6 @@ impl SafetyFilter {
         let a_held = self
             .last_thrust
             .map(|f| accel_for_thrust(&model, x.beta, x.gamma, f));
-        // Soft rows: each obstacle's third-order ECBF (steering and braking: a is a decision
-        // variable), the grip rows, then the heading range.
-        let mut row = 0;
-        for o in self.inflated.iter() {
-            self.rows[row] = obstacle_constraint(
-                &model,
-                x,
-                o,
-                p.obstacle_alphas,
-                AccelModel::Decision {
-                    step_from: a_held.map(|a| (a, input.dt)),
-                },
-            );
-            row += 1;
-        }
         // The thrust box in terms of a (f is increasing in a), intersected with the jerk limit
         // around the last tick's a; if the two do not meet, the thrust box wins.
         let a_lo = accel_for_thrust(&model, x.beta, x.gamma, self.limits.thrust_min_n);
@@ -442,6 +666,52 @@ impl SafetyFilter {
         let (v_lo, v_hi) = speed_limit_accel_bounds(x, p.max_speed_m_s, SPEED_LIMIT_RATE);
         let lo = lo.max(v_lo.min(hi));
         let accel_bounds = (lo, hi.min(v_hi).max(lo));
+        // The pitch range bounds tau_gamma~ (upper: k0 - tau >= 0, lower: k0 + tau >= 0).
+        let (pitch_hi, pitch_lo) = pitch_range_constraints(x, p.max_pitch, PITCH_RANGE_RATE);
+        let (g_lo, g_hi) = (-pitch_lo.k0, pitch_hi.k0);
+        let tau_gamma_bounds = if g_lo <= g_hi {
+            (g_lo, g_hi)
+        } else {
+            (0.5 * (g_lo + g_hi), 0.5 * (g_lo + g_hi))
+        };
+        let [t0, tb, tg] = body_torque_affine(&model, x.gamma, x.beta_dot, x.gamma_dot);
+        let torque_affine: [[f64; 3]; 3] = [t0.into(), tb.into(), tg.into()];
+        // Soft rows: the obstacles' third-order ECBFs (steering and braking: a is a decision
+        // variable), those that can bind when culling, padded to the solver's size; then the
+        // grip rows and the heading range.
+        let rung = self.cull(
+            x,
+            a_held.map(|a| (a, input.dt)),
+            accel_bounds,
+            tau_gamma_bounds,
+            torque_affine,
+        );
+        let obstacle_rows = match rung {
+            Some(k) => self.culled.as_ref().map_or(0, |c| c.rungs[k].0),
+            None => self.inflated.len(),
+        };
+        let always = Constraint {
+            k0: 1.0,
+            ..Default::default()
+        };
+        let step_from = a_held.map(|a| (a, input.dt));
+        for row in 0..obstacle_rows {
+            let obstacle = match (rung, &self.culled) {
+                (Some(_), Some(c)) => c.found.get(row).map(|&i| self.inflated[i]),
+                _ => Some(self.inflated[row]),
+            };
+            self.rows[row] = match obstacle {
+                Some(o) => obstacle_constraint(
+                    &model,
+                    x,
+                    &o,
+                    p.obstacle_alphas,
+                    AccelModel::Decision { step_from },
+                ),
+                None => always,
+            };
+        }
+        let mut row = obstacle_rows;
         // The products a tau_beta~ and f tau_gamma~ in h_slip'' are frozen at the nominal a
         // moved into this tick's bounds on a: a is kept within max_jerk dt of the last tick's,
         // so the nominal itself can be far from any a the QP may choose, and frozen there the
@@ -452,10 +722,6 @@ impl SafetyFilter {
         let frozen = Frozen {
             accel: a_frozen,
             thrust: thrust_for_accel(&model, x.beta, x.gamma, a_frozen),
-        };
-        let always = Constraint {
-            k0: 1.0,
-            ..Default::default()
         };
         let grip: [Constraint; N_GRIP_ROWS] = if p.slip_barrier {
             [
@@ -472,15 +738,7 @@ impl SafetyFilter {
         let (beta_hi, beta_lo) = heading_range_constraints(x, self.max_heading, HEADING_RANGE_RATE);
         self.rows[row] = beta_hi;
         self.rows[row + 1] = beta_lo;
-        // The pitch range bounds tau_gamma~ (upper: k0 - tau >= 0, lower: k0 + tau >= 0).
-        let (pitch_hi, pitch_lo) = pitch_range_constraints(x, p.max_pitch, PITCH_RANGE_RATE);
-        let (g_lo, g_hi) = (-pitch_lo.k0, pitch_hi.k0);
-        let tau_gamma_bounds = if g_lo <= g_hi {
-            (g_lo, g_hi)
-        } else {
-            (0.5 * (g_lo + g_hi), 0.5 * (g_lo + g_hi))
-        };
-        let [t0, tb, tg] = body_torque_affine(&model, x.gamma, x.beta_dot, x.gamma_dot);
+        row += N_HEADING_ROWS;
         // The QP projects the nominal with a moved to within NOMINAL_ACCEL_REACH of its bounds
         // and tau_gamma~ into its bounds, not the nominal itself: a target far ahead can ask
         // for an a far outside the jerk window around the last tick's, and the cost's pull
@@ -498,13 +756,17 @@ impl SafetyFilter {
                 tg0.clamp(tau_gamma_bounds.0, tau_gamma_bounds.1),
                 a_pull,
             ),
-            soft: &self.rows,
+            soft: &self.rows[..row],
             accel_bounds,
             tau_gamma_bounds,
-            torque_affine: [t0.into(), tb.into(), tg.into()],
+            torque_affine,
             torque_max: self.limits.torque_max_nm,
         };
-        let Some(qp) = self.qp.as_mut() else {
+        let solver = match (rung, self.culled.as_mut()) {
+            (Some(k), Some(c)) => Some(&mut c.rungs[k].1),
+            _ => self.qp.as_mut(),
+        };
+        let Some(qp) = solver else {
             return FilterOutput {
                 status: FilterStatus::SolverFallback,
                 ..self.paper(input)

@@ -17,6 +17,7 @@
 //! ```
 
 pub mod barrier;
+pub mod cull;
 pub mod filter;
 pub mod model;
 pub mod nominal;
@@ -88,6 +89,7 @@ impl ControllerParams {
                 joint_max_iter: 50,
                 joint_heading_fraction: 0.8,
                 joint_braking_reserve_m_s2: 1.0,
+                joint_cull: true,
             },
             limits: ActuatorLimits {
                 thrust_min_n: 0.0,
@@ -177,6 +179,9 @@ pub struct ControllerCounters {
     pub solver_fallback: u64,
     /// Ticks where a command was clamped to the actuator limits.
     pub saturated: u64,
+    /// Joint ticks that found more obstacles within their culling distance than the capacity
+    /// and solved the full QP instead ([`filter::CullStats`]).
+    pub cull_full_fallbacks: u64,
 }
 
 /// The controller: tracking law, safety filter, feedback linearisation.
@@ -299,7 +304,18 @@ impl Controller {
         c.infeasible += u64::from(out.status == FilterStatus::Infeasible);
         c.solver_fallback += u64::from(out.status == FilterStatus::SolverFallback);
         c.saturated += u64::from(cmd.saturated);
+        c.cull_full_fallbacks = self.filter.cull_stats().map_or(0, |s| s.full_fallbacks);
         cmd
+    }
+
+    /// The joint filter's culling counters (`None` unless joint with `joint_cull`).
+    pub fn cull_stats(&self) -> Option<filter::CullStats> {
+        self.filter.cull_stats()
+    }
+
+    /// The joint filter's obstacle-row capacity (`None` unless joint with `joint_cull`).
+    pub fn cull_capacity(&self) -> Option<usize> {
+        self.filter.cull_capacity()
     }
 
     /// The failsafe hold ([`nominal::failsafe_hold`]): it brakes to a stop (V' = -k3 V, no

@@ -241,3 +241,147 @@ fn project_1d_reports_degenerate_and_infeasible() {
     // u >= 2 only: clamp up.
     assert_eq!(project_1d(0.0, [(-2.0, 1.0)]).u, 2.0);
 }
+
+/// A joint filter of the paper config over `obstacles`, culled or not.
+fn joint_filter(obstacles: &[Obstacle], cull: bool) -> SafetyFilter {
+    let p = crate::ControllerParams::paper_corrected();
+    let params = FilterParams {
+        joint_cull: cull,
+        ..p.filter
+    };
+    SafetyFilter::new(params, p.model, p.limits, obstacles).expect("the joint QP builds")
+}
+
+/// Obstacles near the random states of [`random_state`] and a lattice of `n` far ones
+/// (windows 3 m apart from 30 m up).
+fn near_and_far(r: &mut Lcg, n: usize) -> Vec<Obstacle> {
+    let mut out: Vec<Obstacle> = (0..4)
+        .map(|_| Obstacle {
+            centre: [r.next(-1.5, 1.5), r.next(-1.0, 3.0)],
+            radius_m: r.next(0.1, 0.5),
+        })
+        .collect();
+    out.extend((0..n).map(|i| Obstacle {
+        centre: [-30.0 + 3.0 * (i % 20) as f64, 30.0 + 3.0 * (i / 20) as f64],
+        radius_m: 0.6,
+    }));
+    out
+}
+
+/// Culled and full filters on the same random ticks with 200 far obstacles and 4 near ones.
+/// The claim is about the QP: every obstacle the culled filter leaves out has a positive row
+/// at both filters' answers (and at the nominal when taken as it is), so it is inactive at
+/// the optimum and the two QPs have the same solution. Clarabel's answers to the two forms
+/// are compared on whole runs (tests/cull.rs): on random ticks like these, many of which need
+/// slack, its duality-gap tolerance is relative to a cost of order w_a (a - a0)^2 ~ 1e4, and
+/// the low-weight inputs of either form can sit 1e-3 off the optimum.
+#[test]
+fn rows_the_culled_joint_filter_leaves_out_are_positive_at_both_answers() {
+    let mut r = Lcg(21);
+    let m = ModelParams::PAPER;
+    let (mut checked, mut culled_rows) = (0, 0);
+    for case in 0..20 {
+        let obstacles = near_and_far(&mut r, 200);
+        let (mut culled, mut full) = (
+            joint_filter(&obstacles, true),
+            joint_filter(&obstacles, false),
+        );
+        let alphas = culled.params.obstacle_alphas;
+        for _ in 0..50 {
+            let x = random_state(&mut r);
+            let thrust = r.next(5.0, 15.0);
+            culled.last_thrust = Some(thrust);
+            full.last_thrust = Some(thrust);
+            let input = FilterInput {
+                state: &x,
+                nominal: (r.next(-5.0, 5.0), r.next(-5.0, 5.0), r.next(-1.0, 1.0)),
+                brake_accel: -1.0,
+                dt: 0.001,
+            };
+            let a_held = crate::model::accel_for_thrust(&m, x.beta, x.gamma, thrust);
+            let (a, b) = (culled.filter(&input), full.filter(&input));
+            let kept = culled
+                .culled
+                .as_ref()
+                .map(|c| c.found.clone())
+                .unwrap_or_default();
+            for (i, o) in culled.inflated.iter().enumerate() {
+                if kept.contains(&i) {
+                    continue;
+                }
+                let c = obstacle_constraint(
+                    &m,
+                    &x,
+                    o,
+                    alphas,
+                    AccelModel::Decision {
+                        step_from: Some((a_held, 0.001)),
+                    },
+                );
+                // The cascade fallback answers are not in the QP's box.
+                for out in [&a, &b] {
+                    if out.status != FilterStatus::SolverFallback {
+                        let v = c.eval(out.tau_beta, out.tau_gamma, out.accel);
+                        assert!(
+                            v > 0.0,
+                            "case {case}: obstacle {i} left out, row {v}: {out:?}"
+                        );
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        let stats = culled.cull_stats().expect("culling");
+        assert_eq!(stats.full_fallbacks, 0, "case {case}: {stats:?}");
+        culled_rows = culled_rows.max(stats.max_rows);
+    }
+    assert!(checked > 300_000, "only {checked} rows checked");
+    // The far lattice never entered: at most the 4 near obstacles did.
+    assert!(culled_rows <= 4, "{culled_rows} obstacle rows");
+}
+
+/// Beyond the capacity's envelope (heading and pitch rates of 50 rad/s, far above
+/// CAPACITY_RATE_RAD_S) on a dense map, D grows past the capacity's: the tick takes every
+/// obstacle's row (the full QP), counts it, and gives the full filter's answer.
+#[test]
+fn a_tick_that_finds_more_obstacles_than_the_capacity_solves_the_full_qp_and_counts_it() {
+    let obstacles: Vec<Obstacle> = (0..900)
+        .map(|i| Obstacle {
+            centre: [-45.0 + 3.0 * (i % 30) as f64, -45.0 + 3.0 * (i / 30) as f64],
+            radius_m: 0.3,
+        })
+        .collect();
+    let (mut culled, mut full) = (
+        joint_filter(&obstacles, true),
+        joint_filter(&obstacles, false),
+    );
+    let capacity = culled.cull_capacity().expect("culling");
+    assert!(capacity < obstacles.len(), "capacity {capacity}");
+    let (beta, v) = (0.3f64, 0.35);
+    let x = WallState {
+        y: 1.5,
+        z: 1.5,
+        y_dot: -beta.sin() * v,
+        z_dot: beta.cos() * v,
+        beta,
+        gamma: 0.5,
+        beta_dot: 50.0,
+        gamma_dot: -50.0,
+    };
+    let input = FilterInput {
+        state: &x,
+        nominal: (0.0, 0.0, 0.0),
+        brake_accel: -1.0,
+        dt: 0.001,
+    };
+    let (a, b) = (culled.filter(&input), full.filter(&input));
+    let stats = culled.cull_stats().expect("culling");
+    let p = crate::ControllerParams::paper_corrected();
+    let d_cap = capacity_radius(&p.filter, &p.model, &p.limits, 0.32);
+    assert!(
+        stats.max_radius_m > d_cap,
+        "{stats:?}, capacity's D {d_cap}"
+    );
+    assert_eq!(stats.full_fallbacks, 1, "{stats:?}");
+    assert_eq!(a, b, "the full QP is the same solver on the same rows");
+}
