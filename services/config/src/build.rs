@@ -133,6 +133,11 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
         });
     }
 
+    if let Some(name) = top.opt_str("obstacles_file")? {
+        let map = c.dir_of("obstacles_file").join(name);
+        obstacles.extend(crate::map::read(file, &map)?);
+    }
+
     let trajectory = trajectory(&c, root)?;
 
     let i = open(&c, root, &s::INITIAL, &[])?;

@@ -61,6 +61,16 @@ impl Origins {
         }
     }
 
+    /// The origins of one file on its own, `table` parsed from `text` (an obstacle map).
+    pub(crate) fn of_file(text: &str, table: &Table, file: &Path) -> Origins {
+        let mut o = Origins::default();
+        o.lines.insert(file.to_path_buf(), lines(text));
+        for (k, v) in table {
+            o.record(k, v, file);
+        }
+        o
+    }
+
     fn forget(&mut self, path: &str) {
         let dot = format!("{path}.");
         let bracket = format!("{path}[");
@@ -81,7 +91,7 @@ pub(crate) struct Merged {
 /// The keys a file keeps to itself.
 const OWN_KEYS: [&str; 2] = ["name", "extends"];
 
-fn parse(text: &str, file: &Path) -> Result<Table, ConfigError> {
+pub(crate) fn parse(text: &str, file: &Path) -> Result<Table, ConfigError> {
     text.parse::<Table>().map_err(|e| ConfigError::Parse {
         file: file.to_path_buf(),
         message: e.to_string().trim_end().replace('\n', " | "),

@@ -26,6 +26,7 @@ mod build;
 mod checks;
 mod explain;
 pub mod extends;
+pub mod map;
 pub mod mavlink;
 mod read;
 pub mod schema;
@@ -102,6 +103,17 @@ pub enum ConfigError {
         base: PathBuf,
         /// The I/O error.
         source: std::io::Error,
+    },
+    /// The obstacle map named by `obstacles_file` is missing, unreadable, too large, not a
+    /// regular file, or has a bad row (the reason names its line).
+    #[error("{file}: `obstacles_file` {map}: {reason}")]
+    Map {
+        /// The config that names the map.
+        file: PathBuf,
+        /// The map, resolved against the directory of the config that names it.
+        map: PathBuf,
+        /// What is wrong.
+        reason: String,
     },
     /// A chain of `extends` that comes back to a file already in it.
     #[error("{file}: `extends` cycle: {chain}")]

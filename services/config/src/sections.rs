@@ -32,12 +32,16 @@ const fn table(
 
 /// The keys outside any table.
 #[rustfmt::skip]
-pub const TOP: SectionSpec = table("", true, "The scenario's name and the file it extends.", &[
+pub const TOP: SectionSpec = table("", true, "The scenario's name, the file it extends, and an obstacle map.", &[
     k("name", T, "", D::Absent, R::Any,
       "The scenario's name in reports; none: the file's stem. Not inherited through `extends`."),
     k("extends", T, "", D::Absent, R::Syntax("a file path, relative to this file's directory"),
       "A base config: this file lists only what differs. Tables merge key by key, arrays \
        replace, a table whose `kind` differs replaces; chains work, cycles are errors."),
+    k("obstacles_file", T, "", D::Absent, R::Syntax("a file path, relative to the directory of the file that sets it"),
+      "More obstacles from a map: `.toml` with `[[obstacles]]` tables as inline, or `.csv` with the \
+       header `centre_y_m,centre_z_m,radius_m` and one obstacle a line (`#` comments); a regular \
+       file of at most 16 MiB. Added after the inline `[[obstacles]]`."),
 ]);
 
 /// `[model]`.
