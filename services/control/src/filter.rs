@@ -256,7 +256,7 @@ struct Culled {
     radius_m: f64,
     /// The most obstacles any disk of radius [`capacity_radius`] can hold on the map.
     capacity: usize,
-    /// Solvers with 0, 1, 2, 4, .. and `capacity` obstacle rows (ascending): a tick takes the
+    /// Solvers with 0, 1, 2, 4, .. and min(`capacity`, obstacles) rows (ascending): a tick takes the
     /// smallest that holds its obstacles and pads the rest with always-satisfied rows, so the
     /// cost follows the obstacles near the drone, not the densest part of the map.
     rungs: Vec<(usize, JointQp)>,
@@ -384,14 +384,17 @@ impl SafetyFilter {
             let d = capacity_radius(&params, &model, &limits, radius_m);
             let grid = ObstacleGrid::new(&inflated, 0.25 * d);
             let capacity = grid.max_within(d);
+            // The largest solver has all the obstacles' rows when the capacity allows: a tick
+            // that finds every obstacle then solves the full QP's very problem.
+            let top = capacity.min(inflated.len());
             let mut sizes = vec![0];
             let mut k = 1;
-            while k < capacity {
+            while k < top {
                 sizes.push(k);
                 k *= 2;
             }
-            if capacity > 0 {
-                sizes.push(capacity);
+            if top > 0 {
+                sizes.push(top);
             }
             let mut rungs = Vec::with_capacity(sizes.len());
             for n in sizes {
