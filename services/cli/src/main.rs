@@ -174,6 +174,10 @@ enum Command {
         /// Scenario for tick and e2e.
         #[arg(long, default_value = "configs/paper.toml")]
         config: PathBuf,
+        /// tick: the scenario whose obstacles beyond `--config`'s fill the rows of the joint
+        /// filter against obstacle count (1, 10, 100, 1000 culled; 1000 full).
+        #[arg(long, default_value = "configs/facade.toml")]
+        facade: PathBuf,
         /// ipc: do not pin sender and receiver to CPUs 1 and 0.
         #[arg(long)]
         no_pin: bool,
@@ -397,6 +401,7 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             sizes,
             seconds,
             config,
+            facade,
             no_pin,
         } => {
             let exe = std::env::current_exe().context("cannot find the gecko executable")?;
@@ -412,7 +417,11 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
                 reports.push(gecko_bench::ipc::report(&opts, samples));
             }
             if what == BenchWhat::Tick || all {
-                reports.push(gecko_bench::tick::run(&load(&config)?, n)?);
+                reports.push(gecko_bench::tick::run(
+                    &load(&config)?,
+                    Some(&load(&facade)?),
+                    n,
+                )?);
             }
             if what == BenchWhat::Loop || all {
                 reports.push(gecko_bench::rtloop::run(&exe, seconds.unwrap_or(60.0))?);
