@@ -445,6 +445,40 @@ impl SafetyFilter {
         })
     }
 
+    /// The nearest obstacle's h_obst at (y, z) [m^2] (true radii; +inf without obstacles): the
+    /// least over every obstacle. With the grid (joint, `joint_cull`) it searches disks of
+    /// doubling radius R until the least h found is at most R^2 - r_max^2, below which no
+    /// centre farther than R can come, so the cost follows the obstacles near (y, z).
+    pub fn nearest_h(&self, y: f64, z: f64) -> f64 {
+        let all = || {
+            self.obstacles
+                .iter()
+                .map(|o| o.h(y, z))
+                .fold(f64::INFINITY, f64::min)
+        };
+        let Some(c) = self.culled.as_ref() else {
+            return all();
+        };
+        let r_max = self
+            .obstacles
+            .iter()
+            .map(|o| o.radius_m)
+            .fold(0.0, f64::max);
+        let mut radius = c.grid.cell_m();
+        for _ in 0..64 {
+            let mut best = f64::INFINITY;
+            c.grid.for_each_within([y, z], radius, |i| {
+                best = best.min(self.obstacles[i].h(y, z));
+                true
+            });
+            if best <= radius * radius - r_max * r_max {
+                return best;
+            }
+            radius *= 2.0;
+        }
+        all()
+    }
+
     /// The culling's counters (joint with `joint_cull`), or `None`.
     pub fn cull_stats(&self) -> Option<CullStats> {
         self.culled.as_ref().map(|c| c.stats)

@@ -373,12 +373,7 @@ impl Controller {
             torque_nm[k] = tau[k].clamp(-lim.torque_max_nm[k], lim.torque_max_nm[k]);
             saturated |= (torque_nm[k] - tau[k]).abs() > tol;
         }
-        let h_obst = self
-            .filter
-            .obstacles()
-            .iter()
-            .map(|o| o.h(x.y, x.z))
-            .fold(f64::INFINITY, f64::min);
+        let h_obst = self.filter.nearest_h(x.y, x.z);
         Command {
             thrust_n,
             torque_nm,

@@ -385,3 +385,25 @@ fn a_tick_that_finds_more_obstacles_than_the_capacity_solves_the_full_qp_and_cou
     assert_eq!(stats.full_fallbacks, 1, "{stats:?}");
     assert_eq!(a, b, "the full QP is the same solver on the same rows");
 }
+
+/// The grid's nearest h_obst is the least over every obstacle, to the bit, anywhere on and off
+/// the map (the facade-like lattice and near obstacles of different radii).
+#[test]
+fn the_nearest_h_through_the_grid_is_the_least_over_every_obstacle() {
+    let mut r = Lcg(8);
+    let obstacles = near_and_far(&mut r, 300);
+    let (culled, full) = (
+        joint_filter(&obstacles, true),
+        joint_filter(&obstacles, false),
+    );
+    for _ in 0..5000 {
+        let (y, z) = (r.next(-80.0, 80.0), r.next(-40.0, 120.0));
+        let want = obstacles
+            .iter()
+            .map(|o| o.h(y, z))
+            .fold(f64::INFINITY, f64::min);
+        assert_eq!(culled.nearest_h(y, z), want, "at ({y}, {z})");
+        assert_eq!(full.nearest_h(y, z), want);
+    }
+    assert_eq!(joint_filter(&[], true).nearest_h(0.0, 0.0), f64::INFINITY);
+}
