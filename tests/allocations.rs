@@ -12,8 +12,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use gecko_bridge::{BridgeInputs, BridgeNode, BridgeOutputs};
+use gecko_control::filter::CullStats;
 use gecko_control::WallState;
-use gecko_control::{Controller, FilterMode};
+use gecko_control::{Controller, FilterMode, Obstacle};
 use gecko_mavlink::codec::{Decoder, Encoder};
 use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::messages;
@@ -63,7 +64,15 @@ static GLOBAL: Counting = Counting;
 /// Runs the paper's scenario by hand, counting allocations inside `step`s only.
 /// Returns (allocations in controller ticks, ticks that called Clarabel, allocations in plant steps).
 fn count(mode: FilterMode) -> (u64, u64, u64) {
-    let s = gecko_sim::with_filter(gecko_testkit::load("paper.toml"), mode);
+    count_in(gecko_sim::with_filter(
+        gecko_testkit::load("paper.toml"),
+        mode,
+    ))
+    .0
+}
+
+/// Like [`count`] for a given scenario; also returns the controller's culling counters.
+fn count_in(s: gecko_config::Scenario) -> ((u64, u64, u64), Option<CullStats>) {
     let mut controller = Controller::new(s.controller.clone()).unwrap_or_else(|e| panic!("{e}"));
     let mut plant = Plant::new(s.plant, s.initial);
     let dt = s.controller.dt_s;
@@ -87,7 +96,23 @@ fn count(mode: FilterMode) -> (u64, u64, u64) {
         solves += solved;
         assert!(!truth.detached);
     }
-    (in_ticks, solves, in_plant)
+    ((in_ticks, solves, in_plant), controller.cull_stats())
+}
+
+/// paper.toml with a lattice of 0.3 m obstacles 1.5 m apart on both sides of its path
+/// (|y| >= 2.5 m, z from -10 to 15 m, 119 more): dozens of them within the culling distance
+/// at every tick, so that the culled filter moves between its solver sizes as the drone climbs.
+fn walled_in() -> gecko_config::Scenario {
+    let mut s = gecko_testkit::load("paper.toml");
+    for i in 0..17 {
+        for y in [-2.5, -4.0, -5.5, -7.0, 2.5, 4.0, 5.5] {
+            s.controller.obstacles.push(Obstacle {
+                centre: [y, -10.0 + 1.5 * f64::from(i)],
+                radius_m: 0.3,
+            });
+        }
+    }
+    s
 }
 
 #[test]
@@ -110,6 +135,27 @@ fn joint_ticks_allocate_only_clarabels_one_per_solve() {
         "allocations in joint ticks beyond Clarabel's one per solve"
     );
     assert_eq!(plant, 0);
+}
+
+#[test]
+fn culled_joint_ticks_on_maps_of_many_obstacles_allocate_only_clarabels_one_per_solve() {
+    // The facade: 1000 obstacles, the windows never within reach; the walled-in path:
+    // obstacles within reach all the time, their number changing as the drone climbs.
+    for s in [gecko_testkit::load("facade.toml"), walled_in()] {
+        let n = s.controller.obstacles.len();
+        assert!(s.controller.filter.joint_cull);
+        let ((ticks, solves, plant), stats) = count_in(s);
+        let stats = stats.unwrap_or_else(|| panic!("{n} obstacles: not culling"));
+        assert!(solves > 1000, "{n} obstacles: {solves} solves");
+        assert_eq!(
+            ticks, solves,
+            "{n} obstacles: allocations beyond Clarabel's"
+        );
+        assert_eq!(plant, 0);
+        assert_eq!(stats.full_fallbacks, 0, "{n} obstacles: {stats:?}");
+        assert!(stats.max_rows < n, "{n} obstacles: {stats:?}");
+        eprintln!("{n} obstacles: {stats:?}");
+    }
 }
 
 #[test]
