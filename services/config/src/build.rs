@@ -112,6 +112,7 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
         joint_fast_path: j.bool("fast_path")?,
         joint_heading_fraction: j.f64("heading_fraction")?,
         joint_braking_reserve_m_s2: j.f64("braking_reserve_m_s2")?,
+        joint_cull: j.bool("cull_obstacles")?,
     };
 
     let l = open(&c, root, &s::LIMITS, &[])?;
@@ -131,6 +132,11 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
             centre: o.f64s("centre_m")?,
             radius_m: o.f64("radius_m")?,
         });
+    }
+
+    if let Some(name) = top.opt_str("obstacles_file")? {
+        let map = c.dir_of("obstacles_file").join(name);
+        obstacles.extend(crate::map::read(file, &map)?);
     }
 
     let trajectory = trajectory(&c, root)?;

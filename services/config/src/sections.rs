@@ -32,12 +32,16 @@ const fn table(
 
 /// The keys outside any table.
 #[rustfmt::skip]
-pub const TOP: SectionSpec = table("", true, "The scenario's name and the file it extends.", &[
+pub const TOP: SectionSpec = table("", true, "The scenario's name, the file it extends, and an obstacle map.", &[
     k("name", T, "", D::Absent, R::Any,
       "The scenario's name in reports; none: the file's stem. Not inherited through `extends`."),
     k("extends", T, "", D::Absent, R::Syntax("a file path, relative to this file's directory"),
       "A base config: this file lists only what differs. Tables merge key by key, arrays \
        replace, a table whose `kind` differs replaces; chains work, cycles are errors."),
+    k("obstacles_file", T, "", D::Absent, R::Syntax("a file path, relative to the directory of the file that sets it"),
+      "More obstacles from a map: `.toml` with `[[obstacles]]` tables as inline, or `.csv` with the \
+       header `centre_y_m,centre_z_m,radius_m` and one obstacle a line (`#` comments); a regular \
+       file of at most 16 MiB. Added after the inline `[[obstacles]]`."),
 ]);
 
 /// `[model]`.
@@ -110,6 +114,9 @@ pub const JOINT: SectionSpec = table("filter.joint", false, "The joint filter's 
     k("slack_linear_weight", F, "", D::Float(1e6), R::NonNegative, "Linear (exact) penalty of each row's slack: no slack while the barriers can hold."),
     k("max_iter", I, "", D::Int(50), R::IntsFrom(1), "The QP solver's iteration limit."),
     k("fast_path", B, "", D::Bool(true), R::Any, "Answer from the active-set fast path when it passes the KKT check, Clarabel otherwise (false: Clarabel on every solving tick)."),
+    k("cull_obstacles", B, "", D::Bool(true), R::Any,
+      "Only the obstacles that can bind this tick enter the QP, found through a grid (exact: the \
+       QP's solution is unchanged; docs/joint-filter.md); false: every obstacle, every tick."),
 ]);
 
 /// `[limits]`.
