@@ -513,7 +513,10 @@ impl SafetyFilter {
     /// Joint: how the QP's ticks were answered so far (fast path, Clarabel, and why), over
     /// every solver (the culled sizes and the full one).
     pub fn joint_stats(&self) -> Option<JointStats> {
-        let culled = self.culled.iter().flat_map(|c| c.rungs.iter().map(|(_, q)| q));
+        let culled = self
+            .culled
+            .iter()
+            .flat_map(|c| c.rungs.iter().map(|(_, q)| q));
         let mut all = culled.chain(self.qp.iter()).map(JointQp::stats).peekable();
         all.peek()?;
         Some(all.fold(JointStats::default(), |mut sum, s| {
