@@ -57,6 +57,7 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
     let w = open(&c, root, &s::WALL, &[])?;
     let mu_static = w.f64("mu_static")?;
     let mu_kinetic = w.f64("mu_kinetic")?;
+    let wall_area_m: [f64; 4] = w.f64s("area_m")?;
 
     let r = open(&c, root, &s::CONTROLLER, &[])?;
     let gains = TrackingGains {
@@ -152,6 +153,22 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
         ..PlantState::default()
     };
 
+    let [y_min, y_max, z_min, z_max] = wall_area_m;
+    if !(y_min < y_max && z_min < z_max) {
+        return Err(c.fail(
+            "wall.area_m",
+            format!("{wall_area_m:?}"),
+            "needs y_min < y_max and z_min < z_max",
+        ));
+    }
+    if !((y_min..=y_max).contains(&y) && (z_min..=z_max).contains(&z)) {
+        return Err(c.fail(
+            "initial.position_m",
+            format!("[{y}, {z}]"),
+            "outside wall.area_m: the controller would refuse every state",
+        ));
+    }
+
     let sim = open(&c, root, &s::SIM, &[])?;
     let dt_s = 1.0 / rate_hz;
     let name = match top.opt_str("name")? {
@@ -191,6 +208,7 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
             max_rate_rad_s: sim.f64("max_rate_rad_s")?,
             max_distance_m: sim.f64("max_distance_m")?,
         },
+        wall_area_m,
         warnings,
         realtime: realtime(&open(&c, root, &s::REALTIME, &[])?)?,
         mavlink: match sub_table(&c, root, "", mavlink::MAVLINK.name)? {

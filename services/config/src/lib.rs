@@ -166,6 +166,8 @@ pub struct Scenario {
     pub goal_tolerance_m: f64,
     /// Divergence detection.
     pub divergence: DivergenceLimits,
+    /// The wall's working area \[y_min, y_max, z_min, z_max\] \[m\] (`wall.area_m`).
+    pub wall_area_m: [f64; 4],
     /// Things that are allowed but wrong (e.g. barrier gains that are not Hurwitz).
     pub warnings: Vec<String>,
     /// Real-time settings of the processes.

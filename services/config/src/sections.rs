@@ -12,6 +12,7 @@ const B: Kind = Kind::Bool;
 const T: Kind = Kind::Text;
 const F2: Kind = Kind::Floats(2);
 const F3: Kind = Kind::Floats(3);
+const F4: Kind = Kind::Floats(4);
 
 /// A section that is one plain table.
 const fn table(
@@ -59,6 +60,9 @@ pub const WALL: SectionSpec = table("wall", true, "The wall's friction (the plan
     k("mu_static", F, "", D::Required, R::Positive, "mu, static friction of the wheels on the wall."),
     k("mu_kinetic", F, "", D::Required, R::NonNegative,
       "Kinetic friction once sliding; at most `wall.mu_static`."),
+    k("area_m", F4, "m", D::Floats(&[-100.0, 100.0, -100.0, 100.0]), R::Any,
+      "The wall's working area [y_min, y_max, z_min, z_max]: the controller refuses a state \
+       outside it (and the start must be inside)."),
 ]);
 
 /// `[controller]`.

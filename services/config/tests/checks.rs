@@ -228,3 +228,25 @@ fn a_link_with_neither_a_key_nor_insecure_unsigned_is_refused() {
     accepted(true, &[(key, "insecure_unsigned = true")]);
     accepted(true, &[]);
 }
+
+#[test]
+fn a_working_area_that_is_empty_or_leaves_out_the_start_is_refused() {
+    let wall = "mu_kinetic = 0.4";
+    accepted(
+        false,
+        &[(wall, "mu_kinetic = 0.4\narea_m = [-5.0, 5.0, -1.0, 20.0]")],
+    );
+    refused(
+        false,
+        &[(wall, "mu_kinetic = 0.4\narea_m = [5.0, -5.0, -1.0, 20.0]")],
+        "wall.area_m",
+        "y_min < y_max",
+    );
+    // The paper's start is (0, 0).
+    refused(
+        false,
+        &[(wall, "mu_kinetic = 0.4\narea_m = [1.0, 5.0, -1.0, 20.0]")],
+        "initial.position_m",
+        "outside wall.area_m",
+    );
+}

@@ -26,7 +26,7 @@ pub struct Counters {
     /// Input states rejected (all reasons, and the inbox's overflow).
     pub rejected: u64,
     /// Input states rejected, by reason ([`StateRejection::ALL`]'s order).
-    pub rejected_by: [u64; 8],
+    pub rejected_by: [u64; 9],
     /// Ticks whose joint-QP answer was rejected and replaced by the paper cascade, braking.
     pub solver_fallbacks: u64,
     /// Restarts of the control law (state time went back, or a new state publisher).
@@ -51,6 +51,8 @@ pub struct StateLimits {
     pub max_step_s: f64,
     /// A sample time more than this ahead of the receiver's clock is refused \[ns\].
     pub max_future_ns: u64,
+    /// The wall's working area \[y_min, y_max, z_min, z_max\] \[m\].
+    pub area_m: [f64; 4],
 }
 
 /// Slack of the innovation gates, for rounding on the link (MAVLink carries f32) \[m\], \[rad\].
@@ -76,11 +78,13 @@ pub enum StateRejection {
     PositionJumped,
     /// Its heading turned further than the rate limit allows in the time between.
     HeadingJumped,
+    /// Its position is outside the wall's working area (`wall.area_m`).
+    OutsideArea,
 }
 
 impl StateRejection {
     /// Every reason, in the order of [`Counters::rejected_by`].
-    pub const ALL: [StateRejection; 8] = [
+    pub const ALL: [StateRejection; 9] = [
         StateRejection::NotFinite,
         StateRejection::NotPhysical,
         StateRejection::StampedInTheFuture,
@@ -89,6 +93,7 @@ impl StateRejection {
         StateRejection::TimeJumped,
         StateRejection::PositionJumped,
         StateRejection::HeadingJumped,
+        StateRejection::OutsideArea,
     ];
 
     /// For logs.
@@ -102,11 +107,13 @@ impl StateRejection {
             StateRejection::TimeJumped => "time jumped",
             StateRejection::PositionJumped => "position jumped",
             StateRejection::HeadingJumped => "heading jumped",
+            StateRejection::OutsideArea => "outside the wall's working area",
         }
     }
 }
 
-/// Checks a state sample from outside: finite, physical, not stamped in the future, and,
+/// Checks a state sample from outside: finite, physical, inside the wall's working area, not
+/// stamped in the future, and,
 /// against `prev` (the last accepted sample of the same publisher), a state that could
 /// follow it: seq increasing, sample time going forward no faster than its seqs allow,
 /// position and heading within what the speed and rate limits allow in that time. A sample
@@ -137,6 +144,10 @@ pub fn validate_state(
         || s.y_dot.hypot(s.z_dot) > limits.max_speed_m_s
     {
         return Err(StateRejection::NotPhysical);
+    }
+    let [y_min, y_max, z_min, z_max] = limits.area_m;
+    if !((y_min..=y_max).contains(&s.y) && (z_min..=z_max).contains(&s.z)) {
+        return Err(StateRejection::OutsideArea);
     }
     if s.stamp_ns > now_ns.saturating_add(limits.max_future_ns) {
         return Err(StateRejection::StampedInTheFuture);
@@ -235,6 +246,7 @@ impl ControllerNode {
                 max_rate_rad_s: scenario.divergence.max_rate_rad_s,
                 max_step_s: scenario.realtime.stale_state_ns as f64 * 1e-9,
                 max_future_ns: 1_000_000,
+                area_m: scenario.wall_area_m,
             },
             c: Counters::default(),
             latest: None,

@@ -8,6 +8,7 @@ const LIMITS: StateLimits = StateLimits {
     max_rate_rad_s: 10.0,
     max_step_s: 0.005,
     max_future_ns: 1_000_000,
+    area_m: [-10.0, 10.0, -5.0, 30.0],
 };
 const NOW: u64 = 10_000_000_000;
 
@@ -267,8 +268,13 @@ fn a_state_that_could_not_follow_the_last_one_is_rejected() {
     );
     assert_eq!(
         next(0.001, &|s| s.y = 1e6),
-        Err(StateRejection::PositionJumped)
+        Err(StateRejection::OutsideArea)
     );
+    // The area alone, without a previous state: its edges are inside.
+    let at = |y: f64, z: f64| validate_state(&StateSample { y, z, ..prev }, None, &LIMITS, NOW);
+    assert!(at(-10.0, 30.0).is_ok());
+    assert_eq!(at(10.01, 0.0), Err(StateRejection::OutsideArea));
+    assert_eq!(at(0.0, -5.01), Err(StateRejection::OutsideArea));
     // Heading: 10 rad/s for 1 ms, plus slack; across +-pi it is the short way round.
     assert!(next(0.001, &|s| s.beta += 0.0199).is_ok());
     assert_eq!(
