@@ -80,9 +80,15 @@ fn every_benchmark_runs_with_a_tiny_n() {
         ("plan, 100 obstacles", 100.0),
         ("plan, facade (1000 obstacles)", 1000.0),
     ] {
+        // A loaded machine (CI builds beside it) marks the rows "(disturbed)" and keeps them
+        // (gecko_bench::DISTURBED_SUFFIX).
         let r = rows
             .iter()
-            .find(|r| r["name"] == name)
+            .find(|r| {
+                r["name"]
+                    .as_str()
+                    .is_some_and(|n| n.strip_suffix(" (disturbed)").unwrap_or(n) == name)
+            })
             .unwrap_or_else(|| panic!("plan.json has no {name}"));
         let extra = |key: &str| {
             r["extra"]
