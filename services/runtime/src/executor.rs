@@ -242,7 +242,10 @@ fn run_loop<N: Node, P: Ports<N>>(
                 std::thread::sleep(Duration::from_secs(3600));
             }
         }
-        ports.read(started, inputs)?;
+        // A triggered update's inputs were read just now, to see the trigger.
+        if !triggered {
+            ports.read(started, inputs)?;
+        }
         // The tick's time is taken after the read, so that no input is stamped after it: a
         // process descheduled between a clock read and a port read would otherwise see a
         // fresh sample as stamped in the future.
