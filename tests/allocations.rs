@@ -15,7 +15,7 @@ use std::cell::Cell;
 use gecko_bridge::{BridgeInputs, BridgeNode, BridgeOutputs};
 use gecko_control::filter::CullStats;
 use gecko_control::WallState;
-use gecko_control::{Controller, FilterMode, Obstacle};
+use gecko_control::{Controller, FilterMode};
 use gecko_mavlink::codec::{Decoder, Encoder};
 use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::messages;
@@ -123,22 +123,6 @@ fn count_in(s: gecko_config::Scenario) -> (Counted, Option<CullStats>) {
     (c, controller.cull_stats())
 }
 
-/// paper.toml with a lattice of 0.3 m obstacles 1.5 m apart on both sides of its path
-/// (|y| >= 2.5 m, z from -10 to 15 m, 119 more): dozens of them within the culling distance
-/// at every tick, so that the culled filter moves between its solver sizes as the drone climbs.
-fn walled_in() -> gecko_config::Scenario {
-    let mut s = gecko_testkit::load("paper.toml");
-    for i in 0..17 {
-        for y in [-2.5, -4.0, -5.5, -7.0, 2.5, 4.0, 5.5] {
-            s.controller.obstacles.push(Obstacle {
-                centre: [y, -10.0 + 1.5 * f64::from(i)],
-                radius_m: 0.3,
-            });
-        }
-    }
-    s
-}
-
 #[test]
 fn paper_and_none_ticks_and_plant_steps_allocate_nothing() {
     for mode in [FilterMode::None, FilterMode::Paper] {
@@ -174,7 +158,10 @@ fn joint_ticks_with_the_fast_path_off_allocate_only_clarabels_one_per_solve() {
 fn culled_joint_ticks_on_maps_of_many_obstacles_allocate_only_clarabels_one_per_solve() {
     // The facade: 1000 obstacles, the windows never within reach; the walled-in path:
     // obstacles within reach all the time, their number changing as the drone climbs.
-    for s in [gecko_testkit::load("facade.toml"), walled_in()] {
+    for s in [
+        gecko_testkit::load("facade.toml"),
+        gecko_testkit::walled_in(),
+    ] {
         let n = s.controller.obstacles.len();
         assert!(s.controller.filter.joint_cull);
         let (c, stats) = count_in(s);

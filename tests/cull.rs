@@ -5,7 +5,7 @@
 use gecko_config::Scenario;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use gecko_control::{Command, FilterMode, FilterStatus, Obstacle};
+use gecko_control::{Command, FilterMode, FilterStatus};
 use gecko_planner::pilot::PlanWait;
 use gecko_planner::Pilot;
 use gecko_sim::{SimRun, TraceRow};
@@ -148,25 +148,8 @@ fn the_culled_filter_gives_the_full_filters_commands_on_20_sweep_scenarios() {
     assert!(cut <= 2, "{cut} comparisons cut short by a solver fallback");
 }
 
-/// paper.toml with a lattice of 0.3 m obstacles 1.5 m apart on both sides of its path
-/// (|y| >= 2.5 m, z from -10 to 15 m, 119 more): dozens within the culling distance at every
-/// tick, their number changing as the drone climbs.
-fn walled_in() -> Scenario {
-    let mut s = gecko_testkit::load("paper.toml");
-    s.name = "walled-in".into();
-    for i in 0..17 {
-        for y in [-2.5, -4.0, -5.5, -7.0, 2.5, 4.0, 5.5] {
-            s.controller.obstacles.push(Obstacle {
-                centre: [y, -10.0 + 1.5 * f64::from(i)],
-                radius_m: 0.3,
-            });
-        }
-    }
-    s
-}
-
 #[test]
 fn the_culled_filter_gives_the_full_filters_commands_between_walls_of_obstacles() {
-    let (gap, _) = compare(&walled_in());
+    let (gap, _) = compare(&gecko_testkit::walled_in());
     assert!(gap <= COMMAND_TOL, "gap {gap:e}");
 }

@@ -40,6 +40,24 @@ pub fn load(name: &str) -> Scenario {
     Scenario::from_file(config_path(name)).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// paper.toml with a lattice of 0.3 m obstacles 1.5 m apart on both sides of its path
+/// (|y| >= 2.5 m, z from -10 to 15 m, 119 more): dozens of them within the culling distance
+/// at every tick, so that the culled joint filter moves between its solver sizes as the drone
+/// climbs.
+pub fn walled_in() -> Scenario {
+    let mut s = load("paper.toml");
+    s.name = "walled-in".into();
+    for i in 0..17 {
+        for y in [-2.5, -4.0, -5.5, -7.0, 2.5, 4.0, 5.5] {
+            s.controller.obstacles.push(gecko_control::Obstacle {
+                centre: [y, -10.0 + 1.5 * f64::from(i)],
+                radius_m: 0.3,
+            });
+        }
+    }
+    s
+}
+
 /// Runs a shipped config in one process with the given filter.
 pub fn run(name: &str, mode: FilterMode) -> gecko_sim::SimRun {
     let s = gecko_sim::with_filter(load(name), mode);
