@@ -5,7 +5,8 @@
 //! * [`signing_state`]: the signing timestamps kept across restarts;
 //! * [`frames`]: the wall frame and body axes against NED and FRD;
 //! * [`messages`]: gecko's values as MAVLink messages and back;
-//! * [`peer`]: whose frames a link end believes (the configured peer, at its address).
+//! * [`peer`]: whose frames a link end believes (the configured peer, at its address);
+//! * [`px4`]: PX4's flight modes in HEARTBEAT and MAV_CMD_DO_SET_MODE.
 //!
 //! Both ends of gecko's link use it: the bridge (gecko-bridge) and the simulated autopilot
 //! of HIL runs (gecko-sim-autopilot). It has no iceoryx2 and no process loop.
@@ -14,6 +15,7 @@ pub mod codec;
 pub mod frames;
 pub mod messages;
 pub mod peer;
+pub mod px4;
 pub mod setup;
 pub mod signing_state;
 pub mod transport;
