@@ -10,8 +10,10 @@ use gecko_mavlink::codec::Frame;
 use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::mavlink_params;
 use gecko_mavlink::messages::{self, Normalised};
+use gecko_msgs::plausible::StateLimits;
 use gecko_msgs::{
-    link_state, node_kind, run_state, CommandSample, HealthSample, LinkSample, StateSample,
+    link_state, node_kind, plausible, run_state, CommandSample, HealthSample, LinkSample,
+    StateSample,
 };
 use gecko_runtime::executor::{Inbox, Node, Step, Tick};
 use gecko_runtime::ratelimit::RateLimit;
@@ -281,6 +283,14 @@ pub struct BridgeNode {
     clock_offset_ms: i64,
     /// One "state refused" line a second under a flood.
     refused_log: RateLimit,
+    /// What a state must respect to be published ([`plausible::check`]).
+    state_limits: StateLimits,
+    /// The last state that passed the gate, with the count of complete pairs as its seq
+    /// (so that a run of refused pairs widens the gate as time goes on).
+    last_plausible: Option<StateSample>,
+    pairs: u64,
+    /// One "state implausible" line a second under a flood.
+    implausible_log: RateLimit,
     /// When the next "running unsigned" warning is due (unsigned links only).
     next_unsigned_warning_ns: Option<u64>,
     unsigned_warnings: u64,
@@ -324,6 +334,17 @@ impl BridgeNode {
             last_boot: None,
             clock_offset_ms: 0,
             refused_log: RateLimit::per_second(),
+            state_limits: StateLimits {
+                max_speed_m_s: scenario.divergence.max_speed_m_s,
+                max_rate_rad_s: scenario.divergence.max_rate_rad_s,
+                max_step_s: scenario.realtime.stale_state_ns as f64 * 1e-9,
+                // Our own receive time stamps the sample: it cannot be ahead of us.
+                max_future_ns: 0,
+                area_m: scenario.wall_area_m,
+            },
+            last_plausible: None,
+            pairs: 0,
+            implausible_log: RateLimit::per_second(),
             // Due at the first update: the warning comes at start.
             next_unsigned_warning_ns: m.insecure_unsigned.then_some(0),
             unsigned_warnings: 0,
@@ -475,7 +496,6 @@ impl BridgeNode {
             }
             return;
         };
-        self.newest_state = Some(x);
         let boot_ms = u64::from(att.time_boot_ms);
         if let Some((last_ms, last_ns)) = self.last_boot {
             // The autopilot's clock should advance as ours does; one that goes back or leaps
@@ -499,14 +519,9 @@ impl BridgeNode {
             }
         }
         self.last_boot = Some((boot_ms, now));
-        if self.ls.link != link_state::UP {
-            // Link lost (or not up yet): the controller must not act on this state.
-            return;
-        }
-        self.state_seq += 1;
-        self.seq_ring[(self.state_seq % SEQ_RING as u64) as usize] = att.time_boot_ms;
-        out.states.push(StateSample {
-            seq: self.state_seq,
+        self.pairs += 1;
+        let candidate = StateSample {
+            seq: self.pairs,
             stamp_ns: now,
             sim_time_s: (boot_ms as i64 + self.clock_offset_ms) as f64 * 1e-3,
             y: x.y,
@@ -517,6 +532,38 @@ impl BridgeNode {
             gamma: x.gamma,
             beta_dot: x.beta_dot,
             gamma_dot: x.gamma_dot,
+        };
+        // The innovation gate: a state that could not follow the last believed one is not
+        // published (the controller's state goes stale and its failsafe holds).
+        if let Err(why) = plausible::check(
+            &candidate,
+            self.last_plausible.as_ref(),
+            &self.state_limits,
+            now,
+        ) {
+            self.ls.implausible_by[why as usize] += 1;
+            if let Some(more) = self.implausible_log.allow(now) {
+                tracing::warn!(
+                    time_boot_ms = att.time_boot_ms,
+                    why = why.name(),
+                    more_since_last_line = more,
+                    total = self.ls.implausible_by.iter().sum::<u64>(),
+                    "autopilot state refused: it could not follow the last believed one"
+                );
+            }
+            return;
+        }
+        self.last_plausible = Some(candidate);
+        self.newest_state = Some(x);
+        if self.ls.link != link_state::UP {
+            // Link lost (or not up yet): the controller must not act on this state.
+            return;
+        }
+        self.state_seq += 1;
+        self.seq_ring[(self.state_seq % SEQ_RING as u64) as usize] = att.time_boot_ms;
+        out.states.push(StateSample {
+            seq: self.state_seq,
+            ..candidate
         });
         self.ls.states_published += 1;
         self.state_published_ns = now;

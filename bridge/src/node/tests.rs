@@ -64,8 +64,13 @@ fn wall_state(k: u32) -> WallState {
 
 /// The autopilot's #31 and #32 of its sample at `time_boot_ms`.
 fn pair(time_boot_ms: u32) -> [Frame; 2] {
+    pair_of(time_boot_ms, time_boot_ms)
+}
+
+/// The autopilot's #31 and #32 of the state of its `k`th millisecond, stamped `time_boot_ms`.
+fn pair_of(time_boot_ms: u32, k: u32) -> [Frame; 2] {
     let frame = WallFrame::new(90f64.to_radians());
-    let (att, pos) = messages::state_messages(&frame, &wall_state(time_boot_ms), time_boot_ms);
+    let (att, pos) = messages::state_messages(&frame, &wall_state(k), time_boot_ms);
     [autopilot(att), autopilot(pos)]
 }
 
@@ -224,18 +229,18 @@ fn before_any_state_a_stale_command_sends_nothing_and_is_no_event() {
 fn a_forwarded_command_carries_the_autopilot_time_of_the_state_it_answers() {
     let mut n = node();
     link_up(&mut n);
-    let [att, pos] = pair(234);
-    step(&mut n, T0 + POLL, &[], &[att, pos]); // state seq 2
-    let out = step(&mut n, T0 + MS, &[command(T0 + MS, 2)], &[]);
+    let [att, pos] = pair(4);
+    step(&mut n, T0 + 4 * MS, &[], &[att, pos]); // state seq 2
+    let out = step(&mut n, T0 + 5 * MS, &[command(T0 + 5 * MS, 2)], &[]);
     let Some(c) = out.command else {
         panic!("no command")
     };
     assert!(!c.hold);
-    assert_eq!(c.time_usec, 234_000);
+    assert_eq!(c.time_usec, 4_000);
     let expected = messages::normalise(9.0, [0.01, -0.02, 0.03], &scenario().controller.limits);
     assert_eq!(Some(c.controls), expected);
     // A command for a state the bridge never published (or too old to know) carries 0.
-    let out = step(&mut n, T0 + 2 * MS, &[command(T0 + 2 * MS, 0)], &[]);
+    let out = step(&mut n, T0 + 6 * MS, &[command(T0 + 6 * MS, 0)], &[]);
     assert_eq!(out.command.map(|c| c.time_usec), Some(0));
 }
 
@@ -664,16 +669,21 @@ fn an_autopilot_reboot_is_a_link_event_and_the_states_time_goes_on_from_where_it
     assert_eq!((ls.link, ls.autopilot_clock_jumps), (link_state::LOST, 1));
     // Its next heartbeat brings the link up; the state's time continues at 101 ms + 1 ms,
     // not at the autopilot's 6 ms, so the controller's trajectory clock does not restart.
+    // (The drone is where it was: the state goes on from the 100th millisecond's.)
     let out = step(
         &mut n,
         T0 + 102 * MS,
         &[],
-        &[heartbeat(), pair(6)[0].clone(), pair(6)[1].clone()],
+        &[
+            heartbeat(),
+            pair_of(6, 102)[0].clone(),
+            pair_of(6, 102)[1].clone(),
+        ],
     );
     assert_eq!(out.states.len(), 1);
     assert!((out.states.as_slice()[0].sim_time_s - 0.102).abs() < 1e-9);
     // A leap ahead by a minute is one too.
-    step(&mut n, T0 + 103 * MS, &[], &pair(60_007));
+    step(&mut n, T0 + 103 * MS, &[], &pair_of(60_007, 103));
     assert_eq!(n.link_sample().autopilot_clock_jumps, 2);
     // A normal advance is not.
     let out = step(
@@ -682,8 +692,8 @@ fn an_autopilot_reboot_is_a_link_event_and_the_states_time_goes_on_from_where_it
         &[],
         &[
             heartbeat(),
-            pair(60_008)[0].clone(),
-            pair(60_008)[1].clone(),
+            pair_of(60_008, 104)[0].clone(),
+            pair_of(60_008, 104)[1].clone(),
         ],
     );
     assert!((out.states.as_slice()[0].sim_time_s - 0.104).abs() < 1e-9);
@@ -747,4 +757,44 @@ fn a_signed_bridge_never_warns_about_signing() {
         );
     }
     assert_eq!(n.unsigned_warnings(), 0);
+}
+
+#[test]
+fn a_state_that_could_not_follow_the_last_believed_one_is_not_published_and_is_counted() {
+    let mut n = node();
+    link_up(&mut n);
+    let implausible = |n: &BridgeNode, why: plausible::StateRejection| {
+        n.link_sample().implausible_by[why as usize]
+    };
+    // The drone 0.5 m along the wall 1 ms after it was at y = 0: refused, not published.
+    let frame = WallFrame::new(90f64.to_radians());
+    let mut far = wall_state(1);
+    far.y += 0.5;
+    let (att, pos) = messages::state_messages(&frame, &far, 1);
+    let out = step(&mut n, T0 + MS, &[], &[autopilot(att), autopilot(pos)]);
+    assert!(out.states.is_empty());
+    assert_eq!(
+        implausible(&n, plausible::StateRejection::PositionJumped),
+        1
+    );
+    // Outside the wall's working area, whatever came before.
+    let mut outside = wall_state(2);
+    outside.z = 1e6;
+    let (att, pos) = messages::state_messages(&frame, &outside, 2);
+    let out = step(&mut n, T0 + 2 * MS, &[], &[autopilot(att), autopilot(pos)]);
+    assert!(out.states.is_empty());
+    assert_eq!(implausible(&n, plausible::StateRejection::OutsideArea), 1);
+    // The true state goes on being published, against the last believed one.
+    let out = step(&mut n, T0 + 3 * MS, &[], &pair(3));
+    assert_eq!(out.states.len(), 1);
+    assert_eq!(out.states.as_slice()[0].seq, 2, "refused pairs take no seq");
+    // Its clock 0.5 s ahead of ours 1 ms later (under the 1 s leap of a reboot).
+    let out = step(&mut n, T0 + 4 * MS, &[], &pair_of(500, 4));
+    assert!(out.states.is_empty());
+    assert_eq!(implausible(&n, plausible::StateRejection::TimeJumped), 1);
+    // After 1.4 s of silence, its clock may have moved on by as much.
+    let out = step(&mut n, T0 + 1_404 * MS, &[], &pair_of(1_404, 4));
+    assert_eq!(out.states.len(), 1);
+    assert_eq!(n.link_sample().implausible_by.iter().sum::<u64>(), 3);
+    assert_eq!(n.link_sample().autopilot_clock_jumps, 0);
 }

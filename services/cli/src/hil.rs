@@ -431,6 +431,10 @@ fn write(
             "peer_refused": last_link.peer_refused,
             "peer_address_changes": last_link.peer_address_changes,
             "autopilot_clock_jumps": last_link.autopilot_clock_jumps,
+            "implausible": gecko_msgs::plausible::StateRejection::ALL
+                .iter()
+                .map(|r| (r.key().to_string(), json!(last_link.implausible_by[*r as usize])))
+                .collect::<serde_json::Map<_, _>>(),
         },
         "autopilot": {
             "frames_ok": report["frames_ok"],

@@ -26,7 +26,7 @@ pub struct Counters {
     /// Input states rejected (all reasons, and the inbox's overflow).
     pub rejected: u64,
     /// Input states rejected, by reason ([`StateRejection::ALL`]'s order).
-    pub rejected_by: [u64; 9],
+    pub rejected_by: [u64; StateRejection::COUNT],
     /// Ticks whose joint-QP answer was rejected and replaced by the paper cascade, braking.
     pub solver_fallbacks: u64,
     /// Restarts of the control law (state time went back, or a new state publisher).
@@ -39,94 +39,17 @@ pub struct Counters {
     pub worst_input_age_ns: u64,
 }
 
-/// Limits a state sample must respect to be used.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StateLimits {
-    /// |p'| above this is not physical, and the position cannot move faster [m/s].
-    pub max_speed_m_s: f64,
-    /// The heading cannot turn faster than this [rad/s].
-    pub max_rate_rad_s: f64,
-    /// The sample time may advance by at most this per seq step \[s\] (the stale-state
-    /// limit: a link that delivers states further apart is stale anyway).
-    pub max_step_s: f64,
-    /// A sample time more than this ahead of the receiver's clock is refused \[ns\].
-    pub max_future_ns: u64,
-    /// The wall's working area \[y_min, y_max, z_min, z_max\] \[m\].
-    pub area_m: [f64; 4],
-}
+pub use gecko_msgs::plausible::{StateLimits, StateRejection};
 
-/// Slack of the innovation gates, for rounding on the link (MAVLink carries f32) \[m\], \[rad\].
-const GATE_SLACK: f64 = 0.01;
-
-/// Why a state sample was refused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StateRejection {
-    /// A value is NaN or infinite.
-    NotFinite,
-    /// A heading, pitch or speed no drone on a wall has.
-    NotPhysical,
-    /// Stamped later than the receiver's clock allows.
-    StampedInTheFuture,
-    /// Its seq is not above the last accepted one of its publisher.
-    SeqNotIncreasing,
-    /// Its sample time is before the last accepted one (and not a new pass from 0).
-    TimeWentBack,
-    /// Its sample time is further ahead than the seqs between allow.
-    TimeJumped,
-    /// Its position is further from the last accepted one than the speed limit allows in
-    /// the time between (an innovation gate).
-    PositionJumped,
-    /// Its heading turned further than the rate limit allows in the time between.
-    HeadingJumped,
-    /// Its position is outside the wall's working area (`wall.area_m`).
-    OutsideArea,
-}
-
-impl StateRejection {
-    /// Every reason, in the order of [`Counters::rejected_by`].
-    pub const ALL: [StateRejection; 9] = [
-        StateRejection::NotFinite,
-        StateRejection::NotPhysical,
-        StateRejection::StampedInTheFuture,
-        StateRejection::SeqNotIncreasing,
-        StateRejection::TimeWentBack,
-        StateRejection::TimeJumped,
-        StateRejection::PositionJumped,
-        StateRejection::HeadingJumped,
-        StateRejection::OutsideArea,
-    ];
-
-    /// For logs.
-    pub fn name(self) -> &'static str {
-        match self {
-            StateRejection::NotFinite => "not finite",
-            StateRejection::NotPhysical => "not physical",
-            StateRejection::StampedInTheFuture => "stamped in the future",
-            StateRejection::SeqNotIncreasing => "seq not increasing",
-            StateRejection::TimeWentBack => "time went back",
-            StateRejection::TimeJumped => "time jumped",
-            StateRejection::PositionJumped => "position jumped",
-            StateRejection::HeadingJumped => "heading jumped",
-            StateRejection::OutsideArea => "outside the wall's working area",
-        }
-    }
-}
-
-/// Checks a state sample from outside: finite, physical, inside the wall's working area, not
-/// stamped in the future, and,
-/// against `prev` (the last accepted sample of the same publisher), a state that could
-/// follow it: seq increasing, sample time going forward no faster than its seqs allow,
-/// position and heading within what the speed and rate limits allow in that time. A sample
-/// time back at exactly 0 is a new pass through the scenario (a looping plant) and is
-/// accepted; the caller restarts the law. (A stamp far in the past is caught by the
-/// staleness watchdog.)
+/// [`gecko_msgs::plausible::check`], and the state it carries.
 pub fn validate_state(
     s: &StateSample,
     prev: Option<&StateSample>,
     limits: &StateLimits,
     now_ns: u64,
 ) -> Result<WallState, StateRejection> {
-    let x = WallState {
+    gecko_msgs::plausible::check(s, prev, limits, now_ns)?;
+    Ok(WallState {
         y: s.y,
         z: s.z,
         y_dot: s.y_dot,
@@ -135,49 +58,7 @@ pub fn validate_state(
         gamma: s.gamma,
         beta_dot: s.beta_dot,
         gamma_dot: s.gamma_dot,
-    };
-    if !x.is_finite() || !s.sim_time_s.is_finite() {
-        return Err(StateRejection::NotFinite);
-    }
-    if s.beta.abs() > std::f64::consts::PI
-        || s.gamma.abs() >= std::f64::consts::FRAC_PI_2
-        || s.y_dot.hypot(s.z_dot) > limits.max_speed_m_s
-    {
-        return Err(StateRejection::NotPhysical);
-    }
-    let [y_min, y_max, z_min, z_max] = limits.area_m;
-    if !((y_min..=y_max).contains(&s.y) && (z_min..=z_max).contains(&s.z)) {
-        return Err(StateRejection::OutsideArea);
-    }
-    if s.stamp_ns > now_ns.saturating_add(limits.max_future_ns) {
-        return Err(StateRejection::StampedInTheFuture);
-    }
-    let Some(p) = prev else {
-        return Ok(x);
-    };
-    if s.seq <= p.seq {
-        return Err(StateRejection::SeqNotIncreasing);
-    }
-    let dt = s.sim_time_s - p.sim_time_s;
-    if dt < 0.0 {
-        return if s.sim_time_s == 0.0 {
-            Ok(x)
-        } else {
-            Err(StateRejection::TimeWentBack)
-        };
-    }
-    if dt > (s.seq - p.seq) as f64 * limits.max_step_s {
-        return Err(StateRejection::TimeJumped);
-    }
-    if (s.y - p.y).hypot(s.z - p.z) > limits.max_speed_m_s * dt + GATE_SLACK {
-        return Err(StateRejection::PositionJumped);
-    }
-    let turn = (s.beta - p.beta + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-        - std::f64::consts::PI;
-    if turn.abs() > limits.max_rate_rad_s * dt + GATE_SLACK {
-        return Err(StateRejection::HeadingJumped);
-    }
-    Ok(x)
+    })
 }
 
 /// The states that arrived since the last tick.

@@ -4,9 +4,12 @@
 //! number and its sample time on CLOCK_MONOTONIC (nanoseconds, the same clock in every
 //! process of the machine). Each has a `#[type_name]` so that every binary agrees on it.
 //!
-//! This crate is data only: no ports, no clock (those are gecko-runtime's). It depends on
+//! This crate is data only: no ports, no clock (those are gecko-runtime's), and the checks a
+//! state sample from outside must pass before it is believed ([`plausible`]). It depends on
 //! iceoryx2's derive macro and marker trait alone, so the physics and the tools that use
 //! these types do not build iceoryx2.
+
+pub mod plausible;
 
 use iceoryx2_bb_derive_macros::ZeroCopySend;
 use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
@@ -249,6 +252,9 @@ pub struct LinkSample {
     /// Times the autopilot's clock (time_boot_ms) went back or leapt ahead: a reboot, a
     /// link event that holds until its next heartbeat; the state's time stays continuous.
     pub autopilot_clock_jumps: u64,
+    /// States refused by the plausibility gate ([`plausible::check`]), by reason, in
+    /// [`plausible::StateRejection::ALL`]'s order: they are not published.
+    pub implausible_by: [u64; plausible::StateRejection::COUNT],
     /// [`link_state`].
     pub link: u8,
     /// Heartbeats are being sent (the controller is alive and fresh).
@@ -268,6 +274,6 @@ mod tests {
         assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 15 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
-        assert_eq!(std::mem::size_of::<LinkSample>(), 20 * 8 + 8);
+        assert_eq!(std::mem::size_of::<LinkSample>(), 20 * 8 + 9 * 8 + 8);
     }
 }
