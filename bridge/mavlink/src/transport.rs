@@ -233,6 +233,27 @@ impl Link {
         }
     }
 
+    /// Blocks until something can be read or `timeout` has passed: `Some(true)` if it can
+    /// (or the wait failed: the next `recv` tells), `Some(false)` on the timeout. `None`: this
+    /// link has no descriptor to wait on (a serial port behind the serialport crate), so
+    /// the caller sleeps instead.
+    pub fn wait_readable(&self, timeout: Duration) -> Option<bool> {
+        use nix::poll::{ppoll, PollFd, PollFlags};
+        use std::os::fd::AsFd;
+        let fd = match self {
+            Link::Udp { socket, .. } => socket.as_fd(),
+            Link::Pty { master, .. } => master.as_fd(),
+            Link::Serial { .. } => return None,
+        };
+        let mut fds = [PollFd::new(fd, PollFlags::POLLIN)];
+        let t = nix::sys::time::TimeSpec::from_duration(timeout);
+        match ppoll(&mut fds, Some(t), None) {
+            Ok(0) => Some(false),
+            // Readable, an error on the descriptor, or a signal (the loop checks for it).
+            Ok(_) | Err(_) => Some(true),
+        }
+    }
+
     /// The address the newest datagram came from (None on serial and pty links).
     pub fn last_sender(&self) -> Option<SocketAddr> {
         match self {

@@ -130,6 +130,14 @@ pub trait Ports<N: Node> {
     fn write(&mut self, now_ns: u64, outputs: &N::Outputs) -> Result<(), Self::Error>;
     /// SIGTERM or SIGINT arrived.
     fn interrupted(&self) -> bool;
+    /// Sleeps until `deadline_ns`, or less when an input may have arrived: then it returns
+    /// true. By default it sleeps to the deadline; ports with a file descriptor to wait on
+    /// (a socket) block on it, so that a datagram wakes the loop at once instead of at its
+    /// next poll.
+    fn wait_until(&mut self, deadline_ns: u64) -> bool {
+        crate::rt::sleep_until_ns(deadline_ns);
+        false
+    }
 }
 
 /// Test-only faults of the loop.
@@ -202,9 +210,14 @@ fn run_loop<N: Node, P: Ports<N>>(
             Clocking::RealTime => {
                 let now = clock();
                 if now < deadline {
-                    match pause(now, deadline, node.expected_ns(inputs), &schedule) {
+                    let expected = node.expected_ns(inputs);
+                    match pause(now, deadline, expected, &schedule, |t| ports.wait_until(t)) {
                         Pause::Spin => {
                             spun = true;
+                            ports.read(clock(), inputs)?;
+                            continue;
+                        }
+                        Pause::Woken => {
                             ports.read(clock(), inputs)?;
                             continue;
                         }
@@ -224,7 +237,8 @@ fn run_loop<N: Node, P: Ports<N>>(
                     if node.triggered(inputs) {
                         (0, true)
                     } else {
-                        spun = pause(now, deadline, node.expected_ns(inputs), &schedule)
+                        let expected = node.expected_ns(inputs);
+                        spun = pause(now, deadline, expected, &schedule, |t| ports.wait_until(t))
                             == Pause::Spin;
                         continue;
                     }
@@ -294,11 +308,19 @@ enum Pause {
     Spin,
     /// It slept until `woke_at` (the deadline, the next poll, or the spin window's start).
     Slept { woke_at: u64 },
+    /// It was woken before that: an input may have arrived.
+    Woken,
 }
 
 /// The wait before the next read at `now`: none inside the spin window around `expected`,
 /// otherwise a sleep until the first of the deadline, the next poll and the window's start.
-fn pause(now: u64, deadline: u64, expected: Option<u64>, s: &Schedule) -> Pause {
+fn pause(
+    now: u64,
+    deadline: u64,
+    expected: Option<u64>,
+    s: &Schedule,
+    wait_until: impl FnOnce(u64) -> bool,
+) -> Pause {
     let mut wake = deadline;
     if s.poll_ns > 0 {
         wake = wake.min(now.saturating_add(s.poll_ns));
@@ -313,8 +335,11 @@ fn pause(now: u64, deadline: u64, expected: Option<u64>, s: &Schedule) -> Pause 
             wake = wake.min(from);
         }
     }
-    crate::rt::sleep_until_ns(wake);
-    Pause::Slept { woke_at: wake }
+    if wait_until(wake) {
+        Pause::Woken
+    } else {
+        Pause::Slept { woke_at: wake }
+    }
 }
 
 /// The samples that arrived between two updates, oldest first, without allocating: up to
@@ -648,7 +673,9 @@ mod tests {
             spin_ns: 100,
             idle_ns: 0,
         };
-        // Fake times far in CLOCK_MONOTONIC's past, so that a sleep returns at once.
+        // The wait is the ports': here it records until when it was asked to wait.
+        let pause =
+            |now, deadline, expected, s: &Schedule| pause(now, deadline, expected, s, |_| false);
         assert_eq!(pause(1_000, 10_000, Some(1_050), &s), Pause::Spin);
         assert_eq!(pause(1_000, 10_000, Some(1_099), &s), Pause::Spin);
         assert_eq!(
@@ -673,5 +700,12 @@ mod tests {
             pause(1_000, 10_000, Some(1_050), &no_spin),
             Pause::Slept { woke_at: 10_000 }
         );
+        // Ports that were woken by an input say so, and the loop reads at once.
+        let mut asked = 0;
+        let woken = super::pause(1_000, 10_000, Some(5_000), &s, |t| {
+            asked = t;
+            true
+        });
+        assert_eq!((woken, asked), (Pause::Woken, 4_900));
     }
 }

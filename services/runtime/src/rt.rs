@@ -1,6 +1,8 @@
 //! Real-time helpers for the loops: their settings, absolute-deadline sleep, SCHED_FIFO, CPU
 //! pinning, mlockall.
 
+use std::time::Duration;
+
 /// Sleeps until `deadline_ns` on CLOCK_MONOTONIC (absolute, so lateness does not accumulate).
 /// Returns at once if the deadline has passed.
 pub fn sleep_until_ns(deadline_ns: u64) {
@@ -16,6 +18,20 @@ pub fn sleep_until_ns(deadline_ns: u64) {
         ) {
             Err(nix::errno::Errno::EINTR) => continue,
             _ => return,
+        }
+    }
+}
+
+/// Waits until `deadline_ns` with `wait` (given the time left; `Some(true)` if it was woken
+/// early because an input may be there, `None` if it cannot wait, such as a port without a
+/// file descriptor, and then this sleeps): for [`crate::executor::Ports::wait_until`].
+pub fn wait_until_ns(deadline_ns: u64, wait: impl FnOnce(Duration) -> Option<bool>) -> bool {
+    let left = Duration::from_nanos(deadline_ns.saturating_sub(crate::now_ns()));
+    match wait(left) {
+        Some(woken) => woken,
+        None => {
+            sleep_until_ns(deadline_ns);
+            false
         }
     }
 }

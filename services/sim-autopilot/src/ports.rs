@@ -187,4 +187,12 @@ impl Ports<AutopilotNode> for AutopilotPorts {
     fn interrupted(&self) -> bool {
         self.node.wait(std::time::Duration::ZERO).is_err()
     }
+
+    /// Blocks on the link's socket (or pty): a datagram wakes the loop at once.
+    fn wait_until(&mut self, deadline_ns: u64) -> bool {
+        let link = Some(&self.link);
+        gecko_runtime::rt::wait_until_ns(deadline_ns, |left| {
+            link.and_then(|l| l.wait_readable(left))
+        })
+    }
 }
