@@ -196,6 +196,8 @@ macro_rules! record {
                 out.push(b'}');
             }
 
+            // Types without padding have every field listed: the update is then empty.
+            #[allow(clippy::needless_update)]
             fn from_json(data: &[u8]) -> Result<Self, DecodeError> {
                 let v: Value = serde_json::from_slice(data)
                     .map_err(|e| DecodeError::NotJson(e.to_string()))?;
