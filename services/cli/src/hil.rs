@@ -4,7 +4,8 @@
 //! Starts `gecko-sim-autopilot` (the plant behind a MAVLink link), `gecko-bridge` and
 //! `gecko controller` as processes, records the rig's true state and truth
 //! (`<prefix>/rig/...`), the controller's commands, the bridge's link health and everyone's
-//! health, and writes what `gecko run` writes plus the MAVLink hop: `mavlink_state_to_command_us`
+//! health (all of it also to run.mcap as it comes, the bridge's state on `/state`, the rig's
+//! on `/rig/state` and `/rig/truth`), and writes what `gecko run` writes plus the MAVLink hop: `mavlink_state_to_command_us`
 //! (measured by the sim-autopilot, from a state's send to the receipt of the first command
 //! answering it) and the link counters of both ends.
 //!
@@ -20,6 +21,7 @@ use serde_json::json;
 
 use gecko_config::{LinkAddress, Scenario};
 use gecko_msgs::{LinkSample, StateSample};
+use gecko_record::{topics, McapWriter};
 use gecko_runtime::{make_node, now_ns, subscriber, topic};
 
 use crate::run::{self, Recording};
@@ -141,6 +143,9 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     let rig_states = subscriber::<topic::State>(&node, &rig_prefix, big)?;
     let rig_truths = subscriber::<topic::Truth>(&node, &rig_prefix, big)?;
 
+    let mcap_path = args.out.join("run.mcap");
+    let mut mcap = run::open_mcap(&mcap_path, "gecko hil", scenario)?;
+
     let config = args.config.as_os_str();
     let prefix = std::ffi::OsStr::new(p);
     let mut autopilot = spawn(
@@ -205,23 +210,29 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
         killed: Vec::new(),
     };
     let err = |e: gecko_runtime::PortError| anyhow::anyhow!(e);
-    let drain = |rec: &mut HilRecording| -> Result<()> {
+    let drain = |rec: &mut HilRecording, mcap: &mut McapWriter| -> Result<()> {
         while let Some(s) = states.receive().map_err(err)? {
+            mcap.write(topics::STATE, s.received_ns, &s.payload)?;
             rec.bridge_states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(err)? {
+            mcap.write(topics::COMMAND, s.received_ns, &s.payload)?;
             rec.rig.commands.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(err)? {
+            mcap.write(topics::HEALTH, s.received_ns, &s.payload)?;
             rec.rig.health.push(s.payload);
         }
         while let Some(s) = links.receive().map_err(err)? {
+            mcap.write(topics::LINK, s.received_ns, &s.payload)?;
             rec.links.push(s.payload);
         }
         while let Some(s) = rig_states.receive().map_err(err)? {
+            mcap.write(topics::RIG_STATE, s.received_ns, &s.payload)?;
             rec.rig.states.push(s.payload);
         }
         while let Some(s) = rig_truths.receive().map_err(err)? {
+            mcap.write(topics::RIG_TRUTH, s.received_ns, &s.payload)?;
             rec.rig.truths.push(s.payload);
         }
         Ok(())
@@ -238,7 +249,7 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     let mut paused: Option<(&'static str, Instant)> = None;
     let (mut controller_stopped, mut bridge_stopped) = (false, false);
     loop {
-        drain(&mut rec)?;
+        drain(&mut rec, &mut mcap)?;
         if node.wait(Duration::ZERO).is_err() {
             eprintln!();
             tracing::warn!("interrupted: stopping the stack");
@@ -327,10 +338,12 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     }
     eprintln!();
     std::thread::sleep(Duration::from_millis(20));
-    drain(&mut rec)?;
+    drain(&mut rec, &mut mcap)?;
     stop_all(&mut autopilot, &mut bridge, &mut controller);
     let _ = autopilot.wait();
-    drain(&mut rec)?;
+    drain(&mut rec, &mut mcap)?;
+    mcap.finish()
+        .with_context(|| format!("cannot write {}", mcap_path.display()))?;
     write(args, scenario, rec, &report_path)
 }
 

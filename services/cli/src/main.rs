@@ -11,6 +11,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 
 mod hil;
+mod record;
 mod run;
 mod soak;
 mod status;
@@ -36,7 +37,8 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Run a scenario in one process (controller and plant in lockstep, faster than real
-    /// time, deterministic) and write trace.csv, summary.json and PNG plots.
+    /// time, deterministic) and write trace.csv, run.mcap (state, command, truth; see
+    /// docs/record.md), summary.json and PNG plots.
     Sim {
         /// Scenario config (TOML), e.g. configs/paper.toml.
         #[arg(long)]
@@ -56,7 +58,7 @@ enum Command {
     },
     /// Run the scenario through the real processes: the controller and the plant as child
     /// processes over iceoryx2 (real time, or --lockstep), recorded; writes what `sim` writes
-    /// plus a `latency` object in summary.json.
+    /// (run.mcap with health too) plus a `latency` object in summary.json.
     Run {
         /// Scenario config (TOML), e.g. configs/paper.toml.
         #[arg(long)]
@@ -82,8 +84,9 @@ enum Command {
         no_plots: bool,
     },
     /// Hardware-in-the-loop over MAVLink: gecko-sim-autopilot (the plant behind a MAVLink
-    /// link), gecko-bridge and the controller as processes; writes what `run` writes plus the
-    /// MAVLink hop's latency and link counters in summary.json.
+    /// link), gecko-bridge and the controller as processes; writes what `run` writes (run.mcap
+    /// with link, rig/state and rig/truth too) plus the MAVLink hop's latency and link
+    /// counters in summary.json.
     Hil {
         /// Scenario config with a [mavlink] table, e.g. configs/hil-udp.toml.
         #[arg(long)]
@@ -139,6 +142,45 @@ enum Command {
         /// Where soak.json goes.
         #[arg(long, default_value = "out/soak")]
         out: PathBuf,
+    },
+    /// Record a running stack to an MCAP file (every topic under --prefix as a typed JSON
+    /// channel: state, command, truth, health, link, rig/state, rig/truth; see
+    /// docs/record.md) until SIGINT/SIGTERM or --duration-s; the file is closed cleanly either
+    /// way. Exit 1 if nothing was received.
+    Record {
+        /// Service-name prefix of the stack.
+        #[arg(long, default_value = "gecko")]
+        prefix: String,
+        /// The MCAP file to write (its directory is created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this long [s] (default: until SIGINT/SIGTERM).
+        #[arg(long)]
+        duration_s: Option<f64>,
+    },
+    /// Feed a recording's /state stream (run.mcap of sim, run or hil, or a `gecko record`
+    /// file) through the controller built from --config, in lockstep, and compare its
+    /// commands with the recorded /command ones; writes DIR/replay.json. A lockstep recording
+    /// (sim, run --lockstep) replays identically with the same build and config. Exit 0
+    /// identical, 1 the commands differ, 2 bad input.
+    Replay {
+        /// Scenario config (TOML) the controller is built from.
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory for replay.json (created if missing).
+        #[arg(long, default_value = "out/replay")]
+        out: PathBuf,
+        /// Override the config's safety filter.
+        #[arg(long, value_enum)]
+        filter: Option<Filter>,
+        /// Override the config's `[planner] enabled`.
+        #[arg(long, value_enum)]
+        planner: Option<OnOff>,
+        /// A command field differing by more than this counts as a difference [SI units].
+        #[arg(long, default_value_t = 1e-9)]
+        tolerance: f64,
+        /// The MCAP recording.
+        file: PathBuf,
     },
     /// Print the live health of a running stack.
     Status {
@@ -288,6 +330,14 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             let csv = out.join("trace.csv");
             gecko_sim::trace::write_csv(&csv, &run.trace)
                 .with_context(|| format!("cannot write {}", csv.display()))?;
+            let mcap = out.join("run.mcap");
+            gecko_record::sim::write_sim(
+                &mcap,
+                &run.trace,
+                scenario.controller.dt_s,
+                &scenario.name,
+            )
+            .with_context(|| format!("cannot write {}", mcap.display()))?;
             let json = out.join("summary.json");
             run.summary
                 .write_json(&json)
@@ -403,6 +453,22 @@ fn run(cli: Cli) -> Result<std::process::ExitCode> {
             })
         }
         Command::Status { prefix, wait_s } => status::print(&prefix, wait_s),
+        Command::Record {
+            prefix,
+            out,
+            duration_s,
+        } => record::record(&prefix, &out, duration_s),
+        Command::Replay {
+            config,
+            out,
+            filter,
+            planner,
+            tolerance,
+            file,
+        } => {
+            let scenario = load_with_filter(&config, filter, planner)?;
+            record::replay(&scenario, &file, &out, tolerance)
+        }
         Command::Bench {
             what,
             n,

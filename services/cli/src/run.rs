@@ -2,8 +2,9 @@
 //!
 //! Starts the controller and the plant as child processes (`gecko controller`, `gecko plant`),
 //! records every state, command, truth and health sample through its own iceoryx2
-//! subscribers, stops the children cleanly at the end (and on Ctrl-C), and writes the same
-//! trace.csv, summary.json and plots as `gecko sim`, with a `latency` object added.
+//! subscribers (writing them to run.mcap as they come), stops the children cleanly at the end
+//! (and on Ctrl-C), and writes the same trace.csv, summary.json and plots as `gecko sim`,
+//! with a `latency` object added.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process};
@@ -17,6 +18,7 @@ use gecko_config::Scenario;
 use gecko_control::{Command, FilterStatus};
 use gecko_msgs::{command_flags, node_kind, CommandSample, HealthSample, StateSample, TruthSample};
 use gecko_plant::{PlantState, Truth};
+use gecko_record::{topics, McapWriter};
 use gecko_runtime::{make_node, subscriber, topic};
 use gecko_sim::{Summary, TraceRow};
 
@@ -73,7 +75,26 @@ pub fn terminate(child: &mut Child, name: &str) {
     }
 }
 
-/// Runs the stack and records it.
+/// Creates `path` for a recording of the real processes (made by `source`, on
+/// CLOCK_MONOTONIC: log_time is when this process took the sample from its port).
+pub fn open_mcap(path: &Path, source: &str, scenario: &Scenario) -> Result<McapWriter> {
+    let mut w =
+        McapWriter::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    w.metadata(
+        "gecko",
+        &[
+            ("source", source),
+            ("scenario", &scenario.name),
+            (
+                "clock",
+                "CLOCK_MONOTONIC: log_time when the recorder took the sample",
+            ),
+        ],
+    )?;
+    Ok(w)
+}
+
+/// Runs the stack and records it (also to `run.mcap` in the output directory, as it goes).
 pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-run")?;
@@ -82,6 +103,10 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     let commands = subscriber::<topic::Command>(&node, &args.prefix, big)?;
     let truths = subscriber::<topic::Truth>(&node, &args.prefix, big)?;
     let health = subscriber::<topic::Health>(&node, &args.prefix, big)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mcap_path = args.out.join("run.mcap");
+    let mut mcap = open_mcap(&mcap_path, "gecko run", scenario)?;
     let exe = std::env::current_exe().context("cannot find the gecko executable")?;
     let mut extra = Vec::new();
     if let Some(f) = args.filter {
@@ -111,23 +136,27 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let mut interrupted = false;
-    let drain = |rec: &mut Recording| -> Result<()> {
+    let drain = |rec: &mut Recording, mcap: &mut McapWriter| -> Result<()> {
         while let Some(s) = states.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::STATE, s.received_ns, &s.payload)?;
             rec.states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::COMMAND, s.received_ns, &s.payload)?;
             rec.commands.push(s.payload);
         }
         while let Some(s) = truths.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::TRUTH, s.received_ns, &s.payload)?;
             rec.truths.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::HEALTH, s.received_ns, &s.payload)?;
             rec.health.push(s.payload);
         }
         Ok(())
     };
     loop {
-        drain(&mut rec)?;
+        drain(&mut rec, &mut mcap)?;
         if node.wait(Duration::ZERO).is_err() {
             interrupted = true;
             eprintln!();
@@ -163,11 +192,13 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     }
     eprintln!();
     std::thread::sleep(Duration::from_millis(20));
-    drain(&mut rec)?;
+    drain(&mut rec, &mut mcap)?;
     terminate(&mut plant, "plant");
     terminate(&mut controller, "controller");
     std::thread::sleep(Duration::from_millis(20));
-    drain(&mut rec)?;
+    drain(&mut rec, &mut mcap)?;
+    mcap.finish()
+        .with_context(|| format!("cannot write {}", mcap_path.display()))?;
     if interrupted {
         tracing::warn!("the run was interrupted; writing what was recorded");
     }
