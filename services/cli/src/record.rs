@@ -27,8 +27,7 @@ pub fn record(prefix: &str, out: &Path, duration_s: Option<f64>) -> Result<std::
         );
     }
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-record")?;
@@ -131,12 +130,8 @@ pub fn replay(
     );
     let streams = gecko_record::reader::read_file(file)
         .with_context(|| format!("cannot replay {}", file.display()))?;
-    let report = gecko_record::replay::replay(
-        scenario,
-        &streams.states,
-        &streams.commands,
-        tolerance,
-    )?;
+    let report =
+        gecko_record::replay::replay(scenario, &streams.states, &streams.commands, tolerance)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let path = out.join("replay.json");
     std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
