@@ -158,6 +158,24 @@ fn hil_over_udp_passes_the_safety_checks() {
     assert_safe(&s, &o);
     check_hop(&s);
     assert_eq!(s["duration_s"].as_f64(), Some(20.0), "{s}");
+    // run.mcap beside trace.csv: the controller's view, the rig's truth, the link.
+    let rec = gecko_record::reader::read_file(&dir.join("out/run.mcap")).unwrap();
+    for t in [
+        "/state",
+        "/command",
+        "/health",
+        "/link",
+        "/rig/state",
+        "/rig/truth",
+    ] {
+        let n = rec
+            .topics
+            .iter()
+            .find(|(n, _)| n == t)
+            .map_or(0, |(_, n)| *n);
+        assert!(n > 0, "{t} missing from run.mcap: {:?}", rec.topics);
+    }
+    assert!(rec.states.len() > 1000 && rec.commands.len() > 1000);
     use std::os::unix::fs::PermissionsExt;
     let mode = std::fs::metadata(&key).unwrap().permissions().mode() & 0o777;
     assert_eq!(mode, 0o600);
