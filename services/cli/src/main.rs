@@ -26,7 +26,8 @@ use gecko_config::Scenario;
     about = "Control, simulation and tooling for the gecko wall drone",
     after_help = "Exit codes: 0 done; 1 `sim` or `run` finished but a barrier broke in the plant's \
                   truth, the drone left the wall or the run diverged (the summary says which); \
-                  2 bad input, a bad config or an error.\n\
+                  `replay`: the commands differ from the recorded ones; `record`, `status`: \
+                  nothing of that stack was received; 2 bad input, a bad config or an error.\n\
                   Logs go to stderr through tracing (RUST_LOG=debug for more)."
 )]
 struct Cli {
