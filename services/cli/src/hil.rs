@@ -21,7 +21,7 @@ use serde_json::json;
 
 use gecko_config::{LinkAddress, Scenario};
 use gecko_msgs::{LinkSample, StateSample};
-use gecko_record::{topics, McapWriter};
+use gecko_record::{topics, RunRecorder};
 use gecko_runtime::{make_node, now_ns, subscriber, topic};
 
 use crate::run::{self, Recording};
@@ -210,29 +210,29 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
         killed: Vec::new(),
     };
     let err = |e: gecko_runtime::PortError| anyhow::anyhow!(e);
-    let drain = |rec: &mut HilRecording, mcap: &mut McapWriter| -> Result<()> {
+    let drain = |rec: &mut HilRecording, mcap: &mut RunRecorder| -> Result<()> {
         while let Some(s) = states.receive().map_err(err)? {
-            mcap.write(topics::STATE, s.received_ns, &s.payload)?;
+            mcap.write(topics::STATE, s.received_ns, &s.payload);
             rec.bridge_states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(err)? {
-            mcap.write(topics::COMMAND, s.received_ns, &s.payload)?;
+            mcap.write(topics::COMMAND, s.received_ns, &s.payload);
             rec.rig.commands.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(err)? {
-            mcap.write(topics::HEALTH, s.received_ns, &s.payload)?;
+            mcap.write(topics::HEALTH, s.received_ns, &s.payload);
             rec.rig.health.push(s.payload);
         }
         while let Some(s) = links.receive().map_err(err)? {
-            mcap.write(topics::LINK, s.received_ns, &s.payload)?;
+            mcap.write(topics::LINK, s.received_ns, &s.payload);
             rec.links.push(s.payload);
         }
         while let Some(s) = rig_states.receive().map_err(err)? {
-            mcap.write(topics::RIG_STATE, s.received_ns, &s.payload)?;
+            mcap.write(topics::RIG_STATE, s.received_ns, &s.payload);
             rec.rig.states.push(s.payload);
         }
         while let Some(s) = rig_truths.receive().map_err(err)? {
-            mcap.write(topics::RIG_TRUTH, s.received_ns, &s.payload)?;
+            mcap.write(topics::RIG_TRUTH, s.received_ns, &s.payload);
             rec.rig.truths.push(s.payload);
         }
         Ok(())

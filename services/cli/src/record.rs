@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 
 use gecko_config::Scenario;
-use gecko_record::{topics, McapWriter};
+use gecko_record::{topics, RunRecorder};
 use gecko_runtime::{make_node, subscriber, topic, MAX_BUFFER};
 
 /// How often the recorder drains its subscribers.
@@ -39,10 +39,8 @@ pub fn record(prefix: &str, out: &Path, duration_s: Option<f64>) -> Result<std::
     let links = subscriber::<topic::Link>(&node, prefix, MAX_BUFFER)?;
     let rig_states = subscriber::<topic::State>(&node, &rig, MAX_BUFFER)?;
     let rig_truths = subscriber::<topic::Truth>(&node, &rig, MAX_BUFFER)?;
-    let mut w =
-        McapWriter::create(out).with_context(|| format!("cannot create {}", out.display()))?;
-    w.metadata(
-        "gecko",
+    let mut w = RunRecorder::create(
+        out,
         &[
             ("source", "gecko record"),
             ("prefix", prefix),
@@ -51,29 +49,30 @@ pub fn record(prefix: &str, out: &Path, duration_s: Option<f64>) -> Result<std::
                 "CLOCK_MONOTONIC: log_time when the recorder took the sample",
             ),
         ],
-    )?;
+    )
+    .with_context(|| format!("cannot create {}", out.display()))?;
     let err = |e: gecko_runtime::PortError| anyhow::anyhow!(e);
-    let drain = |w: &mut McapWriter| -> Result<()> {
+    let drain = |w: &mut RunRecorder| -> Result<()> {
         while let Some(s) = states.receive().map_err(err)? {
-            w.write(topics::STATE, s.received_ns, &s.payload)?;
+            w.write(topics::STATE, s.received_ns, &s.payload);
         }
         while let Some(s) = commands.receive().map_err(err)? {
-            w.write(topics::COMMAND, s.received_ns, &s.payload)?;
+            w.write(topics::COMMAND, s.received_ns, &s.payload);
         }
         while let Some(s) = truths.receive().map_err(err)? {
-            w.write(topics::TRUTH, s.received_ns, &s.payload)?;
+            w.write(topics::TRUTH, s.received_ns, &s.payload);
         }
         while let Some(s) = health.receive().map_err(err)? {
-            w.write(topics::HEALTH, s.received_ns, &s.payload)?;
+            w.write(topics::HEALTH, s.received_ns, &s.payload);
         }
         while let Some(s) = links.receive().map_err(err)? {
-            w.write(topics::LINK, s.received_ns, &s.payload)?;
+            w.write(topics::LINK, s.received_ns, &s.payload);
         }
         while let Some(s) = rig_states.receive().map_err(err)? {
-            w.write(topics::RIG_STATE, s.received_ns, &s.payload)?;
+            w.write(topics::RIG_STATE, s.received_ns, &s.payload);
         }
         while let Some(s) = rig_truths.receive().map_err(err)? {
-            w.write(topics::RIG_TRUTH, s.received_ns, &s.payload)?;
+            w.write(topics::RIG_TRUTH, s.received_ns, &s.payload);
         }
         Ok(())
     };
@@ -88,6 +87,9 @@ pub fn record(prefix: &str, out: &Path, duration_s: Option<f64>) -> Result<std::
         }
         if until.is_some_and(|u| Instant::now() >= u) {
             break "--duration-s";
+        }
+        if w.failed() {
+            break "a write error";
         }
         if last_progress.elapsed() > Duration::from_secs(1) {
             last_progress = Instant::now();

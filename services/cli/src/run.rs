@@ -18,7 +18,7 @@ use gecko_config::Scenario;
 use gecko_control::{Command, FilterStatus};
 use gecko_msgs::{command_flags, node_kind, CommandSample, HealthSample, StateSample, TruthSample};
 use gecko_plant::{PlantState, Truth};
-use gecko_record::{topics, McapWriter};
+use gecko_record::{topics, RunRecorder};
 use gecko_runtime::{make_node, subscriber, topic};
 use gecko_sim::{Summary, TraceRow};
 
@@ -77,11 +77,9 @@ pub fn terminate(child: &mut Child, name: &str) {
 
 /// Creates `path` for a recording of the real processes (made by `source`, on
 /// CLOCK_MONOTONIC: log_time is when this process took the sample from its port).
-pub fn open_mcap(path: &Path, source: &str, scenario: &Scenario) -> Result<McapWriter> {
-    let mut w =
-        McapWriter::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    w.metadata(
-        "gecko",
+pub fn open_mcap(path: &Path, source: &str, scenario: &Scenario) -> Result<RunRecorder> {
+    RunRecorder::create(
+        path,
         &[
             ("source", source),
             ("scenario", &scenario.name),
@@ -90,8 +88,8 @@ pub fn open_mcap(path: &Path, source: &str, scenario: &Scenario) -> Result<McapW
                 "CLOCK_MONOTONIC: log_time when the recorder took the sample",
             ),
         ],
-    )?;
-    Ok(w)
+    )
+    .with_context(|| format!("cannot create {}", path.display()))
 }
 
 /// Runs the stack and records it (also to `run.mcap` in the output directory, as it goes).
@@ -136,21 +134,21 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let mut interrupted = false;
-    let drain = |rec: &mut Recording, mcap: &mut McapWriter| -> Result<()> {
+    let drain = |rec: &mut Recording, mcap: &mut RunRecorder| -> Result<()> {
         while let Some(s) = states.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            mcap.write(topics::STATE, s.received_ns, &s.payload)?;
+            mcap.write(topics::STATE, s.received_ns, &s.payload);
             rec.states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            mcap.write(topics::COMMAND, s.received_ns, &s.payload)?;
+            mcap.write(topics::COMMAND, s.received_ns, &s.payload);
             rec.commands.push(s.payload);
         }
         while let Some(s) = truths.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            mcap.write(topics::TRUTH, s.received_ns, &s.payload)?;
+            mcap.write(topics::TRUTH, s.received_ns, &s.payload);
             rec.truths.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-            mcap.write(topics::HEALTH, s.received_ns, &s.payload)?;
+            mcap.write(topics::HEALTH, s.received_ns, &s.payload);
             rec.health.push(s.payload);
         }
         Ok(())

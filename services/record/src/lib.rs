@@ -17,7 +17,7 @@ pub mod replay;
 pub mod sim;
 pub mod writer;
 
-pub use writer::{topics, McapWriter};
+pub use writer::{topics, McapWriter, RunRecorder};
 
 /// The MCAP schema encoding of every channel.
 pub const SCHEMA_ENCODING: &str = "jsonschema";

@@ -142,3 +142,44 @@ fn replaying_with_another_gain_finds_where_the_commands_part() {
         "{first:?}"
     );
 }
+
+/// A disk that is full after `room` bytes.
+struct FullAfter {
+    data: Cursor<Vec<u8>>,
+    room: u64,
+}
+
+impl std::io::Write for FullAfter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.data.position() + buf.len() as u64 > self.room {
+            return Err(std::io::Error::from_raw_os_error(28));
+        }
+        self.data.write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl std::io::Seek for FullAfter {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.data.seek(pos)
+    }
+}
+
+#[test]
+fn a_write_error_ends_the_recording_without_failing_the_writes_and_finish_reports_it() {
+    let disk = FullAfter {
+        data: Cursor::new(Vec::new()),
+        room: 300_000,
+    };
+    let w = McapWriter::new(disk).unwrap();
+    let mut r = crate::RunRecorder::new(w, &[("source", "test")]).unwrap();
+    for k in 0..50_000 {
+        r.write(topics::STATE, k, &state(k));
+    }
+    assert!(r.failed());
+    assert!(r.messages() < 50_000, "{}", r.messages());
+    let e = r.finish().unwrap_err().to_string();
+    assert!(e.contains("MCAP"), "{e}");
+}

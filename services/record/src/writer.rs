@@ -150,3 +150,67 @@ impl<W: Write + Seek> McapWriter<W> {
         Ok(w)
     }
 }
+
+/// A recording made beside a run (`gecko run`, `gecko hil`, `gecko record`): a write error
+/// (a full disk) does not stop the run in the middle; it ends the recording, is logged once,
+/// and [`RunRecorder::finish`] returns it.
+pub struct RunRecorder<W: Write + Seek = BufWriter<File>> {
+    w: Option<McapWriter<W>>,
+    failed: Option<RecordError>,
+    messages: u64,
+}
+
+impl RunRecorder<BufWriter<File>> {
+    /// Creates `path` with a `gecko` metadata record of `pairs`.
+    pub fn create(path: &Path, pairs: &[(&str, &str)]) -> Result<Self, RecordError> {
+        Self::new(McapWriter::create(path)?, pairs)
+    }
+}
+
+impl<W: Write + Seek> RunRecorder<W> {
+    /// Records to `w`, after a `gecko` metadata record of `pairs`.
+    pub fn new(mut w: McapWriter<W>, pairs: &[(&str, &str)]) -> Result<Self, RecordError> {
+        w.metadata("gecko", pairs)?;
+        Ok(RunRecorder {
+            w: Some(w),
+            failed: None,
+            messages: 0,
+        })
+    }
+
+    /// [`McapWriter::write`], unless the recording has already failed.
+    pub fn write<T: Record>(&mut self, topic: &'static str, log_time_ns: u64, msg: &T) {
+        let Some(w) = &mut self.w else {
+            return;
+        };
+        match w.write(topic, log_time_ns, msg) {
+            Ok(()) => self.messages += 1,
+            Err(e) => {
+                tracing::error!("the MCAP recording stopped: {e}");
+                self.failed = Some(e);
+                self.w = None;
+            }
+        }
+    }
+
+    /// The recording failed (a write error); the file has what came before it.
+    pub fn failed(&self) -> bool {
+        self.failed.is_some()
+    }
+
+    /// Messages written.
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Closes the file; the first write error, if there was one.
+    pub fn finish(self) -> Result<u64, RecordError> {
+        if let Some(e) = self.failed {
+            return Err(e);
+        }
+        if let Some(w) = self.w {
+            w.finish()?;
+        }
+        Ok(self.messages)
+    }
+}
