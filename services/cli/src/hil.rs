@@ -205,6 +205,7 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
             commands: Vec::with_capacity(steps + 16),
             truths: Vec::with_capacity(steps),
             health: Vec::new(),
+            mcap_error: None,
         },
         links: Vec::new(),
         killed: Vec::new(),
@@ -342,8 +343,7 @@ pub fn run(args: &HilArgs, scenario: &Scenario) -> Result<gecko_sim::Summary> {
     stop_all(&mut autopilot, &mut bridge, &mut controller);
     let _ = autopilot.wait();
     drain(&mut rec, &mut mcap)?;
-    mcap.finish()
-        .with_context(|| format!("cannot write {}", mcap_path.display()))?;
+    rec.rig.mcap_error = run::finish_mcap(mcap, &mcap_path);
     write(args, scenario, rec, &report_path)
 }
 

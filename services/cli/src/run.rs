@@ -51,6 +51,8 @@ pub struct Recording {
     pub truths: Vec<TruthSample>,
     /// Health samples.
     pub health: Vec<HealthSample>,
+    /// Why run.mcap could not be written, if it could not: reported after the other outputs.
+    pub mcap_error: Option<String>,
 }
 
 fn spawn(exe: &Path, role: &str, args: &RunArgs, extra: &[&str]) -> Result<Child> {
@@ -92,6 +94,18 @@ pub fn open_mcap(path: &Path, source: &str, scenario: &Scenario) -> Result<RunRe
     .with_context(|| format!("cannot create {}", path.display()))
 }
 
+/// Closes a run's recording; the error, if it could not be written.
+pub fn finish_mcap(mcap: RunRecorder, path: &Path) -> Option<String> {
+    match mcap.finish() {
+        Ok(_) => None,
+        Err(e) => {
+            let e = format!("cannot write {}: {e}", path.display());
+            tracing::error!("{e}; the other outputs are written");
+            Some(e)
+        }
+    }
+}
+
 /// Runs the stack and records it (also to `run.mcap` in the output directory, as it goes).
 pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     gecko_runtime::quiet_iceoryx2();
@@ -130,6 +144,7 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
         commands: Vec::with_capacity(expected + 16),
         truths: Vec::with_capacity(expected),
         health: Vec::new(),
+        mcap_error: None,
     };
     let started = Instant::now();
     let mut last_progress = Instant::now();
@@ -195,8 +210,7 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     terminate(&mut controller, "controller");
     std::thread::sleep(Duration::from_millis(20));
     drain(&mut rec, &mut mcap)?;
-    mcap.finish()
-        .with_context(|| format!("cannot write {}", mcap_path.display()))?;
+    rec.mcap_error = finish_mcap(mcap, &mcap_path);
     if interrupted {
         tracing::warn!("the run was interrupted; writing what was recorded");
     }
@@ -412,6 +426,9 @@ pub fn write_outputs(
     )?;
     if !no_plots {
         gecko_sim::plot::write_plots(out, &rows, &scenario.controller.obstacles)?;
+    }
+    if let Some(e) = &rec.mcap_error {
+        bail!("{e} (trace.csv, summary.json and the plots are written)");
     }
     Ok(summary)
 }
