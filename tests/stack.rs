@@ -386,7 +386,11 @@ fn ctrl_c_stops_gecko_run_cleanly_and_keeps_what_it_recorded() {
     );
     // run.mcap was closed too: a complete file with at least the states of those rows.
     let mcap = gecko_record::reader::read_file(&dir.join("run.mcap")).unwrap();
-    assert!(mcap.states.len() >= rows, "{} states, {rows} rows", mcap.states.len());
+    assert!(
+        mcap.states.len() >= rows,
+        "{} states, {rows} rows",
+        mcap.states.len()
+    );
     let services = std::fs::read_dir("/tmp/iceoryx2/services")
         .map(|d| d.flatten().collect::<Vec<_>>())
         .unwrap_or_default();
