@@ -354,6 +354,19 @@ fn replay_refuses_bad_files_with_a_clear_error() {
     std::fs::write(&cut, &whole[..whole.len() / 2]).unwrap();
     expect(&cut, "cut short");
 
+    // States without commands: nothing to compare with.
+    let states_only = dir.join("states-only.mcap");
+    let mut w = gecko_record::McapWriter::create(&states_only).unwrap();
+    for seq in 0..10u64 {
+        let st = gecko_msgs::StateSample {
+            seq,
+            ..Default::default()
+        };
+        w.write(gecko_record::topics::STATE, seq, &st).unwrap();
+    }
+    w.finish().unwrap();
+    expect(&states_only, "no messages on /command");
+
     // A valid MCAP file without a state: a recording of a stack that is not there.
     let empty = dir.join("empty.mcap");
     let prefix = gecko_testkit::prefix("nobody");

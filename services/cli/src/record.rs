@@ -132,6 +132,11 @@ pub fn replay(
     );
     let streams = gecko_record::reader::read_file(file)
         .with_context(|| format!("cannot replay {}", file.display()))?;
+    anyhow::ensure!(
+        !streams.commands.is_empty(),
+        "cannot replay {}: no messages on /command, nothing to compare the replay with",
+        file.display()
+    );
     let report =
         gecko_record::replay::replay(scenario, &streams.states, &streams.commands, tolerance)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
