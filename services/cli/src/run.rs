@@ -2,8 +2,9 @@
 //!
 //! Starts the controller and the plant as child processes (`gecko controller`, `gecko plant`),
 //! records every state, command, truth and health sample through its own iceoryx2
-//! subscribers, stops the children cleanly at the end (and on Ctrl-C), and writes the same
-//! trace.csv, summary.json and plots as `gecko sim`, with a `latency` object added.
+//! subscribers (writing them to run.mcap as they come), stops the children cleanly at the end
+//! (and on Ctrl-C), and writes the same trace.csv, summary.json and plots as `gecko sim`,
+//! with a `latency` object added.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process};
@@ -17,6 +18,7 @@ use gecko_config::Scenario;
 use gecko_control::{Command, FilterStatus};
 use gecko_msgs::{command_flags, node_kind, CommandSample, HealthSample, StateSample, TruthSample};
 use gecko_plant::{PlantState, Truth};
+use gecko_record::{topics, RunRecorder};
 use gecko_runtime::{make_node, subscriber, topic};
 use gecko_sim::{Summary, TraceRow};
 
@@ -49,6 +51,8 @@ pub struct Recording {
     pub truths: Vec<TruthSample>,
     /// Health samples.
     pub health: Vec<HealthSample>,
+    /// Why run.mcap could not be written, if it could not: reported after the other outputs.
+    pub mcap_error: Option<String>,
 }
 
 fn spawn(exe: &Path, role: &str, args: &RunArgs, extra: &[&str]) -> Result<Child> {
@@ -73,7 +77,36 @@ pub fn terminate(child: &mut Child, name: &str) {
     }
 }
 
-/// Runs the stack and records it.
+/// Creates `path` for a recording of the real processes (made by `source`, on
+/// CLOCK_MONOTONIC: log_time is when this process took the sample from its port).
+pub fn open_mcap(path: &Path, source: &str, scenario: &Scenario) -> Result<RunRecorder> {
+    RunRecorder::create(
+        path,
+        &[
+            ("source", source),
+            ("scenario", &scenario.name),
+            (
+                "clock",
+                "CLOCK_MONOTONIC: log_time when the recorder took the sample",
+            ),
+        ],
+    )
+    .with_context(|| format!("cannot create {}", path.display()))
+}
+
+/// Closes a run's recording; the error, if it could not be written.
+pub fn finish_mcap(mcap: RunRecorder, path: &Path) -> Option<String> {
+    match mcap.finish() {
+        Ok(_) => None,
+        Err(e) => {
+            let e = format!("cannot write {}: {e}", path.display());
+            tracing::error!("{e}; the other outputs are written");
+            Some(e)
+        }
+    }
+}
+
+/// Runs the stack and records it (also to `run.mcap` in the output directory, as it goes).
 pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     gecko_runtime::quiet_iceoryx2();
     let node = make_node("gecko-run")?;
@@ -82,6 +115,10 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     let commands = subscriber::<topic::Command>(&node, &args.prefix, big)?;
     let truths = subscriber::<topic::Truth>(&node, &args.prefix, big)?;
     let health = subscriber::<topic::Health>(&node, &args.prefix, big)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mcap_path = args.out.join("run.mcap");
+    let mut mcap = open_mcap(&mcap_path, "gecko run", scenario)?;
     let exe = std::env::current_exe().context("cannot find the gecko executable")?;
     let mut extra = Vec::new();
     if let Some(f) = args.filter {
@@ -107,27 +144,32 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
         commands: Vec::with_capacity(expected + 16),
         truths: Vec::with_capacity(expected),
         health: Vec::new(),
+        mcap_error: None,
     };
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let mut interrupted = false;
-    let drain = |rec: &mut Recording| -> Result<()> {
+    let drain = |rec: &mut Recording, mcap: &mut RunRecorder| -> Result<()> {
         while let Some(s) = states.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::STATE, s.received_ns, &s.payload);
             rec.states.push(s.payload);
         }
         while let Some(s) = commands.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::COMMAND, s.received_ns, &s.payload);
             rec.commands.push(s.payload);
         }
         while let Some(s) = truths.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::TRUTH, s.received_ns, &s.payload);
             rec.truths.push(s.payload);
         }
         while let Some(s) = health.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            mcap.write(topics::HEALTH, s.received_ns, &s.payload);
             rec.health.push(s.payload);
         }
         Ok(())
     };
     loop {
-        drain(&mut rec)?;
+        drain(&mut rec, &mut mcap)?;
         if node.wait(Duration::ZERO).is_err() {
             interrupted = true;
             eprintln!();
@@ -163,11 +205,12 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     }
     eprintln!();
     std::thread::sleep(Duration::from_millis(20));
-    drain(&mut rec)?;
+    drain(&mut rec, &mut mcap)?;
     terminate(&mut plant, "plant");
     terminate(&mut controller, "controller");
     std::thread::sleep(Duration::from_millis(20));
-    drain(&mut rec)?;
+    drain(&mut rec, &mut mcap)?;
+    rec.mcap_error = finish_mcap(mcap, &mcap_path);
     if interrupted {
         tracing::warn!("the run was interrupted; writing what was recorded");
     }
@@ -383,6 +426,9 @@ pub fn write_outputs(
     )?;
     if !no_plots {
         gecko_sim::plot::write_plots(out, &rows, &scenario.controller.obstacles)?;
+    }
+    if let Some(e) = &rec.mcap_error {
+        bail!("{e} (trace.csv, summary.json and the plots are written)");
     }
     Ok(summary)
 }
