@@ -120,6 +120,16 @@ pub struct MavlinkParams {
     /// Run without signing: anyone on the link can send commands and states. Must be said
     /// explicitly; the bridge warns about it at start and once a minute.
     pub insecure_unsigned: bool,
+    /// Ground-station links (none by default): the bridge forwards the autopilot's
+    /// telemetry to each and adds its own status messages.
+    pub gcs_links: Vec<LinkAddress>,
+    /// The most frames per second of each message id forwarded to a ground station \[Hz\].
+    pub gcs_rate_hz: f64,
+    /// Frames from a ground station are forwarded to the autopilot (else only counted).
+    pub gcs_forward_to_autopilot: bool,
+    /// Frames to the ground stations are signed with the link's key, and only frames from
+    /// them signed with it are forwarded to the autopilot.
+    pub gcs_signed: bool,
 }
 
 impl MavlinkParams {
@@ -184,8 +194,73 @@ pub const MAVLINK: SectionSpec = SectionSpec {
           "Run the link unsigned: anyone who can reach it can command the drone. Required (true) \
            when there is no signing_key_file, refused beside one in the same file (a file's own \
            choice overrides its base's); the bridge warns every minute."),
+        k("gcs_links", Kind::Texts, "", D::Empty, R::Syntax("udpin:HOST:PORT, udpout:HOST:PORT or serial:PATH:BAUD, each"),
+          "Ground-station links (QGroundControl, MAVProxy), any number: the bridge forwards the \
+           autopilot's telemetry to each (rate-limited, gcs_rate_hz) and sends its own HEARTBEAT, \
+           SYS_STATUS, STATUSTEXT and NAMED_VALUE_FLOAT as component 191. None may repeat \
+           another or use the address of bridge_link or autopilot_link."),
+        k("gcs_rate_hz", Kind::Float, "Hz", D::Float(10.0), R::OpenClosed(0.0, 100.0),
+          "The most frames per second of each message id forwarded from the autopilot to a \
+           ground station (the autopilot's 1 kHz state would flood one)."),
+        k("gcs_forward_to_autopilot", Kind::Bool, "", D::Bool(false), R::Any,
+          "Forward what a ground station sends to the autopilot (it can then command the \
+           drone); false: frames from a ground station are decoded, counted and dropped. On a \
+           signed link it needs gcs_signed (else the bridge would sign what anyone sent)."),
+        k("gcs_signed", Kind::Bool, "", D::Bool(false), R::Any,
+          "Sign the frames to the ground stations with signing_key_file, and forward to the \
+           autopilot only ground-station frames signed with it; false: ground-station links \
+           are unsigned (telemetry out, nothing in). Needs a signing_key_file."),
     ],
 };
+
+/// The part of a link that names a place (HOST:PORT or the device path), so that
+/// `udpin:H:P` and `udpout:H:P` count as the same address.
+fn place(a: &LinkAddress) -> String {
+    match a {
+        LinkAddress::UdpIn(hp) | LinkAddress::UdpOut(hp) => hp.clone(),
+        LinkAddress::Serial { path, .. } | LinkAddress::Pty(path) => path.display().to_string(),
+    }
+}
+
+/// Reads and checks `gcs_links`: each parses, is not a pty, repeats no other and does not
+/// use the autopilot link's address.
+fn gcs_links(
+    c: &Checker<'_>,
+    m: &Section<'_>,
+    autopilot: &[&LinkAddress],
+) -> Result<Vec<LinkAddress>, ConfigError> {
+    let key = m.dotted("gcs_links");
+    let mut out: Vec<LinkAddress> = Vec::new();
+    for (i, v) in m.strs("gcs_links")?.into_iter().enumerate() {
+        let at = format!("{key}[{i}]");
+        let a = LinkAddress::parse(v).map_err(|reason| c.fail(&at, format!("{v:?}"), &reason))?;
+        if matches!(a, LinkAddress::Pty(_)) {
+            return Err(c.fail(
+                &at,
+                format!("{v:?}"),
+                "pty: is the sim-autopilot's; a ground station is udpin:, udpout: or serial:",
+            ));
+        }
+        if let Some(j) = out.iter().position(|o| place(o) == place(&a)) {
+            return Err(c.fail(
+                &at,
+                format!("{v:?}"),
+                &format!("repeats the address of {key}[{j}]"),
+            ));
+        }
+        if let Some(l) = autopilot.iter().find(|l| place(l) == place(&a)) {
+            return Err(c.fail(
+                &at,
+                format!("{v:?}"),
+                &format!(
+                    "uses the address of the autopilot link ({l}): a ground station needs its own"
+                ),
+            ));
+        }
+        out.push(a);
+    }
+    Ok(out)
+}
 
 /// Reads the `[mavlink]` table; the limits that depend on other keys are in `checks.rs`.
 pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, ConfigError> {
@@ -260,9 +335,31 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         _ => {}
     }
     let signing_state_dir = path("signing_state_dir")?;
+    let autopilot_link = link("autopilot_link")?;
+    let ends: Vec<&LinkAddress> = std::iter::once(&bridge_link)
+        .chain(autopilot_link.as_ref())
+        .collect();
+    let gcs_links = gcs_links(c, m, &ends)?;
+    let gcs_signed = m.bool("gcs_signed")?;
+    let gcs_forward_to_autopilot = m.bool("gcs_forward_to_autopilot")?;
+    if gcs_signed && signing_key_file.is_none() {
+        return Err(c.fail(
+            "mavlink.gcs_signed",
+            true,
+            "needs a signing_key_file (the link runs insecure_unsigned)",
+        ));
+    }
+    if gcs_forward_to_autopilot && signing_key_file.is_some() && !gcs_signed {
+        return Err(c.fail(
+            "mavlink.gcs_forward_to_autopilot",
+            true,
+            "on a signed link needs gcs_signed = true: the bridge would sign, and the autopilot \
+             accept, whatever anyone sent to a ground-station link",
+        ));
+    }
     Ok(MavlinkParams {
         bridge_link,
-        autopilot_link: link("autopilot_link")?,
+        autopilot_link,
         system_id: m.int("system_id")?,
         autopilot_component_id,
         command_rate_hz: m.f64("command_rate_hz")?,
@@ -275,6 +372,10 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         signing_link_id: m.int("signing_link_id")?,
         signing_state_dir,
         insecure_unsigned,
+        gcs_links,
+        gcs_rate_hz: m.f64("gcs_rate_hz")?,
+        gcs_forward_to_autopilot,
+        gcs_signed,
     })
 }
 

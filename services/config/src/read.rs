@@ -293,6 +293,24 @@ impl<'a> Section<'a> {
         Ok(out)
     }
 
+    /// An array of strings ([`Default::Empty`]: none when the file leaves it out).
+    pub fn strs(&self, key: &str) -> Result<Vec<&'a str>, ConfigError> {
+        let spec = self.spec_of(key)?;
+        let items = match (self.given(key), spec.default) {
+            (Some(Value::Array(items)), _) => items,
+            (Some(v), _) => return Err(self.wrong_type(key, v, "an array of strings")),
+            (None, Default::Empty) => return Ok(Vec::new()),
+            (None, _) => return Err(self.missing(key)),
+        };
+        items
+            .iter()
+            .map(|item| match item {
+                Value::String(s) => Ok(s.as_str()),
+                v => Err(self.wrong_type(key, v, "an array of strings")),
+            })
+            .collect()
+    }
+
     /// An array of `[y, z]` points, each coordinate range-checked (errors name `key[i][j]`).
     pub fn points(&self, key: &str) -> Result<Vec<[f64; 2]>, ConfigError> {
         let spec = self.spec_of(key)?;

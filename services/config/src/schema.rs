@@ -19,6 +19,8 @@ pub enum Kind {
     Floats(usize),
     /// An array of `[y, z]` points.
     Points,
+    /// An array of strings (any number, none included).
+    Texts,
 }
 
 impl fmt::Display for Kind {
@@ -30,6 +32,7 @@ impl fmt::Display for Kind {
             Kind::Text => write!(f, "string"),
             Kind::Floats(n) => write!(f, "[float; {n}]"),
             Kind::Points => write!(f, "[[y, z], ...]"),
+            Kind::Texts => write!(f, "[string, ...]"),
         }
     }
 }
@@ -51,6 +54,8 @@ pub enum Default {
     Text(&'static str),
     /// An array of numbers.
     Floats(&'static [f64]),
+    /// An empty array (of strings).
+    Empty,
 }
 
 impl fmt::Display for Default {
@@ -62,6 +67,7 @@ impl fmt::Display for Default {
             Default::Int(i) => write!(f, "{i}"),
             Default::Bool(b) => write!(f, "{b}"),
             Default::Text(s) => write!(f, "{s:?}"),
+            Default::Empty => write!(f, "[]"),
             Default::Floats(v) => {
                 let items: Vec<String> = v.iter().map(|x| x.to_string()).collect();
                 write!(f, "[{}]", items.join(", "))

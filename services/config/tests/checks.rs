@@ -250,3 +250,92 @@ fn a_working_area_that_is_empty_or_leaves_out_the_start_is_refused() {
         "outside wall.area_m",
     );
 }
+
+#[test]
+fn ground_station_links_are_parsed_and_checked() {
+    let key = "signing_key_file = \"hil.key\"";
+    let with = |extra: &str| format!("{key}\n{extra}");
+    let gcs = |links: &str| with(&format!("gcs_links = [{links}]"));
+    let s = Scenario::from_toml(
+        &config(
+            true,
+            &[(
+                key,
+                &gcs("\"udpout:127.0.0.1:14550\", \"udpin:0.0.0.0:14551\""),
+            )],
+        ),
+        Path::new("configs/case.toml"),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let m = s.mavlink.unwrap();
+    assert_eq!(m.gcs_links.len(), 2);
+    assert_eq!(m.gcs_links[0].to_string(), "udpout:127.0.0.1:14550");
+    assert_eq!(
+        (m.gcs_rate_hz, m.gcs_forward_to_autopilot, m.gcs_signed),
+        (10.0, false, false)
+    );
+    // None by default.
+    let s = Scenario::from_toml(&config(true, &[]), Path::new("configs/case.toml")).unwrap();
+    assert!(s.mavlink.unwrap().gcs_links.is_empty());
+    refused(
+        true,
+        &[(key, &gcs("\"udp:1.2.3.4:5\""))],
+        "mavlink.gcs_links[0]",
+        "udpout:HOST:PORT",
+    );
+    refused(
+        true,
+        &[(
+            key,
+            &gcs("\"udpout:127.0.0.1:14550\", \"udpin:127.0.0.1:14550\""),
+        )],
+        "mavlink.gcs_links[1]",
+        "repeats the address of mavlink.gcs_links[0]",
+    );
+    // The autopilot link's own address, whichever end or direction.
+    refused(
+        true,
+        &[(key, &gcs("\"udpout:127.0.0.1:14540\""))],
+        "mavlink.gcs_links[0]",
+        "autopilot link",
+    );
+    refused(
+        true,
+        &[(key, &gcs("\"pty:/tmp/x\""))],
+        "mavlink.gcs_links[0]",
+        "pty:",
+    );
+    refused(
+        true,
+        &[(key, &with("gcs_rate_hz = 0.0"))],
+        "mavlink.gcs_rate_hz",
+        "(0, 100]",
+    );
+    // Forwarding a ground station's frames to a signed autopilot needs them signed.
+    refused(
+        true,
+        &[(key, &with("gcs_forward_to_autopilot = true"))],
+        "mavlink.gcs_forward_to_autopilot",
+        "gcs_signed",
+    );
+    accepted(
+        true,
+        &[(
+            key,
+            &with("gcs_forward_to_autopilot = true\ngcs_signed = true"),
+        )],
+    );
+    refused(
+        true,
+        &[(key, "insecure_unsigned = true\ngcs_signed = true")],
+        "mavlink.gcs_signed",
+        "signing_key_file",
+    );
+    accepted(
+        true,
+        &[(
+            key,
+            "insecure_unsigned = true\ngcs_forward_to_autopilot = true",
+        )],
+    );
+}

@@ -58,7 +58,7 @@ fn every_default_is_in_its_own_range() {
                 D::Float(v) => k.range.contains(v),
                 D::Int(v) => k.range.contains(v as f64),
                 D::Floats(v) => v.iter().all(|x| k.range.contains(*x)),
-                D::Required | D::Absent | D::Bool(_) | D::Text(_) => true,
+                D::Required | D::Absent | D::Bool(_) | D::Text(_) | D::Empty => true,
             };
             assert!(
                 ok,
