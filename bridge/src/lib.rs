@@ -59,9 +59,16 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+mod gcs;
+mod gcs_link;
 mod node;
 mod ports;
 
+pub use gcs::{
+    ForwardLimiter, GcsOutputs, GcsReporter, GcsView, NamedValue, StatusText, SysStatus,
+    GCS_STATUS_PERIOD_NS, GCS_TEXTS_PER_UPDATE, GCS_VALUES_PERIOD_NS,
+};
+pub use gcs_link::GcsCounters;
 pub use node::{
     ActuatorCommand, Arrived, BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox, TimesyncAnswer,
     TimesyncRequest, FRAMES_PER_UPDATE, HEARTBEAT_PERIOD_NS, STATES_PER_UPDATE, TIMESYNC_PERIOD_NS,

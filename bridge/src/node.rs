@@ -20,6 +20,7 @@ use mavlink::dialects::common::{
     MavMessage, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA, TIMESYNC_DATA,
 };
 
+use crate::gcs::{GcsOutputs, GcsReporter, GcsView};
 use crate::BridgeError;
 
 /// The most frames one update takes. The ports stop reading the link when the inbox is full
@@ -211,6 +212,8 @@ pub struct BridgeOutputs {
     pub link: Option<LinkSample>,
     /// `<prefix>/health`, at the health period.
     pub health: Option<HealthSample>,
+    /// The bridge's own messages to the ground stations (`mavlink.gcs_links` only).
+    pub gcs: GcsOutputs,
 }
 
 /// Pairs ATTITUDE_QUATERNION and LOCAL_POSITION_NED of the same autopilot sample.
@@ -284,6 +287,8 @@ pub struct BridgeNode {
     /// When the next "running unsigned" warning is due (unsigned links only).
     next_unsigned_warning_ns: Option<u64>,
     unsigned_warnings: u64,
+    /// What the ground stations are told (`None`: no `mavlink.gcs_links`).
+    gcs: Option<GcsReporter>,
 }
 
 impl BridgeNode {
@@ -327,6 +332,7 @@ impl BridgeNode {
             // Due at the first update: the warning comes at start.
             next_unsigned_warning_ns: m.insecure_unsigned.then_some(0),
             unsigned_warnings: 0,
+            gcs: (!m.gcs_links.is_empty()).then(GcsReporter::new),
             m,
         })
     }
@@ -641,6 +647,9 @@ impl Node for BridgeNode {
         self.health.ticks += 1;
         self.warn_if_unsigned(now);
         let mut out = BridgeOutputs::default();
+        if let Some(g) = &mut self.gcs {
+            g.observe(now, &inputs.commands, &mut out.gcs);
+        }
         self.take_commands(&mut inputs.commands);
         self.watch_heartbeat(now);
         for a in inputs.frames.as_slice() {
@@ -659,7 +668,8 @@ impl Node for BridgeNode {
         }
         // An I/O error closed the link: the state is withheld as on a lost link until it is
         // reopened and the autopilot's heartbeat comes again.
-        if std::mem::take(&mut inputs.link_failed) && self.ls.link == link_state::UP {
+        let link_failed = std::mem::take(&mut inputs.link_failed);
+        if link_failed && self.ls.link == link_state::UP {
             self.ls.link = link_state::LOST;
             self.ls.link_lost_events += 1;
         }
@@ -682,6 +692,14 @@ impl Node for BridgeNode {
             h.failsafe_ticks = self.ls.hold_sent;
             h.last_seq = self.state_seq;
             out.health = Some(*h);
+        }
+        if let Some(g) = &mut self.gcs {
+            let view = GcsView {
+                ls: self.ls,
+                command_stale: self.command_stale,
+                link_failed,
+            };
+            g.update(now, &view, &mut out.gcs);
         }
         self.due = Some(due);
         Ok(Step::Publish(out))

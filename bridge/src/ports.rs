@@ -14,6 +14,7 @@ use gecko_runtime::executor::Ports;
 use gecko_runtime::{make_node, publisher, subscriber, topic, IpcNode, Publisher, Subscriber};
 use mavlink::dialects::common::MavMessage;
 
+use crate::gcs_link::GcsLinks;
 use crate::node::{BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox};
 use crate::BridgeError;
 
@@ -49,6 +50,8 @@ pub struct BridgePorts {
     buf: Box<[u8]>,
     commands_sent: u64,
     send_dropped: u64,
+    /// The ground-station links (`mavlink.gcs_links`; none: nothing to do).
+    gcs: GcsLinks,
 }
 
 impl BridgePorts {
@@ -90,6 +93,7 @@ impl BridgePorts {
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             commands_sent: 0,
             send_dropped: 0,
+            gcs: GcsLinks::open(m, signing),
         })
     }
 
@@ -129,6 +133,7 @@ impl BridgePorts {
         ls.peer_address_changes = self.gate.counters.address_changes;
         ls.replays = c.replays;
         ls.commands_sent = self.commands_sent;
+        self.gcs.fill(&mut ls);
         ls
     }
 
@@ -176,14 +181,19 @@ impl BridgePorts {
             };
             let from = link.last_sender();
             let gate = &mut self.gate;
+            let gcs = &mut self.gcs;
             let mut follow = None;
             let mut handle = |f: Frame| {
                 // Only the autopilot's frames (signed, with signing on), from its address,
                 // reach the node; only they may move the peer.
                 match gate.judge(&f.header, f.signed, from, now) {
-                    Verdict::Take => frames.push(f, now),
+                    Verdict::Take => {
+                        gcs.offer(&f, now);
+                        frames.push(f, now);
+                    }
                     Verdict::TakeFromNewAddress(a) => {
                         follow = Some(a);
+                        gcs.offer(&f, now);
                         frames.push(f, now);
                     }
                     Verdict::Refuse(_) => {}
@@ -201,6 +211,19 @@ impl BridgePorts {
             self.encoder.follow(self.decoder.newest_accepted());
         }
         Ok(())
+    }
+
+    /// Routes a ground station's frame to the autopilot under its own header (only with
+    /// `mavlink.gcs_forward_to_autopilot`).
+    fn send_routed(&mut self, now: u64, f: &Frame) {
+        let Some(link) = self.link.as_mut() else {
+            return;
+        };
+        match link.send(self.encoder.encode_as(f.header, &f.message)) {
+            Ok(Sent::Ok) => {}
+            Ok(Sent::Dropped) => self.send_dropped += 1,
+            Err(e) => self.fail(now, &e),
+        }
     }
 
     /// Sends one message if the link is open; `None` if it is closed or just failed.
@@ -254,6 +277,16 @@ impl Ports<BridgeNode> for BridgePorts {
         }
         if let Some(r) = &out.timesync_request {
             self.send(now_ns, &r.message());
+        }
+        // The ground stations after everything for the autopilot: they never delay it.
+        if !self.gcs.is_empty() {
+            let ls = self.with_link_counters(LinkSample::default());
+            self.gcs.write(now_ns, &out.gcs, &ls);
+            let routed = self.gcs.take_for_autopilot();
+            for f in &routed {
+                self.send_routed(now_ns, f);
+            }
+            self.gcs.give_back(routed);
         }
         if let Some(ls) = out.link {
             self.link_topic.publish(self.with_link_counters(ls))?;

@@ -536,6 +536,20 @@ impl Encoder {
         raw.raw_bytes()
     }
 
+    /// Serialises (and signs) `message` under another sender's `header` (a routed frame
+    /// keeps its system, component and sequence number); our own sequence does not move.
+    pub fn encode_as(&mut self, header: MavHeader, message: &MavMessage) -> &[u8] {
+        let raw = &mut *self.raw;
+        match &mut self.signing {
+            Some(signing) => {
+                raw.serialize_message_for_signing(header, message);
+                signing.sign(raw);
+            }
+            None => raw.serialize_message(header, message),
+        }
+        raw.raw_bytes()
+    }
+
     /// Whether frames are signed.
     pub fn signs(&self) -> bool {
         self.signing.is_some()

@@ -1,12 +1,15 @@
 //! gecko's values as MAVLink messages and back: the actuator command (#139), the state
-//! messages (#31, #32), HEARTBEAT and TIMESYNC. Pure functions, shared by the bridge and the
+//! messages (#31, #32), HEARTBEAT and TIMESYNC, and the bridge's status for a ground
+//! station (HEARTBEAT, SYS_STATUS, STATUSTEXT, NAMED_VALUE_FLOAT). Pure functions, shared by the bridge and the
 //! sim-autopilot so that both ends agree by construction (and pymavlink checks them from
 //! outside).
 
 use gecko_control::{ActuatorLimits, WallState};
 use mavlink::dialects::common::{
-    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA,
-    HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA, TIMESYNC_DATA,
+    MavAutopilot, MavMessage, MavModeFlag, MavSeverity, MavState, MavSysStatusSensor,
+    MavSysStatusSensorExtended, MavType, ATTITUDE_QUATERNION_DATA, HEARTBEAT_DATA,
+    LOCAL_POSITION_NED_DATA, NAMED_VALUE_FLOAT_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA,
+    STATUSTEXT_DATA, SYS_STATUS_DATA, TIMESYNC_DATA,
 };
 
 use crate::frames::{torque_from_frd, torque_to_frd, NedState, WallFrame};
@@ -149,13 +152,67 @@ pub fn wall_state(
 
 /// HEARTBEAT of the bridge: an onboard controller, not an autopilot.
 pub fn bridge_heartbeat() -> MavMessage {
+    onboard_heartbeat(MavState::MAV_STATE_ACTIVE)
+}
+
+/// HEARTBEAT of the bridge to a ground station: an onboard controller whose system status
+/// says whether the loop runs (ACTIVE), waits for the autopilot (STANDBY) or is in a
+/// failsafe (CRITICAL).
+pub fn onboard_heartbeat(system_status: MavState) -> MavMessage {
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
         custom_mode: 0,
         mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
         autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
         base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_ACTIVE,
+        system_status,
         mavlink_version: 3,
+    })
+}
+
+/// The bridge's SYS_STATUS: no sensors of its own, no battery; the link's health in
+/// `drop_rate_comm` (frames lost, in 0.01 %) and `errors_comm`, and gecko's counters in
+/// `errors_count1..4` (see docs/hil.md), each saturating at 65535.
+pub fn sys_status(drop_rate_comm: u16, errors_comm: u16, errors_count: [u16; 4]) -> MavMessage {
+    MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+        onboard_control_sensors_present: MavSysStatusSensor::empty(),
+        onboard_control_sensors_enabled: MavSysStatusSensor::empty(),
+        onboard_control_sensors_health: MavSysStatusSensor::empty(),
+        load: 0,
+        voltage_battery: u16::MAX,
+        current_battery: -1,
+        drop_rate_comm,
+        errors_comm,
+        errors_count1: errors_count[0],
+        errors_count2: errors_count[1],
+        errors_count3: errors_count[2],
+        errors_count4: errors_count[3],
+        battery_remaining: -1,
+        onboard_control_sensors_present_extended: MavSysStatusSensorExtended::empty(),
+        onboard_control_sensors_enabled_extended: MavSysStatusSensorExtended::empty(),
+        onboard_control_sensors_health_extended: MavSysStatusSensorExtended::empty(),
+    })
+}
+
+/// STATUSTEXT of one line (at most 50 bytes, NUL-padded; longer text is cut by the caller).
+pub fn statustext(severity: MavSeverity, text: [u8; 50]) -> MavMessage {
+    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+        severity,
+        text: text.into(),
+        id: 0,
+        chunk_seq: 0,
+    })
+}
+
+/// NAMED_VALUE_FLOAT; `name` is cut to its 10 bytes.
+pub fn named_value_float(time_boot_ms: u32, name: &str, value: f32) -> MavMessage {
+    let mut n = [0u8; 10];
+    let b = name.as_bytes();
+    let len = b.len().min(n.len());
+    n[..len].copy_from_slice(&b[..len]);
+    MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
+        time_boot_ms,
+        value,
+        name: n.into(),
     })
 }
 

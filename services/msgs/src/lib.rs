@@ -249,6 +249,18 @@ pub struct LinkSample {
     /// Times the autopilot's clock (time_boot_ms) went back or leapt ahead: a reboot, a
     /// link event that holds until its next heartbeat; the state's time stays continuous.
     pub autopilot_clock_jumps: u64,
+    /// Frames sent to the ground-station links (`mavlink.gcs_links`), each link counted.
+    pub gcs_sent: u64,
+    /// Frames a ground-station link refused (full buffer, udpin before a peer, I/O error):
+    /// dropped, never waited for.
+    pub gcs_dropped: u64,
+    /// Autopilot frames not forwarded to the ground stations: over `mavlink.gcs_rate_hz`
+    /// for their message id.
+    pub gcs_throttled: u64,
+    /// Frames received from the ground stations (decoded; dropped unless forwarded).
+    pub gcs_received: u64,
+    /// Of those, forwarded to the autopilot (`mavlink.gcs_forward_to_autopilot`).
+    pub gcs_to_autopilot: u64,
     /// [`link_state`].
     pub link: u8,
     /// Heartbeats are being sent (the controller is alive and fresh).
@@ -268,6 +280,6 @@ mod tests {
         assert_eq!(std::mem::size_of::<CommandSample>(), 5 * 8 + 15 * 8 + 8);
         assert_eq!(std::mem::size_of::<TruthSample>(), 3 * 8 + 10 * 8 + 8);
         assert_eq!(std::mem::size_of::<HealthSample>(), 8 + 11 * 8);
-        assert_eq!(std::mem::size_of::<LinkSample>(), 20 * 8 + 8);
+        assert_eq!(std::mem::size_of::<LinkSample>(), 25 * 8 + 8);
     }
 }
