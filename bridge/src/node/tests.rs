@@ -748,3 +748,78 @@ fn a_signed_bridge_never_warns_about_signing() {
     }
     assert_eq!(n.unsigned_warnings(), 0);
 }
+
+/// configs/hil-udp.toml with one ground-station link.
+fn gcs_node() -> BridgeNode {
+    let mut s = scenario();
+    if let Some(m) = s.mavlink.as_mut() {
+        m.gcs_links = vec![gecko_config::LinkAddress::UdpOut("127.0.0.1:14550".into())];
+    }
+    BridgeNode::new(&s).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn said(out: &BridgeOutputs) -> Vec<String> {
+    let texts = out.gcs.texts.as_slice().iter();
+    texts.map(|t| t.as_str().to_string()).collect()
+}
+
+#[test]
+fn without_a_ground_station_link_the_node_says_nothing_to_one() {
+    let mut n = node();
+    let out = link_up(&mut n);
+    assert!(out.gcs.heartbeat.is_none() && out.gcs.texts.is_empty());
+}
+
+#[test]
+fn the_ground_station_hears_of_the_link_and_of_a_silent_controller_and_keeps_its_heartbeat() {
+    let mut n = gcs_node();
+    let out = link_up(&mut n);
+    assert_eq!(said(&out), ["autopilot link up"]);
+    assert_eq!(
+        out.gcs.heartbeat,
+        Some(mavlink::dialects::common::MavState::MAV_STATE_CRITICAL),
+        "no controller yet"
+    );
+    let mut texts = Vec::new();
+    let mut beats = Vec::new();
+    // The controller answers at T0 + 1 ms with h_obst 0.03, then is silent for 2.5 s.
+    for k in 1..=3000u64 {
+        let now = T0 + k * MS;
+        let commands = if k == 1 {
+            let mut c = command(now, 1);
+            c.payload.h_obst = 0.03;
+            c.payload.h_slip = 1.25;
+            vec![c]
+        } else {
+            vec![]
+        };
+        let out = step(&mut n, now, &commands, &[heartbeat()]);
+        texts.extend(said(&out).into_iter().map(|t| (k, t)));
+        if let Some(s) = out.gcs.heartbeat {
+            // The ground station's heartbeat goes on while the autopilot's stops.
+            beats.push((k, s, out.heartbeat));
+        }
+        if k == 200 {
+            let v = out.gcs.values.as_slice();
+            assert_eq!(v[0].name, "h_obst_min");
+            assert!((v[0].value - 0.03).abs() < 1e-6);
+            assert!(v.iter().any(|v| v.name == "h_slip_min" && v.value == 1.25));
+        }
+    }
+    assert_eq!(
+        texts,
+        [
+            (1, "controller commands forwarded".to_string()),
+            (22, "controller stale, bridge holds".to_string()),
+        ]
+    );
+    use mavlink::dialects::common::MavState;
+    assert_eq!(
+        beats,
+        [
+            (1000, MavState::MAV_STATE_CRITICAL, false),
+            (2000, MavState::MAV_STATE_CRITICAL, false),
+            (3000, MavState::MAV_STATE_CRITICAL, false),
+        ]
+    );
+}

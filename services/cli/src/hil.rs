@@ -431,6 +431,11 @@ fn write(
             "peer_refused": last_link.peer_refused,
             "peer_address_changes": last_link.peer_address_changes,
             "autopilot_clock_jumps": last_link.autopilot_clock_jumps,
+            "gcs_sent": last_link.gcs_sent,
+            "gcs_dropped": last_link.gcs_dropped,
+            "gcs_throttled": last_link.gcs_throttled,
+            "gcs_received": last_link.gcs_received,
+            "gcs_to_autopilot": last_link.gcs_to_autopilot,
         },
         "autopilot": {
             "frames_ok": report["frames_ok"],
@@ -466,6 +471,7 @@ fn write(
                 "bridge": scenario.mavlink.as_ref().map(|m| m.bridge_link.to_string()),
                 "autopilot": scenario.mavlink.as_ref().and_then(|m| m.autopilot_link.as_ref()).map(|a| a.to_string()),
                 "signed": scenario.mavlink.as_ref().is_some_and(|m| m.signing_key_file.is_some()),
+                "gcs": scenario.mavlink.as_ref().map(|m| m.gcs_links.iter().map(|l| l.to_string()).collect::<Vec<_>>()).unwrap_or_default(),
             }),
         ),
     ];
