@@ -118,6 +118,18 @@ impl GcsLinks {
         }
     }
 
+    /// Frames the ground-station links' decoders refused: CRC errors, and with
+    /// `gcs_signed` unsigned, wrongly signed or replayed frames (logged at exit).
+    pub fn refused(&self) -> u64 {
+        self.links
+            .iter()
+            .map(|l| {
+                let c = l.decoder.counters;
+                c.crc_errors + c.signature_failures + c.replays
+            })
+            .sum()
+    }
+
     /// Whether there is any ground-station link.
     pub fn is_empty(&self) -> bool {
         self.links.is_empty()
@@ -279,6 +291,8 @@ impl GcsLinks {
                     if allowed && to_autopilot.len() < TO_AUTOPILOT_PER_UPDATE {
                         counters.to_autopilot += 1;
                         to_autopilot.push(f);
+                    } else if allowed {
+                        counters.dropped += 1;
                     }
                 };
                 if link.is_datagram() {

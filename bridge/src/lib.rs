@@ -29,6 +29,12 @@
 //!   heard from, until it has been silent past `mavlink.heartbeat_timeout_ms`
 //!   ([`gecko_mavlink::peer::PeerGate`]); the others are refused and counted
 //!   (`peer_refused`, `peer_address_changes` on the link topic) before the node sees them.
+//! * **ground stations** (`mavlink.gcs_links`, none by default): the autopilot's accepted
+//!   frames forwarded at most `mavlink.gcs_rate_hz` per message id, and the bridge's own
+//!   HEARTBEAT, SYS_STATUS, STATUSTEXT (one per event) and NAMED_VALUE_FLOAT as component 191
+//!   (decisions in [`GcsReporter`] and [`ForwardLimiter`], I/O after the autopilot's frames);
+//!   what a ground station sends is counted and dropped unless
+//!   `mavlink.gcs_forward_to_autopilot`, and never reaches the peer gate (docs/hil.md).
 //!
 //! ```
 //! use gecko_bridge::{BridgeInputs, BridgeNode};
@@ -190,6 +196,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         link = ?link,
         dropped = ports.send_dropped(),
         frames_dropped = node.frames_dropped(),
+        gcs = ?ports.gcs_counters(),
         "bridge stopped"
     );
     Ok(BridgeReport { link })

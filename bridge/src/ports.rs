@@ -116,6 +116,11 @@ impl BridgePorts {
         }
     }
 
+    /// The ground-station links' counters and their decoders' refusals.
+    pub fn gcs_counters(&self) -> (crate::GcsCounters, u64) {
+        (self.gcs.counters, self.gcs.refused())
+    }
+
     /// Frames the link refused for want of room (a full buffer, or udpin before a peer).
     pub fn send_dropped(&self) -> u64 {
         self.send_dropped
