@@ -233,14 +233,39 @@ fn encode_all(encoder: &mut Encoder, out: &BridgeOutputs) -> usize {
     if let Some(r) = &out.timesync_request {
         bytes += encoder.encode(&r.message()).len();
     }
+    // To the ground station.
+    if let Some(s) = out.gcs.heartbeat {
+        bytes += encoder.encode(&messages::onboard_heartbeat(s)).len();
+    }
+    if let Some(s) = out.gcs.sys_status {
+        bytes += encoder
+            .encode(&messages::sys_status(0, 0, s.errors_count))
+            .len();
+    }
+    for t in out.gcs.texts.as_slice() {
+        bytes += encoder
+            .encode(&messages::statustext(t.severity, t.text))
+            .len();
+    }
+    for v in out.gcs.values.as_slice() {
+        let m = messages::named_value_float(v.time_boot_ms, v.name, v.value);
+        bytes += encoder.encode(&m).len();
+    }
     bytes
 }
 
 #[test]
 fn updates_and_framing_allocate_nothing_after_start_up() {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/hil-udp.toml");
-    let scenario = gecko_config::Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+    let mut scenario = gecko_config::Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+    // With a ground station: its reports and the forwarding allocate nothing either.
+    if let Some(m) = scenario.mavlink.as_mut() {
+        m.gcs_links = vec![gecko_config::LinkAddress::UdpOut("127.0.0.1:14550".into())];
+    }
     let mut node = BridgeNode::new(&scenario).unwrap_or_else(|e| panic!("{e}"));
+    let mut limiter = gecko_bridge::ForwardLimiter::new(10.0);
+    let mut gcs = Encoder::new(1, 191, None, 0);
+    let mut forwarded = 0;
     let mut inputs = BridgeInputs {
         link_open: true,
         ..Default::default()
@@ -292,7 +317,12 @@ fn updates_and_framing_allocate_nothing_after_start_up() {
         }
         let before = allocations();
         for datagram in &wire {
-            decoder.push_datagram(datagram, &mut |f| inputs.frames.push(f, now));
+            decoder.push_datagram(datagram, &mut |f| {
+                if limiter.allow_frame(&f, now) {
+                    forwarded += gcs.encode_as(f.header, &f.message).len();
+                }
+                inputs.frames.push(f, now);
+            });
         }
         let tick = Tick {
             now_ns: now,
@@ -315,6 +345,7 @@ fn updates_and_framing_allocate_nothing_after_start_up() {
     // Slots at 1 ms; the command of 999 ms is stale from the slot of 1020 ms to 1199 ms.
     assert_eq!(holds, 180);
     assert!(bytes > 100_000, "{bytes} bytes sent");
+    assert!(forwarded > 1_000, "{forwarded} bytes forwarded");
     assert_eq!(node.link_sample().command_stale_events, 1);
 }
 

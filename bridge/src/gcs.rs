@@ -49,6 +49,12 @@ impl ForwardLimiter {
         }
     }
 
+    /// Whether frame `f`, read at `now`, is forwarded ([`ForwardLimiter::allow`] of its id).
+    pub fn allow_frame(&mut self, f: &gecko_mavlink::codec::Frame, now: u64) -> bool {
+        use mavlink::Message;
+        self.allow(f.message.message_id(), now)
+    }
+
     /// A frame of message `id` at `now`: whether it is forwarded (else counted as throttled).
     /// The first frame of an id goes at once, the next one a period later.
     pub fn allow(&mut self, id: u32, now: u64) -> bool {

@@ -20,7 +20,6 @@ use gecko_mavlink::{SigningSetup, BRIDGE_COMPONENT_ID};
 use gecko_msgs::LinkSample;
 use gecko_runtime::ratelimit::RateLimit;
 use mavlink::dialects::common::MavMessage;
-use mavlink::Message;
 
 use crate::gcs::{ForwardLimiter, GcsOutputs};
 
@@ -138,7 +137,7 @@ impl GcsLinks {
     /// An autopilot frame the peer gate took, at `now`: queued for the ground stations if
     /// its message id is under the rate (else counted as throttled).
     pub fn offer(&mut self, f: &Frame, now: u64) {
-        if self.links.is_empty() || !self.limiter.allow(f.message.message_id(), now) {
+        if self.links.is_empty() || !self.limiter.allow_frame(f, now) {
             return;
         }
         if self.queued == FORWARD_QUEUE {
