@@ -77,11 +77,16 @@ fn config(dir: &Path, gcs_port: u16, duration_s: f64, extra: &str) -> PathBuf {
     )
 }
 
-fn start_gcs(dir: &Path, port: u16) -> (Child, PathBuf) {
+fn start_gcs(dir: &Path, port: u16, key: Option<&[u8; 32]>) -> (Child, PathBuf) {
     let report = dir.join("gcs.json");
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("peers/pymavlink_gcs.py");
-    let child = Command::new("python3")
-        .arg(script)
+    let mut cmd = Command::new("python3");
+    cmd.arg(script);
+    if let Some(k) = key {
+        let hex: String = k.iter().map(|b| format!("{b:02x}")).collect();
+        cmd.args(["--key-hex", &hex]);
+    }
+    let child = cmd
         .args(["--port", &port.to_string()])
         .arg("--out")
         .arg(&report)
@@ -106,7 +111,14 @@ fn hil_with_gcs(name: &str, duration_s: f64, extra: &str, args: &[&str]) -> (Val
     let dir = scratch(name);
     let gcs_port = free_udp_port();
     let config = config(&dir, gcs_port, duration_s, extra);
-    let (mut gcs, report) = start_gcs(&dir, gcs_port);
+    // With gcs_signed the ground station has the link's key (made here, as `gecko hil`
+    // would on first use).
+    let key = extra.contains("gcs_signed = true").then(|| {
+        let path = dir.join("hil.key");
+        gecko_mavlink::keygen(&path).unwrap();
+        gecko_mavlink::load_key(&path).unwrap()
+    });
+    let (mut gcs, report) = start_gcs(&dir, gcs_port, key.as_ref());
     let out = dir.join("out");
     let o = Command::new(gecko_testkit::gecko_exe())
         .arg("hil")
@@ -309,5 +321,45 @@ fn with_gcs_forward_to_autopilot_the_ground_stations_frames_reach_the_autopilot(
         a["peer_refused"].as_u64().unwrap() >= forwarded * 9 / 10,
         "{a}"
     );
+    assert_eq!(b["rejected"], 0, "{b}");
+}
+
+#[test]
+fn with_gcs_signed_the_ground_station_checks_the_bridge_and_only_its_signed_frames_are_forwarded() {
+    if !have_pymavlink("gcs-signed") {
+        return;
+    }
+    let (s, g) = hil_with_gcs(
+        "gcs-signed",
+        4.0,
+        "gcs_signed = true\ngcs_forward_to_autopilot = true\n",
+        &[],
+    );
+    let b = &s["link"]["bridge"];
+    let a = &s["link"]["autopilot"];
+    // Everything the bridge sent verified with the key: pymavlink refuses what does not.
+    assert_eq!(g["signed"], true);
+    assert_eq!(g["badsig"], 0, "{g}");
+    assert_eq!(g["unsigned"], 0, "{g}");
+    assert!(g["goodsig"].as_u64().unwrap() > 50, "{g}");
+    assert!(g["heartbeats"].as_array().unwrap().len() >= 2, "{g}");
+    let (n, hz) = rate(&g, "1/1/ATTITUDE_QUATERNION");
+    assert!(n >= 20 && hz <= 11.0, "{n} at {hz} Hz");
+    // The ground station's signed frames (255, 190) were forwarded (and the sim-autopilot's
+    // gate refused them: not the bridge's); its unsigned ones that pretend to be the vehicle
+    // were refused by the link's decoder: not even counted as received.
+    let from_gcs = g["sent"]["gcs"].as_u64().unwrap();
+    let forwarded = b["gcs_to_autopilot"].as_u64().unwrap();
+    assert!(from_gcs >= 20, "{g}");
+    assert!(
+        forwarded >= from_gcs * 9 / 10 && forwarded <= from_gcs,
+        "{forwarded} of {from_gcs}: {b}"
+    );
+    assert_eq!(b["gcs_received"], forwarded, "{b}");
+    assert!(
+        a["peer_refused"].as_u64().unwrap() >= forwarded * 9 / 10,
+        "{a}"
+    );
+    assert_eq!(a["signature_failures"], 0, "{a}");
     assert_eq!(b["rejected"], 0, "{b}");
 }

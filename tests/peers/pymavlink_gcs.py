@@ -11,6 +11,11 @@ everything the bridge sends and, once it knows the bridge's address, sends every
 * frames that pretend to be the vehicle: a HEARTBEAT and a non-finite ATTITUDE_QUATERNION
   as the autopilot (1, 1), a SET_ACTUATOR_CONTROL_TARGET as the bridge (1, 191).
 
+With ``--key-hex`` (64 hex digits: the link's signing key) it checks the signatures of what
+it receives (pymavlink refuses frames that do not verify and counts them) and signs the
+ground station's own frames (255, 190); the frames that pretend to be the vehicle stay
+unsigned.
+
 None of them may reach the autopilot or count as its state (the test checks the bridge's and
 the sim-autopilot's counters). It prints ``ready`` once its port is bound. It stops when nothing came for ``--quiet-s`` after the first
 frame, or after ``--max-s``, and writes a JSON report to ``--out``: per sender and message
@@ -37,6 +42,7 @@ def main():
     p.add_argument("--send-period-s", type=float, default=0.1)
     p.add_argument("--quiet-s", type=float, default=2.0)
     p.add_argument("--max-s", type=float, default=90.0)
+    p.add_argument("--key-hex", default=None)
     a = p.parse_args()
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -49,6 +55,12 @@ def main():
     gcs = mav.MAVLink(None, srcSystem=255, srcComponent=190)
     as_autopilot = mav.MAVLink(None, srcSystem=1, srcComponent=1)
     as_bridge = mav.MAVLink(None, srcSystem=1, srcComponent=191)
+    if a.key_hex:
+        key = bytes.fromhex(a.key_hex)
+        rx.signing.secret_key = key
+        gcs.signing.secret_key = key
+        gcs.signing.link_id = 7
+        gcs.signing.sign_outgoing = True
 
     by_type = {}
     heartbeats = []
@@ -105,6 +117,11 @@ def main():
         alive = last_rx is not None and now - last_rx < 0.2
         if bridge is not None and alive and now >= next_send:
             next_send = now + a.send_period_s
+            if a.key_hex:
+                # pymavlink only counts its timestamp up per frame: follow the clock (10 us
+                # units since 2015-01-01 UTC), as a ground station does.
+                stamp = int((time.time() - 1420070400) * 100000)
+                gcs.signing.timestamp = max(gcs.signing.timestamp, stamp)
             frames = [
                 (gcs, gcs.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
                                               0, 0, 0, 0, 0, 0, 0), "gcs"),
@@ -129,6 +146,10 @@ def main():
         "values": values,
         "sys_status": sys_status,
         "sent": sent,
+        "signed": bool(a.key_hex),
+        "badsig": rx.signing.badsig_count,
+        "goodsig": rx.signing.goodsig_count,
+        "unsigned": rx.signing.unsigned_count,
         "ran_s": time.monotonic() - t0,
     }
     with open(a.out, "w") as f:
