@@ -26,12 +26,16 @@ use crate::gcs::{ForwardLimiter, GcsOutputs};
 /// Autopilot frames queued for the ground stations in one update (beyond: dropped and
 /// counted; at `gcs_rate_hz` per id only a few are due at a time).
 const FORWARD_QUEUE: usize = 8;
-/// Frames read from one ground-station link per update (the rest waits in the socket).
-const READS_PER_UPDATE: usize = 8;
+/// Frames read from one ground-station link per read, once a millisecond (the rest waits
+/// in the socket).
+const READS_PER_READ: usize = 8;
 /// Frames from the ground stations forwarded to the autopilot per update.
 const TO_AUTOPILOT_PER_UPDATE: usize = 8;
 /// The receive buffer \[bytes\].
 const RECV_BYTES: usize = 2048;
+/// How often the ground-station links are read \[ns\]: a ground station sends a few frames a
+/// second, so reading them every millisecond, not at every 50 us poll, is plenty.
+const READ_PERIOD_NS: u64 = 1_000_000;
 /// How long a failed ground-station link waits before it is opened again \[ns\].
 const REOPEN_NS: u64 = 1_000_000_000;
 
@@ -69,6 +73,7 @@ pub struct GcsLinks {
     require_signed: bool,
     system_id: u8,
     buf: Box<[u8]>,
+    next_read_ns: u64,
     error_log: RateLimit,
     /// What was counted.
     pub counters: GcsCounters,
@@ -112,6 +117,7 @@ impl GcsLinks {
             require_signed: signing.is_some(),
             system_id: m.system_id,
             buf: vec![0; RECV_BYTES].into_boxed_slice(),
+            next_read_ns: 0,
             error_log: RateLimit::per_second(),
             counters: GcsCounters::default(),
         }
@@ -206,7 +212,10 @@ impl GcsLinks {
                 &messages::named_value_float(v.time_boot_ms, v.name, v.value),
             );
         }
-        self.receive(now);
+        if now >= self.next_read_ns {
+            self.next_read_ns = now + READ_PERIOD_NS;
+            self.receive(now);
+        }
     }
 
     /// The ground stations' frames to forward to the autopilot (empty unless
@@ -251,14 +260,14 @@ impl GcsLinks {
         }
     }
 
-    /// Reads at most [`READS_PER_UPDATE`] times from each link; counts the frames and keeps
+    /// Reads at most [`READS_PER_READ`] times from each link; counts the frames and keeps
     /// those to forward.
     fn receive(&mut self, now: u64) {
         for l in &mut self.links {
             let Some(link) = l.link.as_mut() else {
                 continue;
             };
-            for _ in 0..READS_PER_UPDATE {
+            for _ in 0..READS_PER_READ {
                 let n = match link.recv(&mut self.buf) {
                     Ok(Some(n)) => n,
                     Ok(None) => break,
