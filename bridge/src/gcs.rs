@@ -426,10 +426,12 @@ impl GcsReporter {
                     ("qp_status", f64::from(w.status)),
                     ("qp_slack", w.slack_max),
                 ] {
+                    // (A value beyond f32, as "no obstacle" may be, is left out too.)
+                    let value = value as f32;
                     if value.is_finite() {
                         out.values.push(NamedValue {
                             name,
-                            value: value as f32,
+                            value,
                             time_boot_ms,
                         });
                     }
