@@ -125,6 +125,17 @@ pub fn torque_from_frd(t: [f64; 3]) -> [f64; 3] {
     [-t[2], t[1], t[0]]
 }
 
+/// A body rate (about b1, b2, b3) as MAVLink's roll, pitch, yaw rate (about forward, right,
+/// down): the same axis map as [`torque_to_frd`].
+pub fn rates_to_frd(omega: [f64; 3]) -> [f64; 3] {
+    torque_to_frd(omega)
+}
+
+/// The inverse of [`rates_to_frd`].
+pub fn rates_from_frd(w: [f64; 3]) -> [f64; 3] {
+    torque_from_frd(w)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,15 +1,19 @@
-//! gecko's values as MAVLink messages and back: the actuator command (#139), the state
+//! gecko's values as MAVLink messages and back: the actuator command (#139), the body-rate
+//! command (SET_ATTITUDE_TARGET, #82, attitude ignored), the state
 //! messages (#31, #32), HEARTBEAT and TIMESYNC. Pure functions, shared by the bridge and the
 //! sim-autopilot so that both ends agree by construction (and pymavlink checks them from
 //! outside).
 
 use gecko_control::{ActuatorLimits, WallState};
 use mavlink::dialects::common::{
-    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA,
-    HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA, TIMESYNC_DATA,
+    AttitudeTargetTypemask, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType,
+    ATTITUDE_QUATERNION_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA,
+    SET_ACTUATOR_CONTROL_TARGET_DATA, SET_ATTITUDE_TARGET_DATA, TIMESYNC_DATA,
 };
 
-use crate::frames::{torque_from_frd, torque_to_frd, NedState, WallFrame};
+use crate::frames::{
+    rates_from_frd, rates_to_frd, torque_from_frd, torque_to_frd, NedState, WallFrame,
+};
 
 /// The normalised actuator command of SET_ACTUATOR_CONTROL_TARGET group 0: roll, pitch, yaw
 /// torque in -1..1 and thrust in 0..1, scaled by the config's actuator limits.
@@ -81,6 +85,108 @@ pub fn actuator_message(
         target_system,
         target_component,
     })
+}
+
+/// The type_mask of gecko's SET_ATTITUDE_TARGET: the attitude (q) ignored; body rates and
+/// thrust used; `thrust_body` not set.
+pub const RATES_TYPE_MASK: AttitudeTargetTypemask =
+    AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE;
+
+/// The body-rate command of SET_ATTITUDE_TARGET (#82): rates about forward, right, down
+/// [rad/s] and thrust in 0..1 of `limits.thrust_max_n` (as #139 normalises it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateTarget {
+    /// body_roll_rate, body_pitch_rate, body_yaw_rate [rad/s].
+    pub rates_frd: [f32; 3],
+    /// thrust, 0..1.
+    pub thrust: f32,
+    /// Some value was outside its limit and was clamped.
+    pub clamped: bool,
+}
+
+/// The rate command for thrust `thrust_n` and the body rate `omega` (about b1, b2, b3)
+/// [rad/s], each rate clamped to `rate_max` [rad/s]; `None` if a value is not finite.
+pub fn rate_target(
+    thrust_n: f64,
+    omega: [f64; 3],
+    l: &ActuatorLimits,
+    rate_max: f64,
+) -> Option<RateTarget> {
+    if !thrust_n.is_finite() || omega.iter().any(|w| !w.is_finite()) {
+        return None;
+    }
+    let frd = rates_to_frd(omega);
+    let mut clamped = false;
+    let mut clamp = |v: f64, lo: f64, hi: f64| {
+        if v < lo || v > hi {
+            clamped = true;
+        }
+        v.clamp(lo, hi) as f32
+    };
+    let rates_frd = frd.map(|w| clamp(w, -rate_max, rate_max));
+    let thrust = clamp(thrust_n / l.thrust_max_n, 0.0, 1.0);
+    Some(RateTarget {
+        rates_frd,
+        thrust,
+        clamped,
+    })
+}
+
+/// SET_ATTITUDE_TARGET (#82) with [`RATES_TYPE_MASK`]: the identity quaternion (ignored, but
+/// a valid rotation for a receiver that looks), `time_boot_ms` the autopilot's time of the
+/// state the command answers.
+pub fn attitude_target_message(
+    t: &RateTarget,
+    time_boot_ms: u32,
+    target_system: u8,
+    target_component: u8,
+) -> MavMessage {
+    MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms,
+        q: [1.0, 0.0, 0.0, 0.0],
+        body_roll_rate: t.rates_frd[0],
+        body_pitch_rate: t.rates_frd[1],
+        body_yaw_rate: t.rates_frd[2],
+        thrust: t.thrust,
+        target_system,
+        target_component,
+        type_mask: RATES_TYPE_MASK,
+        thrust_body: [0.0; 3],
+    })
+}
+
+/// Why a received SET_ATTITUDE_TARGET was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RateRefused {
+    /// The type_mask does not ignore the attitude, ignores a rate or the thrust, or sets
+    /// thrust_body: not a body-rate command.
+    TypeMask,
+    /// A rate or the thrust is not finite.
+    NonFinite,
+    /// A rate beyond `rate_max`, or the thrust outside 0..1.
+    OutOfRange,
+}
+
+/// The thrust \[N\] and the body rate set-point (about b1, b2, b3) [rad/s] of a received
+/// body-rate command; refused (not clamped: it came from outside) unless its type_mask is
+/// exactly [`RATES_TYPE_MASK`] and its values are finite and within range.
+pub fn rate_command(
+    t: &SET_ATTITUDE_TARGET_DATA,
+    l: &ActuatorLimits,
+    rate_max: f64,
+) -> Result<(f64, [f64; 3]), RateRefused> {
+    if t.type_mask != RATES_TYPE_MASK {
+        return Err(RateRefused::TypeMask);
+    }
+    let frd = [t.body_roll_rate, t.body_pitch_rate, t.body_yaw_rate].map(f64::from);
+    let thrust = f64::from(t.thrust);
+    if !thrust.is_finite() || frd.iter().any(|w| !w.is_finite()) {
+        return Err(RateRefused::NonFinite);
+    }
+    if frd.iter().any(|w| w.abs() > rate_max) || !(0.0..=1.0).contains(&thrust) {
+        return Err(RateRefused::OutOfRange);
+    }
+    Ok((thrust * l.thrust_max_n, rates_from_frd(frd)))
 }
 
 /// The two state messages for one autopilot sample at `time_boot_ms`.
@@ -255,6 +361,47 @@ mod tests {
         assert!(denormalise(&c, &l).is_none());
         c[3] = f32::NAN;
         assert!(denormalise(&c, &l).is_none());
+    }
+
+    #[test]
+    fn rate_commands_carry_frd_rates_and_normalised_thrust_and_refuse_the_rest() {
+        let l = limits();
+        // A rate about b3 is a roll rate, about b2 pitch, about -b1 yaw.
+        let omega = [0.1, -0.2, 0.3];
+        let t = rate_target(5.0, omega, &l, 1.0).unwrap();
+        assert!(!t.clamped);
+        assert_eq!(t.rates_frd, [0.3, -0.2, -0.1]);
+        assert!((t.thrust - 0.25).abs() < 1e-7);
+        let MavMessage::SET_ATTITUDE_TARGET(m) = attitude_target_message(&t, 42, 1, 1) else {
+            panic!("not #82");
+        };
+        assert_eq!(m.type_mask.bits(), 128);
+        assert_eq!(m.time_boot_ms, 42);
+        let (f, w) = rate_command(&m, &l, 1.0).unwrap();
+        assert!((f - 5.0).abs() < 1e-5);
+        for i in 0..3 {
+            assert!((w[i] - omega[i]).abs() < 1e-7);
+        }
+        // Clamped on send.
+        let c = rate_target(30.0, [0.0, 0.0, 5.0], &l, 1.0).unwrap();
+        assert!(c.clamped);
+        assert_eq!((c.rates_frd[0], c.thrust), (1.0, 1.0));
+        assert!(rate_target(f64::NAN, omega, &l, 1.0).is_none());
+        // Refused on receipt.
+        let refused = |edit: &dyn Fn(&mut SET_ATTITUDE_TARGET_DATA)| {
+            let mut bad = m.clone();
+            edit(&mut bad);
+            rate_command(&bad, &l, 1.0).unwrap_err()
+        };
+        use AttitudeTargetTypemask as M;
+        assert_eq!(refused(&|b| b.type_mask = M::empty()), RateRefused::TypeMask);
+        let mask = M::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+            | M::ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE;
+        assert_eq!(refused(&|b| b.type_mask = mask), RateRefused::TypeMask);
+        assert_eq!(refused(&|b| b.body_pitch_rate = f32::NAN), RateRefused::NonFinite);
+        assert_eq!(refused(&|b| b.body_roll_rate = 1.5), RateRefused::OutOfRange);
+        assert_eq!(refused(&|b| b.thrust = -0.1), RateRefused::OutOfRange);
+        assert_eq!(refused(&|b| b.thrust = f32::INFINITY), RateRefused::NonFinite);
     }
 
     #[test]

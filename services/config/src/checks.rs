@@ -154,6 +154,31 @@ pub const PAIRS: &[Pair] = &[
             broken(v < limit, v, limit)
         },
     },
+    Pair {
+        keys: &["mavlink.rate_loop_hz", "controller.rate_hz"],
+        rule: "mavlink.rate_loop_hz divides controller.rate_hz (at most it): the sim-autopilot's \
+               rate loop runs once every whole number of plant steps",
+        check: |s, rate| {
+            let m = s.mavlink.as_ref()?;
+            let v = m.rate_loop.rate_hz;
+            let every = rate / v;
+            let whole = every.round();
+            let limit = rate / whole.max(1.0);
+            broken(whole < 1.0 || (every - whole).abs() > 1e-9, v, limit)
+        },
+    },
+    Pair {
+        keys: &["mavlink.rate_horizon_ms", "mavlink.rate_loop_hz"],
+        rule: "mavlink.rate_horizon_ms >= 1 rate-loop period (mavlink.rate_loop_hz): a rate loop \
+               stiff enough to reach the set-point within less than one of its own periods \
+               overshoots it",
+        check: |s, _| {
+            let m = s.mavlink.as_ref()?;
+            let limit = periods_ms(1.0, m.rate_loop.rate_hz);
+            let v = m.rate_horizon_s * 1e3;
+            broken(v < limit - 1e-9, v, limit)
+        },
+    },
 ];
 
 /// Runs every [`Pair`]; the first broken one is the error, naming its first key and the rule.

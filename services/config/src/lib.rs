@@ -34,7 +34,7 @@ pub mod sections;
 
 pub use checks::{Pair, PAIRS};
 pub use explain::{explain, markdown};
-pub use mavlink::{LinkAddress, MavlinkParams};
+pub use mavlink::{LinkAddress, MavlinkParams, OutputMode, RateLoopParams};
 pub use schema::{KeySpec, SectionSpec};
 
 use gecko_control::ControllerParams;

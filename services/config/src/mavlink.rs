@@ -85,6 +85,49 @@ impl std::fmt::Display for LinkAddress {
     }
 }
 
+/// What the bridge sends the autopilot (`mavlink.output`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OutputMode {
+    /// SET_ACTUATOR_CONTROL_TARGET (#139): the controller's thrust and torque, normalised.
+    #[default]
+    ActuatorControlTarget,
+    /// SET_ATTITUDE_TARGET (#82) with body rates and normalised thrust, attitude ignored: the
+    /// autopilot's own rate loop makes the torque.
+    AttitudeTargetRates,
+}
+
+impl OutputMode {
+    /// The names `mavlink.output` accepts, in the order of the variants.
+    pub const NAMES: &'static [&'static str] = &["actuator_control_target", "attitude_target_rates"];
+
+    /// The config's name of the mode.
+    pub fn name(self) -> &'static str {
+        match self {
+            OutputMode::ActuatorControlTarget => Self::NAMES[0],
+            OutputMode::AttitudeTargetRates => Self::NAMES[1],
+        }
+    }
+}
+
+/// The sim-autopilot's body-rate loop for SET_ATTITUDE_TARGET (#82), in PX4's units: gains on
+/// the normalised torque (-1..1 of `limits.torque_max_nm`) per rad/s of rate error, each for
+/// MAVLink's roll, pitch, yaw (about forward, right, down).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateLoopParams {
+    /// The loop's rate \[Hz\] (divides `controller.rate_hz`: one update every few plant steps).
+    pub rate_hz: f64,
+    /// P (PX4's MC_ROLLRATE_P, ..) per rad/s.
+    pub p: [f64; 3],
+    /// I (MC_ROLLRATE_I, ..) per rad.
+    pub i: [f64; 3],
+    /// D on the measured rate (MC_ROLLRATE_D, ..) per rad/s^2.
+    pub d: [f64; 3],
+    /// Feed-forward of the rate set-point (MC_ROLLRATE_FF, ..) per rad/s.
+    pub ff: [f64; 3],
+    /// The integrator's limit (MC_RR_INT_LIM, ..), normalised torque.
+    pub i_limit: [f64; 3],
+}
+
 /// The validated `[mavlink]` table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MavlinkParams {
@@ -120,6 +163,16 @@ pub struct MavlinkParams {
     /// Run without signing: anyone on the link can send commands and states. Must be said
     /// explicitly; the bridge warns about it at start and once a minute.
     pub insecure_unsigned: bool,
+    /// What the bridge sends the autopilot.
+    pub output: OutputMode,
+    /// `attitude_target_rates`: the bridge's rate set-point is the measured rate plus the
+    /// commanded angular acceleration over this horizon \[s\].
+    pub rate_horizon_s: f64,
+    /// The largest body rate set-point \[rad/s\], per axis: the bridge clamps to it (counted),
+    /// the sim-autopilot refuses a #82 beyond it.
+    pub rate_max_rad_s: f64,
+    /// The sim-autopilot's rate loop for #82.
+    pub rate_loop: RateLoopParams,
 }
 
 impl MavlinkParams {
@@ -184,6 +237,34 @@ pub const MAVLINK: SectionSpec = SectionSpec {
           "Run the link unsigned: anyone who can reach it can command the drone. Required (true) \
            when there is no signing_key_file, refused beside one in the same file (a file's own \
            choice overrides its base's); the bridge warns every minute."),
+        k("output", Kind::Text, "", D::Text("actuator_control_target"), R::OneOf(OutputMode::NAMES),
+          "What the bridge sends: SET_ACTUATOR_CONTROL_TARGET (#139, normalised thrust and torque), \
+           or SET_ATTITUDE_TARGET (#82) with body rates and normalised thrust, attitude ignored, \
+           for the autopilot's own rate loop (PX4 offboard, ArduPilot guided); docs/rates.md."),
+        k("rate_horizon_ms", Kind::Float, "ms", D::Float(5.0), R::Closed(0.1, 1000.0),
+          "attitude_target_rates: the rate set-point is the measured body rate plus the commanded \
+           angular acceleration (torque through the inertia, gyroscopic term included) over this \
+           horizon; it must match the autopilot's rate-loop P gain (docs/rates.md)."),
+        k("rate_max_dps", Kind::Float, "deg/s", D::Float(360.0), R::OpenClosed(0.0, 3600.0),
+          "attitude_target_rates: the largest body rate set-point per axis; the bridge clamps to it \
+           (counted as clamped), the sim-autopilot refuses a #82 beyond it."),
+        k("rate_loop_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
+          "Sim-autopilot: the rate of its body-rate loop for #82; divides controller.rate_hz (one \
+           update every whole number of plant steps)."),
+        k("rate_p", Kind::Floats(3), "", D::Floats(&[0.15, 0.15, 0.2]), R::NonNegative,
+          "Sim-autopilot rate loop: P for roll, pitch, yaw (about forward, right, down), normalised \
+           torque per rad/s (PX4's MC_ROLLRATE_P, MC_PITCHRATE_P, MC_YAWRATE_P; the default is PX4's)."),
+        k("rate_i", Kind::Floats(3), "", D::Floats(&[0.2, 0.2, 0.1]), R::NonNegative,
+          "Sim-autopilot rate loop: I, normalised torque per rad (PX4's MC_*RATE_I; default PX4's)."),
+        k("rate_d", Kind::Floats(3), "", D::Floats(&[0.003, 0.003, 0.0]), R::NonNegative,
+          "Sim-autopilot rate loop: D on the measured rate, normalised torque per rad/s^2 (PX4's \
+           MC_*RATE_D; default PX4's)."),
+        k("rate_ff", Kind::Floats(3), "", D::Floats(&[0.0, 0.0, 0.0]), R::NonNegative,
+          "Sim-autopilot rate loop: feed-forward of the rate set-point, normalised torque per rad/s \
+           (PX4's MC_*RATE_FF; default PX4's)."),
+        k("rate_i_limit", Kind::Floats(3), "", D::Floats(&[0.3, 0.3, 0.3]), R::Closed(0.0, 1.0),
+          "Sim-autopilot rate loop: the integrator's limit, normalised torque (PX4's MC_RR_INT_LIM, \
+           MC_PR_INT_LIM, MC_YR_INT_LIM; default PX4's)."),
     ],
 };
 
@@ -260,6 +341,10 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         _ => {}
     }
     let signing_state_dir = path("signing_state_dir")?;
+    let output = match m.str("output")? {
+        "attitude_target_rates" => OutputMode::AttitudeTargetRates,
+        _ => OutputMode::ActuatorControlTarget,
+    };
     Ok(MavlinkParams {
         bridge_link,
         autopilot_link: link("autopilot_link")?,
@@ -275,6 +360,17 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         signing_link_id: m.int("signing_link_id")?,
         signing_state_dir,
         insecure_unsigned,
+        output,
+        rate_horizon_s: m.f64("rate_horizon_ms")? * 1e-3,
+        rate_max_rad_s: m.f64("rate_max_dps")?.to_radians(),
+        rate_loop: RateLoopParams {
+            rate_hz: m.f64("rate_loop_hz")?,
+            p: m.f64s("rate_p")?,
+            i: m.f64s("rate_i")?,
+            d: m.f64s("rate_d")?,
+            ff: m.f64s("rate_ff")?,
+            i_limit: m.f64s("rate_i_limit")?,
+        },
     })
 }
 
