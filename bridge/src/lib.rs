@@ -1,5 +1,7 @@
 //! gecko's MAVLink bridge: the controller's commands over iceoryx2 become
-//! SET_ACTUATOR_CONTROL_TARGET (#139) frames to the autopilot, and the autopilot's
+//! SET_ACTUATOR_CONTROL_TARGET (#139) frames to the autopilot (or, with
+//! `mavlink.output = "attitude_target_rates"`, SET_ATTITUDE_TARGET (#82) body-rate set-points
+//! for the autopilot's own rate loop, [`rates`]), and the autopilot's
 //! ATTITUDE_QUATERNION (#31) and LOCAL_POSITION_NED (#32) become gecko's state sample.
 //!
 //! Inputs: `<prefix>/command` (newest sample) and the link. Outputs: `<prefix>/state` (one
@@ -61,6 +63,7 @@
 
 mod node;
 mod ports;
+pub mod rates;
 
 pub use node::{
     ActuatorCommand, Arrived, BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox, TimesyncAnswer,
@@ -126,6 +129,8 @@ pub fn preflight(scenario: &Scenario) -> Result<Option<SigningSetup>, BridgeErro
     let m = mavlink_params(scenario)?;
     let signing = SigningSetup::load(m, "bridge")?;
     if let Some(baud) = m.bridge_link.baud() {
+        // #82 with body rates is no longer on the wire than #139 (its zero thrust_body
+        // extension is trimmed), so #139's budget covers both outputs.
         let bytes = gecko_mavlink::codec::actuator_frame_bytes(signing.is_some());
         gecko_mavlink::codec::check_serial_budget(
             baud,

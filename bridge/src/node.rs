@@ -4,12 +4,12 @@
 
 use std::convert::Infallible;
 
-use gecko_config::{MavlinkParams, Scenario};
+use gecko_config::{MavlinkParams, OutputMode, Scenario};
 use gecko_control::{ActuatorLimits, Controller, FilterMode, WallState};
 use gecko_mavlink::codec::Frame;
 use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::mavlink_params;
-use gecko_mavlink::messages::{self, Normalised};
+use gecko_mavlink::messages::{self, Normalised, RateTarget};
 use gecko_msgs::{
     link_state, node_kind, run_state, CommandSample, HealthSample, LinkSample, StateSample,
 };
@@ -117,11 +117,15 @@ pub struct BridgeInputs {
     pub link_failed: bool,
 }
 
-/// SET_ACTUATOR_CONTROL_TARGET (#139) of one command slot.
+/// The command of one slot: SET_ACTUATOR_CONTROL_TARGET (#139), or SET_ATTITUDE_TARGET (#82)
+/// with body rates under `mavlink.output = "attitude_target_rates"`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActuatorCommand {
-    /// The normalised controls.
+    /// The normalised controls (sent as #139 unless `rates` is set).
     pub controls: Normalised,
+    /// The body-rate set-point from the same thrust and torque ([`crate::rates`]), sent as
+    /// #82 instead of #139.
+    pub rates: Option<RateTarget>,
     /// The autopilot's time of the state the command answers \[us\] (0: a hold, or too old).
     pub time_usec: u64,
     /// The autopilot's system id.
@@ -135,12 +139,20 @@ pub struct ActuatorCommand {
 impl ActuatorCommand {
     /// The message.
     pub fn message(&self) -> MavMessage {
-        messages::actuator_message(
-            &self.controls,
-            self.time_usec,
-            self.target_system,
-            self.target_component,
-        )
+        match &self.rates {
+            Some(r) => messages::attitude_target_message(
+                r,
+                (self.time_usec / 1000) as u32,
+                self.target_system,
+                self.target_component,
+            ),
+            None => messages::actuator_message(
+                &self.controls,
+                self.time_usec,
+                self.target_system,
+                self.target_component,
+            ),
+        }
     }
 }
 
@@ -250,6 +262,8 @@ pub struct BridgeNode {
     m: MavlinkParams,
     frame: WallFrame,
     limits: ActuatorLimits,
+    /// The controller's model inertia [kg m^2], for the rate set-points.
+    inertia: [f64; 3],
     hold_law: Controller,
     command_period_ns: u64,
     health_period_ns: u64,
@@ -296,6 +310,7 @@ impl BridgeNode {
         Ok(BridgeNode {
             frame: WallFrame::new(m.wall_azimuth_rad),
             limits: scenario.controller.limits,
+            inertia: scenario.controller.model.inertia_kg_m2,
             hold_law: Controller::new(hold_params)?,
             command_period_ns: (1e9 / m.command_rate_hz) as u64,
             health_period_ns: scenario.realtime.health_period_ns,
@@ -559,8 +574,31 @@ impl BridgeNode {
             return None;
         };
         self.ls.clamped += u64::from(n.clamped);
+        let rates = match self.m.output {
+            OutputMode::ActuatorControlTarget => None,
+            OutputMode::AttitudeTargetRates => {
+                // From the newest measured rate (a command comes only after a state).
+                let x = self.newest_state?;
+                let omega = gecko_control::model::body_rate(x.beta_dot, x.gamma, x.gamma_dot);
+                let sp = crate::rates::rate_setpoint(
+                    self.inertia,
+                    omega.into(),
+                    torque,
+                    self.m.rate_horizon_s,
+                );
+                let Some(r) =
+                    messages::rate_target(thrust, sp, &self.limits, self.m.rate_max_rad_s)
+                else {
+                    self.ls.rejected += 1;
+                    return None;
+                };
+                self.ls.clamped += u64::from(r.clamped);
+                Some(r)
+            }
+        };
         Some(ActuatorCommand {
             controls: n,
+            rates,
             time_usec,
             target_system: self.m.system_id,
             target_component: self.m.autopilot_component_id,

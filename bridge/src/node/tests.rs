@@ -748,3 +748,59 @@ fn a_signed_bridge_never_warns_about_signing() {
     }
     assert_eq!(n.unsigned_warnings(), 0);
 }
+
+#[test]
+fn in_rate_mode_a_command_becomes_a_body_rate_set_point_from_the_measured_rate() {
+    let s = match Scenario::from_file(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../configs/hil-udp-rates.toml"
+    )) {
+        Ok(s) => s,
+        Err(e) => panic!("{e}"),
+    };
+    let mut n = match BridgeNode::new(&s) {
+        Ok(n) => n,
+        Err(e) => panic!("{e}"),
+    };
+    link_up(&mut n);
+    let [att, pos] = pair(234);
+    step(&mut n, T0 + POLL, &[], &[att, pos]); // state seq 2
+    let out = step(&mut n, T0 + MS, &[command(T0 + MS, 2)], &[]);
+    let Some(c) = out.command else {
+        panic!("no command")
+    };
+    let Some(r) = c.rates else {
+        panic!("no rate set-point in rate mode")
+    };
+    // The measured rate (the state at 234 ms) carried forward by the torque over the horizon.
+    let x = wall_state(234);
+    let omega = gecko_control::model::body_rate(x.beta_dot, x.gamma, x.gamma_dot);
+    let m = s.mavlink.as_ref().map_or(0.0, |m| m.rate_horizon_s);
+    let sp = crate::rates::rate_setpoint(
+        s.controller.model.inertia_kg_m2,
+        omega.into(),
+        [0.01, -0.02, 0.03],
+        m,
+    );
+    let frd = gecko_mavlink::frames::rates_to_frd(sp);
+    for i in 0..3 {
+        assert!((f64::from(r.rates_frd[i]) - frd[i]).abs() < 1e-5, "{r:?} {frd:?}");
+    }
+    assert!((f64::from(r.thrust) - 9.0 / s.controller.limits.thrust_max_n).abs() < 1e-6);
+    let MavMessage::SET_ATTITUDE_TARGET(t) = c.message() else {
+        panic!("not #82")
+    };
+    assert_eq!(t.time_boot_ms, 234);
+    assert_eq!(t.type_mask, messages::RATES_TYPE_MASK);
+    assert_eq!((t.target_system, t.target_component), (1, 1));
+    // The default output is #139.
+    let mut d = node();
+    link_up(&mut d);
+    let [att, pos] = pair(234);
+    step(&mut d, T0 + POLL, &[], &[att, pos]);
+    let out = step(&mut d, T0 + MS, &[command(T0 + MS, 2)], &[]);
+    assert!(matches!(
+        out.command.map(|c| c.message()),
+        Some(MavMessage::SET_ACTUATOR_CONTROL_TARGET(_))
+    ));
+}
