@@ -89,12 +89,21 @@ mod tests {
             let truth: [f64; 3] = body_rate(s.beta_dot, s.gamma, s.gamma_dot).into();
             let omega0: [f64; 3] = body_rate(bd, gamma, gd).into();
             let sp = rate_setpoint(model.inertia_kg_m2, omega0, tau, horizon);
-            let change: f64 = (0..3).map(|i| (truth[i] - omega0[i]).powi(2)).sum::<f64>().sqrt();
-            let err: f64 = (0..3).map(|i| (sp[i] - truth[i]).powi(2)).sum::<f64>().sqrt();
+            let change: f64 = (0..3)
+                .map(|i| (truth[i] - omega0[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let err: f64 = (0..3)
+                .map(|i| (sp[i] - truth[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
             // The free body and the wheeled one part at second order in T: a few per cent
             // of the change at most.
             assert!(change > 0.02, "{change}");
-            assert!(err < 0.05 * change, "set-point {sp:?}, plant {truth:?}, change {change}");
+            assert!(
+                err < 0.05 * change,
+                "set-point {sp:?}, plant {truth:?}, change {change}"
+            );
             // Without the gyroscopic term the set-point misses by more.
             let no_gyro = [0, 1, 2].map(|i| omega0[i] + horizon * tau[i] / model.inertia_kg_m2[i]);
             let err_no_gyro: f64 = (0..3)
@@ -108,7 +117,10 @@ mod tests {
     #[test]
     fn no_torque_keeps_a_rate_about_a_principal_axis_and_the_torque_scales_the_step() {
         let j = ModelParams::PAPER.inertia_kg_m2;
-        assert_eq!(rate_setpoint(j, [0.0, 1.5, 0.0], [0.0; 3], 0.01), [0.0, 1.5, 0.0]);
+        assert_eq!(
+            rate_setpoint(j, [0.0, 1.5, 0.0], [0.0; 3], 0.01),
+            [0.0, 1.5, 0.0]
+        );
         let sp = rate_setpoint(j, [0.0; 3], [0.01, -0.02, 0.03], 0.004);
         for i in 0..3 {
             let expected = 0.004 * [0.01, -0.02, 0.03][i] / j[i];

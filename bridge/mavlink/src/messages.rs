@@ -394,14 +394,26 @@ mod tests {
             rate_command(&bad, &l, 1.0).unwrap_err()
         };
         use AttitudeTargetTypemask as M;
-        assert_eq!(refused(&|b| b.type_mask = M::empty()), RateRefused::TypeMask);
+        assert_eq!(
+            refused(&|b| b.type_mask = M::empty()),
+            RateRefused::TypeMask
+        );
         let mask = M::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
             | M::ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE;
         assert_eq!(refused(&|b| b.type_mask = mask), RateRefused::TypeMask);
-        assert_eq!(refused(&|b| b.body_pitch_rate = f32::NAN), RateRefused::NonFinite);
-        assert_eq!(refused(&|b| b.body_roll_rate = 1.5), RateRefused::OutOfRange);
+        assert_eq!(
+            refused(&|b| b.body_pitch_rate = f32::NAN),
+            RateRefused::NonFinite
+        );
+        assert_eq!(
+            refused(&|b| b.body_roll_rate = 1.5),
+            RateRefused::OutOfRange
+        );
         assert_eq!(refused(&|b| b.thrust = -0.1), RateRefused::OutOfRange);
-        assert_eq!(refused(&|b| b.thrust = f32::INFINITY), RateRefused::NonFinite);
+        assert_eq!(
+            refused(&|b| b.thrust = f32::INFINITY),
+            RateRefused::NonFinite
+        );
     }
 
     #[test]

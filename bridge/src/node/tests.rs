@@ -784,7 +784,10 @@ fn in_rate_mode_a_command_becomes_a_body_rate_set_point_from_the_measured_rate()
     );
     let frd = gecko_mavlink::frames::rates_to_frd(sp);
     for i in 0..3 {
-        assert!((f64::from(r.rates_frd[i]) - frd[i]).abs() < 1e-5, "{r:?} {frd:?}");
+        assert!(
+            (f64::from(r.rates_frd[i]) - frd[i]).abs() < 1e-5,
+            "{r:?} {frd:?}"
+        );
     }
     assert!((f64::from(r.thrust) - 9.0 / s.controller.limits.thrust_max_n).abs() < 1e-6);
     let MavMessage::SET_ATTITUDE_TARGET(t) = c.message() else {

@@ -3,7 +3,9 @@
 //! runtime.
 //!
 //! On the link (the config's `mavlink.autopilot_link`): it applies each valid
-//! SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge, streams ATTITUDE_QUATERNION
+//! SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge, or follows each valid
+//! SET_ATTITUDE_TARGET (#82, body rates, attitude ignored) with its own rate loop
+//! ([`rate_loop`], like PX4's in offboard mode), streams ATTITUDE_QUATERNION
 //! (#31) and LOCAL_POSITION_NED (#32) at `mavlink.state_rate_hz`, sends HEARTBEAT at 1 Hz,
 //! answers TIMESYNC, and checks signatures when a key is configured.
 //!
@@ -28,6 +30,7 @@
 
 mod node;
 mod ports;
+pub mod rate_loop;
 mod report;
 
 pub use node::{

@@ -26,6 +26,7 @@ use gecko_runtime::ratelimit::RateLimit;
 use hdrhistogram::Histogram;
 use mavlink::dialects::common::MavMessage;
 
+use crate::rate_loop::RateLoop;
 use crate::{AutopilotError, AutopilotReport, Percentiles, Settings};
 
 /// How long the autopilot waits for the first offboard command before it gives up \[ns\].
@@ -152,12 +153,45 @@ pub fn timesync_reply(f: &Frame, received_ns: u64) -> Option<MavMessage> {
 #[derive(Debug, Clone, Copy)]
 struct Applied {
     thrust_n: f64,
+    /// #139's torque (unused under a #82: the rate loop makes the torque).
     torque_nm: [f64; 3],
+    /// #82's body-rate set-point, roll, pitch, yaw [rad/s].
+    rates_frd: Option<[f64; 3]>,
     /// The autopilot step whose state it answers (0: unknown).
     answers_step: u64,
     received_ns: u64,
     /// Tells one command from the next (the count of commands taken).
     id: u64,
+}
+
+/// What an offboard command says about whom it is for, and the time of the state it answers.
+#[derive(Debug, Clone, Copy)]
+struct Addressed {
+    /// #139's group is 0 (#82 has none).
+    group_ok: bool,
+    target_system: u8,
+    target_component: u8,
+    time_usec: u64,
+}
+
+impl Addressed {
+    fn of_actuator(c: &mavlink::dialects::common::SET_ACTUATOR_CONTROL_TARGET_DATA) -> Self {
+        Addressed {
+            group_ok: c.group_mlx == 0,
+            target_system: c.target_system,
+            target_component: c.target_component,
+            time_usec: c.time_usec,
+        }
+    }
+
+    fn of_attitude(t: &mavlink::dialects::common::SET_ATTITUDE_TARGET_DATA) -> Self {
+        Addressed {
+            group_ok: true,
+            target_system: t.target_system,
+            target_component: t.target_component,
+            time_usec: u64::from(t.time_boot_ms) * 1000,
+        }
+    }
 }
 
 /// The sim-autopilot's decisions.
@@ -197,6 +231,10 @@ pub struct AutopilotNode {
     dropped_log: RateLimit,
     invalid_log: RateLimit,
     unsent_log: RateLimit,
+    /// The rate loop for #82 (body-rate) commands.
+    rate_loop: RateLoop,
+    /// A #82 rate beyond this is refused [rad/s].
+    rate_max_rad_s: f64,
 }
 
 impl AutopilotNode {
@@ -235,6 +273,12 @@ impl AutopilotNode {
             dropped_log: RateLimit::per_second(),
             invalid_log: RateLimit::per_second(),
             unsent_log: RateLimit::per_second(),
+            rate_loop: RateLoop::new(
+                m.rate_loop,
+                gecko_mavlink::frames::torque_to_frd(scenario.controller.limits.torque_max_nm)
+                    .map(f64::abs),
+            ),
+            rate_max_rad_s: m.rate_max_rad_s,
         })
     }
 
@@ -274,17 +318,25 @@ impl AutopilotNode {
     /// state it has sent; counts the others as rejected. Other messages are ignored
     /// (TIMESYNC requests are answered on arrival, [`timesync_reply`]).
     fn on_frame(&mut self, f: &Frame, now: u64) {
-        let MavMessage::SET_ACTUATOR_CONTROL_TARGET(c) = &f.message else {
-            return;
+        // #139 (torque) or #82 (body rates, attitude ignored; `rate_loop`).
+        let (c, command) = match &f.message {
+            MavMessage::SET_ACTUATOR_CONTROL_TARGET(c) => (
+                Addressed::of_actuator(c),
+                messages::denormalise(&c.controls, &self.limits).map(|(f, t)| (f, t, None)),
+            ),
+            MavMessage::SET_ATTITUDE_TARGET(t) => (
+                Addressed::of_attitude(t),
+                messages::rate_command(t, &self.limits, self.rate_max_rad_s)
+                    .ok()
+                    .map(|(f, w)| (f, [0.0; 3], Some(gecko_mavlink::frames::rates_to_frd(w)))),
+            ),
+            _ => return,
         };
-        let for_us = c.group_mlx == 0
+        let for_us = c.group_ok
             && c.target_system == self.system_id
             && (c.target_component == self.component_id || c.target_component == 0)
             && f.header.component_id == BRIDGE_COMPONENT_ID;
-        let Some((thrust_n, torque_nm)) = for_us
-            .then(|| messages::denormalise(&c.controls, &self.limits))
-            .flatten()
-        else {
+        let Some((thrust_n, torque_nm, rates_frd)) = for_us.then_some(command).flatten() else {
             self.report.commands_rejected += 1;
             if let Some(more) = self.invalid_log.allow(now) {
                 tracing::warn!(
@@ -327,10 +379,29 @@ impl AutopilotNode {
         self.newest = Some(Applied {
             thrust_n,
             torque_nm,
+            rates_frd,
             answers_step: if c.time_usec > 0 { answers_step } else { 0 },
             received_ns: now,
             id: self.report.commands,
         });
+    }
+
+    /// The torque of step `k` under `c`: #139's own, or the rate loop's for a #82 set-point,
+    /// from the rig's body rate now (the loop is reset while no #82 is followed).
+    fn torque_of(&mut self, c: Option<&Applied>, k: u64) -> [f64; 3] {
+        let Some(c) = c else {
+            self.rate_loop.reset();
+            return [0.0; 3];
+        };
+        let Some(sp) = c.rates_frd else {
+            self.rate_loop.reset();
+            return c.torque_nm;
+        };
+        let s = self.rig.state();
+        let omega = gecko_control::model::body_rate(s.beta_dot, s.gamma, s.gamma_dot);
+        let rate = gecko_mavlink::frames::rates_to_frd(omega.into());
+        let t = self.rate_loop.update(k * self.dt_ms * 1_000_000, sp, rate);
+        gecko_mavlink::frames::torque_from_frd(t)
     }
 
     /// How old the state that `c` answers is at `now` (None: it names no state, as the
@@ -452,9 +523,10 @@ impl Node for AutopilotNode {
             }
         }
         let fresh = (!lost && !late).then_some(newest);
+        let torque = self.torque_of(fresh.as_ref(), k);
         let step = self.rig.step(fresh.map(|c| Follow {
             thrust_n: c.thrust_n,
-            torque_nm: c.torque_nm,
+            torque_nm: torque,
             command_seq: c.answers_step,
             id: c.id,
             received_ns: c.received_ns,
@@ -491,10 +563,12 @@ impl Node for AutopilotNode {
     fn expected_ns(&self, inputs: &AutopilotInputs) -> Option<u64> {
         let sent = inputs.state_sent.or(self.last_sent)?;
         let answered = self.newest.is_some_and(|n| n.answers_step >= sent.step)
-            || inputs
-                .frames
-                .iter()
-                .any(|a| matches!(a.frame.message, MavMessage::SET_ACTUATOR_CONTROL_TARGET(_)));
+            || inputs.frames.iter().any(|a| {
+                matches!(
+                    a.frame.message,
+                    MavMessage::SET_ACTUATOR_CONTROL_TARGET(_) | MavMessage::SET_ATTITUDE_TARGET(_)
+                )
+            });
         (!answered).then_some(sent.sent_ns)
     }
 }

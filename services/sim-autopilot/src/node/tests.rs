@@ -428,3 +428,80 @@ fn a_command_for_a_state_older_than_the_stale_limit_is_late_and_the_hold_takes_o
     assert_eq!(truth(&h.commanded(23)).holding, 0);
     assert_eq!(h.node.report().commands_late, 1);
 }
+
+/// A #82 from the bridge: body rates (roll, pitch, yaw) and normalised thrust.
+fn rate_frame(h: &Harness, rates_frd: [f32; 3], thrust: f32, time_boot_ms: u32) -> Frame {
+    let t = messages::RateTarget {
+        rates_frd,
+        thrust,
+        clamped: false,
+    };
+    h.frame(
+        BRIDGE_COMPONENT_ID,
+        messages::attitude_target_message(&t, time_boot_ms, 1, 1),
+    )
+}
+
+#[test]
+fn a_body_rate_command_is_followed_by_the_rate_loop() {
+    let mut h = Harness::new(|_| {});
+    let m = h.scenario.mavlink.clone().unwrap_or_else(|| panic!());
+    let hover = h.normalised().controls[3];
+    // At rest, a roll rate of 0.5 rad/s: the rate loop's first torque is P e (+ one step of
+    // I) about forward, which is gecko's b3; nothing about the other axes.
+    let f = rate_frame(&h, [0.5, 0.0, 0.0], hover, 0);
+    let t = truth(&h.update(1, &[(f, T0 + MS / 2)]));
+    let p = m.rate_loop.p[0] * 0.5;
+    let i = m.rate_loop.i[0] * 0.5 * 1e-3;
+    let tau_max = h.limits().torque_max_nm[2];
+    assert!(
+        (t.torque_nm[2] - (p + i) * tau_max).abs() < 1e-3 * tau_max,
+        "{t:?}"
+    );
+    assert!(
+        t.torque_nm[0].abs() < 1e-9 && t.torque_nm[1].abs() < 1e-9,
+        "{t:?}"
+    );
+    assert!((t.thrust_n - f64::from(hover) * h.limits().thrust_max_n).abs() < 1e-4);
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected), (1, 0));
+}
+
+#[test]
+fn body_rate_commands_that_do_not_ignore_the_attitude_or_are_out_of_range_are_refused() {
+    let mut h = Harness::new(|_| {});
+    let m = h.scenario.mavlink.clone().unwrap_or_else(|| panic!());
+    let ok = rate_frame(&h, [0.1, 0.0, 0.0], 0.4, 0);
+    let with_mask = |mask| {
+        let mut f = ok.clone();
+        if let MavMessage::SET_ATTITUDE_TARGET(t) = &mut f.message {
+            t.type_mask = mask;
+        }
+        f
+    };
+    use mavlink::dialects::common::AttitudeTargetTypemask as M;
+    let attitude_used = with_mask(M::empty());
+    let yaw_ignored = with_mask(
+        M::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+            | M::ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE,
+    );
+    let too_fast = rate_frame(&h, [0.0, (m.rate_max_rad_s * 1.01) as f32, 0.0], 0.4, 0);
+    let not_finite = rate_frame(&h, [0.0, 0.0, f32::NAN], 0.4, 0);
+    let thrust_high = rate_frame(&h, [0.0; 3], 1.2, 0);
+    let at = T0 + MS / 2;
+    let o = h.update(
+        1,
+        &[
+            (attitude_used, at),
+            (yaw_ignored, at),
+            (too_fast, at),
+            (not_finite, at),
+            (thrust_high, at),
+        ],
+    );
+    assert!(o.truth.is_none(), "a refused #82 started the run");
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected), (0, 5));
+    h.update(2, &[(ok, T0 + 2 * MS)]);
+    assert_eq!(h.node.report().commands, 1);
+}
