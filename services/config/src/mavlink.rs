@@ -98,7 +98,8 @@ pub enum OutputMode {
 
 impl OutputMode {
     /// The names `mavlink.output` accepts, in the order of the variants.
-    pub const NAMES: &'static [&'static str] = &["actuator_control_target", "attitude_target_rates"];
+    pub const NAMES: &'static [&'static str] =
+        &["actuator_control_target", "attitude_target_rates"];
 
     /// The config's name of the mode.
     pub fn name(self) -> &'static str {
