@@ -173,6 +173,35 @@ fn hil_over_udp_passes_the_safety_checks() {
 }
 
 #[test]
+fn hil_with_body_rate_set_points_keeps_both_barriers_through_the_autopilots_rate_loop() {
+    // configs/hil-udp-rates.toml: the bridge sends SET_ATTITUDE_TARGET (#82, attitude
+    // ignored) and the sim-autopilot's own rate loop makes the torque; the barriers are the
+    // plant's truth.
+    let dir = scratch("rates");
+    let port = free_udp_port();
+    let config = hil_config(
+        &dir,
+        "hil-udp-rates.toml",
+        (
+            &format!("udpin:127.0.0.1:{port}"),
+            &format!("udpout:127.0.0.1:{port}"),
+        ),
+        20.0,
+        "",
+    );
+    let (s, o) = hil(&config, &dir.join("out"), &[]);
+    assert_safe(&s, &o);
+    check_hop(&s);
+    let ap = &s["link"]["autopilot"];
+    // Every #82 the bridge sent was well formed: none refused, and they were followed.
+    assert_eq!(ap["commands_rejected"], 0, "{s}");
+    assert!(ap["commands"].as_u64().unwrap() > 1000, "{s}");
+    assert_eq!(ap["rate_commands"], ap["commands"], "{s}");
+    assert_eq!(s["transport"]["output"], "attitude_target_rates", "{s}");
+    assert_eq!(s["detached"], false, "{s}");
+}
+
+#[test]
 fn hil_with_the_planner_detours_over_mavlink_and_reaches_the_goal() {
     // The planner runs in the real-time controller process (its worker thread): the paper's
     // scenario over UDP passes the obstacle with room and ends at the goal.

@@ -443,6 +443,7 @@ fn write(
             "peer_refused": report["peer_refused"],
             "peer_address_changes": report["peer_address_changes"],
             "commands": report["commands"],
+            "rate_commands": report["rate_commands"],
             "commands_rejected": report["commands_rejected"],
             "commands_late": report["commands_late"],
             "states_sent": report["states_sent"],
@@ -466,6 +467,7 @@ fn write(
                 "bridge": scenario.mavlink.as_ref().map(|m| m.bridge_link.to_string()),
                 "autopilot": scenario.mavlink.as_ref().and_then(|m| m.autopilot_link.as_ref()).map(|a| a.to_string()),
                 "signed": scenario.mavlink.as_ref().is_some_and(|m| m.signing_key_file.is_some()),
+                "output": scenario.mavlink.as_ref().map(|m| m.output.name()),
             }),
         ),
     ];

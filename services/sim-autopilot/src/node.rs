@@ -367,6 +367,7 @@ impl AutopilotNode {
             return;
         }
         self.report.commands += 1;
+        self.report.rate_commands += u64::from(rates_frd.is_some());
         if c.time_usec > 0 {
             let (step, sent) = self.sent_ns[(answers_step % SENT_RING as u64) as usize];
             // Only the first command answering a state measures the round trip.

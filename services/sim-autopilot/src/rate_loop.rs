@@ -184,6 +184,35 @@ mod tests {
         assert!(w[999][1].abs() < 0.1 * left.abs(), "{:?}", w[999]);
     }
 
+    /// The mean angular acceleration delivered over 20 ms when the bridge asks for `alpha`
+    /// with the set-point omega(k - 1) + horizon alpha (its newest state is one 1 ms step
+    /// old when the loop acts), the loop's P matched to 5 ms, the plant at 1 kHz under the
+    /// held torque; pitch axis.
+    fn delivered(horizon_s: f64, alpha: f64) -> f64 {
+        let p = matched();
+        let mut l = RateLoop::new(params(p, [0.0; 3], [0.0; 3]), TAU_MAX);
+        let (mut w, mut measured) = (0.0, 0.0);
+        for k in 0..20u64 {
+            let sp = measured + horizon_s * alpha;
+            measured = w;
+            let tau = l.update(k * MS, [0.0, sp, 0.0], [0.0, w, 0.0]);
+            w += 1e-3 * tau[1] / J[1];
+        }
+        w / 0.02
+    }
+
+    #[test]
+    fn the_horizon_must_cover_the_loops_time_constant_and_the_age_of_the_measured_rate() {
+        // The drone's pitch acceleration under a commanded 20 rad/s^2: with the horizon at
+        // the loop's own 5 ms, one step of measurement age costs a sixth of it (5 / 6); 6 ms
+        // (5 + 1) delivers it.
+        let alpha = 20.0;
+        let short = delivered(0.005, alpha) / alpha;
+        let matched = delivered(0.006, alpha) / alpha;
+        assert!((short - 5.0 / 6.0).abs() < 0.03, "{short}");
+        assert!((matched - 1.0).abs() < 0.05, "{matched}");
+    }
+
     #[test]
     fn the_output_saturates_at_the_torque_limit() {
         let mut l = RateLoop::new(params(matched(), [0.0; 3], [0.0; 3]), TAU_MAX);

@@ -50,10 +50,13 @@ pub struct AutopilotReport {
     pub offboard_loss_events: u64,
     /// When each failsafe began, and how long after the last valid command \[ms\].
     pub offboard_loss_detect_ms: Vec<f64>,
-    /// Valid #139 received.
+    /// Valid #139 or #82 received.
     pub commands: u64,
-    /// #139 refused: out of range, not finite, other group or target, or answering a step
-    /// this autopilot has not reached (another run's).
+    /// Of `commands`, the #82 (body-rate set-points, followed by the rate loop).
+    pub rate_commands: u64,
+    /// #139 or #82 refused: out of range, not finite, other group or target, a #82 whose
+    /// type_mask does not ignore the attitude (or ignores a rate or the thrust), or answering
+    /// a step this autopilot has not reached (another run's).
     pub commands_rejected: u64,
     /// #139 not followed because the state it answers was older than `[realtime]
     /// stale_command_ms` when it would have been applied (a link or router that delays the

@@ -464,7 +464,10 @@ fn a_body_rate_command_is_followed_by_the_rate_loop() {
     );
     assert!((t.thrust_n - f64::from(hover) * h.limits().thrust_max_n).abs() < 1e-4);
     let r = h.node.report();
-    assert_eq!((r.commands, r.commands_rejected), (1, 0));
+    assert_eq!(
+        (r.commands, r.rate_commands, r.commands_rejected),
+        (1, 1, 0)
+    );
 }
 
 #[test]
