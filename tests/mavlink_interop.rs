@@ -139,12 +139,18 @@ struct Setup {
     prefix: String,
     azimuth_deg: f64,
     limits: ActuatorLimits,
+    scenario: gecko_config::Scenario,
 }
 
 /// configs/hil-udp.toml with the bridge on a free port, distinct torque limits per axis (so
 /// that an axis mix-up shows), a command timeout that a loaded machine keeps, the given wall
 /// azimuth and a signing key file, or none and `insecure_unsigned = true`.
 fn setup(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>) -> Setup {
+    setup_with(name, azimuth_deg, key_file, "")
+}
+
+/// [`setup`] with more `[mavlink]` keys (`extra`, TOML lines).
+fn setup_with(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>, extra: &str) -> Setup {
     let dir = scratch(name);
     let port = free_udp_port();
     // hil-udp.toml signs with the user's hil.key: these tests sign with their own key, or
@@ -160,7 +166,7 @@ fn setup(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>) -> Setup
             "[limits]\ntorque_max_nm = [0.6, 0.5, 0.4]\n\n[mavlink]\n\
              bridge_link = \"udpin:127.0.0.1:{port}\"\n\
              autopilot_link = \"udpout:127.0.0.1:{port}\"\n\
-             command_timeout_ms = 250.0\nwall_azimuth_deg = {azimuth_deg:?}\n{signing}"
+             command_timeout_ms = 250.0\nwall_azimuth_deg = {azimuth_deg:?}\n{signing}{extra}"
         ),
     );
     let scenario = gecko_config::Scenario::from_file(&config).unwrap_or_else(|e| panic!("{e}"));
@@ -175,6 +181,7 @@ fn setup(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>) -> Setup
         prefix: prefix(name),
         azimuth_deg,
         limits: scenario.controller.limits,
+        scenario,
     }
 }
 
@@ -579,4 +586,18 @@ fn the_bridge_refuses_a_key_file_that_others_can_read() {
         text.contains(&key_file.display().to_string()) && text.contains("0644"),
         "the error does not name the key file and its mode:\n{text}"
     );
+}
+
+#[test]
+fn pymavlink_decodes_the_body_rate_set_points_with_their_type_mask_and_units() {
+    let name = "rates";
+    if !have_pymavlink(name) {
+        return;
+    }
+    let _turn = LINK_TESTS.lock().unwrap_or_else(|e| e.into_inner());
+    let s = setup_with(name, 90.0, None, "output = \"attitude_target_rates\"\n");
+    let o = run_link(&s, None, None);
+    check_states(&s, &o);
+    check_clean_link(&o);
+    check_rate_commands(&s, &o);
 }

@@ -216,3 +216,131 @@ pub(crate) fn actuator_frames(o: &Outcome) -> &Vec<Value> {
     assert!(!f.is_empty(), "the peer decoded no #139");
     f
 }
+
+/// Every #82 the peer decoded: type_mask ATTITUDE_IGNORE only (128), the identity q, the
+/// targets, time_boot_ms of the state the command answered, thrust normalised as #139's, and
+/// body rates in rad/s about forward, right, down: the measured rate of the bridge's newest
+/// state (the answered one, or a newer one that came first) carried forward by
+/// the command's torque over the horizon ([`gecko_bridge::rates`]). No #139 in this mode.
+pub(crate) fn check_rate_commands(s: &Setup, o: &Outcome) {
+    // How many state periods newer than the answered state the bridge's newest may be: a
+    // repeat slot (no new command yet) carries the newest command from the newest state.
+    const STATE_LEAD: usize = 40;
+    assert_eq!(o.report["actuator"].as_array().map(Vec::len), Some(0));
+    let frames = o.report["attitude_target"].as_array().unwrap();
+    let m = s.scenario.mavlink.as_ref().unwrap();
+    let inertia = s.scenario.controller.model.inertia_kg_m2;
+    let states = wall_states();
+    let n_cmd = o.command_state_seq.len() as u64;
+    let thrust_of = |k: u64| command(k).0 / s.limits.thrust_max_n;
+    let mut by_thrust: Vec<(f64, u64)> = (1..=n_cmd).map(|k| (thrust_of(k), k)).collect();
+    by_thrust.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let expected = |k: u64, state: usize| {
+        let x = states[state % states.len()];
+        let (beta_dot, gamma, gamma_dot) = (x[6], x[5], x[7]);
+        let omega = gecko_control::model::body_rate(beta_dot, gamma, gamma_dot);
+        let sp = gecko_bridge::rates::rate_setpoint(
+            inertia,
+            omega.into(),
+            command(k).1,
+            m.rate_horizon_s,
+        );
+        gecko_mavlink::frames::rates_to_frd(sp)
+    };
+    let (mut matched, mut of_answered, mut unmatched) = (0u64, 0u64, 0u64);
+    for f in frames {
+        assert_eq!(
+            f["type_mask"], 128,
+            "attitude must be ignored, rates and thrust used: {f}"
+        );
+        let q: Vec<f64> = f["q"].as_array().unwrap().iter().map(num).collect();
+        assert_eq!(q, [1.0, 0.0, 0.0, 0.0], "{f}");
+        let thrust_body: Vec<f64> = f["thrust_body"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(num)
+            .collect();
+        assert_eq!(thrust_body, [0.0; 3], "{f}");
+        assert_eq!(
+            (&f["target_system"], &f["target_component"]),
+            (&1.into(), &1.into()),
+            "{f}"
+        );
+        assert_eq!(
+            (&f["src_system"], &f["src_component"]),
+            (&1.into(), &191.into()),
+            "{f}"
+        );
+        let thrust = num(&f["thrust"]);
+        assert!((0.0..=1.0).contains(&thrust), "{f}");
+        let rates: Vec<f64> = f["body_rates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(num)
+            .collect();
+        let i = by_thrust.partition_point(|&(t, _)| t < thrust - CONTROL_TOL);
+        let candidates = by_thrust[i..]
+            .iter()
+            .take_while(|&&(t, _)| t <= thrust + CONTROL_TOL)
+            .map(|&(_, k)| k);
+        let boot_ms = f["time_boot_ms"].as_u64().unwrap();
+        let answered = (boot_ms.saturating_sub(ORIGIN_MS) / PERIOD_MS) as usize;
+        let close =
+            |e: [f64; 3]| (0..3).all(|j| (rates[j] - e[j]).abs() <= 1e-5 * e[j].abs().max(1.0));
+        let mut hit = None;
+        for k in candidates {
+            let state_seq = o.command_state_seq[(k - 1) as usize];
+            if state_seq == 0 {
+                // Published before the test saw a state: it names none (0), and the bridge
+                // carried it from whichever state it had.
+                if boot_ms == 0 && (0..states.len()).any(|x| close(expected(k, x))) {
+                    hit = Some(false);
+                }
+                continue;
+            }
+            let t_ms = (o.state_time[&state_seq] * 1000.0).round() as u64;
+            if t_ms != boot_ms {
+                continue;
+            }
+            if close(expected(k, answered)) {
+                hit = Some(true);
+            } else if (1..=STATE_LEAD).any(|d| close(expected(k, answered + d))) {
+                // A newer state reached the bridge before the command (a loaded machine).
+                hit = Some(false);
+            }
+        }
+        match hit {
+            Some(a) => {
+                matched += 1;
+                of_answered += u64::from(a);
+            }
+            None => unmatched += 1,
+        }
+    }
+    eprintln!(
+        "{}: {} #82 frames, {matched} carry a command's set-point ({of_answered} from the state \
+         it answered), {unmatched} others; bridge: {} sent, {} holds",
+        s.name,
+        frames.len(),
+        o.link.commands_sent,
+        o.link.hold_sent
+    );
+    assert!(
+        unmatched <= o.link.hold_sent,
+        "{unmatched} #82 frames carry no published command's set-point, but the bridge sent \
+         only {} holds",
+        o.link.hold_sent
+    );
+    let nominal = 1000.0 * PEER_SECONDS;
+    assert!(
+        matched as f64 >= 0.25 * nominal,
+        "{matched} frames, expected about {nominal}"
+    );
+    assert!(
+        of_answered * 2 >= matched,
+        "{of_answered} of {matched} from the answered state"
+    );
+    assert_eq!(o.link.clamped, 0, "the set-points are inside rate_max_dps");
+}

@@ -14,7 +14,8 @@ What it does, until ``--duration`` seconds have passed:
   ``time_boot_ms = --time-origin-ms + k * --state-period-ms`` in both messages;
 * decodes everything the bridge sends; every SET_ACTUATOR_CONTROL_TARGET (#139) is written
   to the ``--out`` JSON file with its time_usec, controls, group, targets, sender and
-  whether its signature verified;
+  whether its signature verified; every SET_ATTITUDE_TARGET (#82) likewise, with its
+  time_boot_ms, type_mask, q, body rates (rad/s, FRD) and thrust;
 * answers every TIMESYNC request (tc1 == 0) with its own clock (CLOCK_MONOTONIC, ns).
 
 Signing: with ``--key-file`` or ``--key-hex`` (32 bytes; a file holds 32 raw bytes or 64 hex
@@ -254,6 +255,7 @@ def main():
         mav.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
 
     actuator = []
+    attitude_target = []
     timesync_requests = []
     received = {}
     bad_data = []
@@ -298,6 +300,21 @@ def main():
                 "src_system": h.srcSystem,
                 "src_component": h.srcComponent,
                 "seq": h.seq,
+                "signed": signed,
+                "verified": verified,
+            })
+        elif kind == "SET_ATTITUDE_TARGET":
+            attitude_target.append({
+                "time_boot_ms": m.time_boot_ms,
+                "type_mask": m.type_mask,
+                "q": list(m.q),
+                "body_rates": [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate],
+                "thrust": m.thrust,
+                "thrust_body": list(getattr(m, "thrust_body", [0.0, 0.0, 0.0])),
+                "target_system": m.target_system,
+                "target_component": m.target_component,
+                "src_system": h.srcSystem,
+                "src_component": h.srcComponent,
                 "signed": signed,
                 "verified": verified,
             })
@@ -392,6 +409,7 @@ def main():
             "pymavlink_sig_count": mav.signing.sig_count,
         },
         "actuator": actuator,
+        "attitude_target": attitude_target,
         "timesync_requests": timesync_requests,
     }
     tmp = args.out + ".tmp"
