@@ -580,7 +580,7 @@ impl BridgeNode {
                 // From the newest measured rate (a command comes only after a state).
                 let x = self.newest_state?;
                 let omega = gecko_control::model::body_rate(x.beta_dot, x.gamma, x.gamma_dot);
-                let sp = crate::rates::rate_setpoint(
+                let sp = crate::rates::rate_setpoint_per_axis(
                     self.inertia,
                     omega.into(),
                     torque,

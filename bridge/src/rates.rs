@@ -27,6 +27,24 @@ pub fn angular_acceleration(inertia: [f64; 3], omega: [f64; 3], torque: [f64; 3]
     [0, 1, 2].map(|i| (torque[i] - gyro[i]) / inertia[i])
 }
 
+/// The body-rate set-point [rad/s] in body axes with a horizon per axis of the autopilot's
+/// loop (roll, pitch, yaw: about forward = b3, right = b2, down = -b1) \[s\]: component b_i
+/// of the rate the body reaches after its own axis's horizon.
+pub fn rate_setpoint_per_axis(
+    inertia: [f64; 3],
+    omega: [f64; 3],
+    torque: [f64; 3],
+    horizon_frd_s: [f64; 3],
+) -> [f64; 3] {
+    // b1 is yaw (down = -b1), b2 pitch, b3 roll.
+    let along = [horizon_frd_s[2], horizon_frd_s[1], horizon_frd_s[0]];
+    let mut sp = [0.0; 3];
+    for i in 0..3 {
+        sp[i] = rate_setpoint(inertia, omega, torque, along[i])[i];
+    }
+    sp
+}
+
 /// The body-rate set-point [rad/s]: `omega` [rad/s] (the measured rate) carried forward by
 /// `torque` [N m], held, over `horizon_s` \[s\].
 pub fn rate_setpoint(
@@ -112,6 +130,21 @@ mod tests {
                 .sqrt();
             assert!(err < err_no_gyro, "{err} {err_no_gyro}");
         }
+    }
+
+    #[test]
+    fn each_axis_takes_its_own_horizon() {
+        let j = ModelParams::PAPER.inertia_kg_m2;
+        let (w, tau) = ([0.4, -0.3, 0.8], [0.02, -0.01, 0.03]);
+        let sp = rate_setpoint_per_axis(j, w, tau, [0.004, 0.02, 0.1]);
+        // Roll is about b3, pitch about b2, yaw about b1.
+        assert_eq!(sp[2], rate_setpoint(j, w, tau, 0.004)[2]);
+        assert_eq!(sp[1], rate_setpoint(j, w, tau, 0.02)[1]);
+        assert_eq!(sp[0], rate_setpoint(j, w, tau, 0.1)[0]);
+        assert_eq!(
+            rate_setpoint_per_axis(j, w, tau, [0.006; 3]),
+            rate_setpoint(j, w, tau, 0.006)
+        );
     }
 
     #[test]

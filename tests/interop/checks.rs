@@ -239,7 +239,7 @@ pub(crate) fn check_rate_commands(s: &Setup, o: &Outcome) {
         let x = states[state % states.len()];
         let (beta_dot, gamma, gamma_dot) = (x[6], x[5], x[7]);
         let omega = gecko_control::model::body_rate(beta_dot, gamma, gamma_dot);
-        let sp = gecko_bridge::rates::rate_setpoint(
+        let sp = gecko_bridge::rates::rate_setpoint_per_axis(
             inertia,
             omega.into(),
             command(k).1,

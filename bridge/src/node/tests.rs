@@ -775,8 +775,8 @@ fn in_rate_mode_a_command_becomes_a_body_rate_set_point_from_the_measured_rate()
     // The measured rate (the state at 234 ms) carried forward by the torque over the horizon.
     let x = wall_state(234);
     let omega = gecko_control::model::body_rate(x.beta_dot, x.gamma, x.gamma_dot);
-    let m = s.mavlink.as_ref().map_or(0.0, |m| m.rate_horizon_s);
-    let sp = crate::rates::rate_setpoint(
+    let m = s.mavlink.as_ref().map_or([0.0; 3], |m| m.rate_horizon_s);
+    let sp = crate::rates::rate_setpoint_per_axis(
         s.controller.model.inertia_kg_m2,
         omega.into(),
         [0.01, -0.02, 0.03],

@@ -175,7 +175,11 @@ pub const PAIRS: &[Pair] = &[
         check: |s, _| {
             let m = s.mavlink.as_ref()?;
             let limit = periods_ms(1.0, m.rate_loop.rate_hz);
-            let v = m.rate_horizon_s * 1e3;
+            let v = m
+                .rate_horizon_s
+                .iter()
+                .fold(f64::INFINITY, |a, &b| a.min(b))
+                * 1e3;
             broken(v < limit - 1e-9, v, limit)
         },
     },

@@ -167,8 +167,9 @@ pub struct MavlinkParams {
     /// What the bridge sends the autopilot.
     pub output: OutputMode,
     /// `attitude_target_rates`: the bridge's rate set-point is the measured rate plus the
-    /// commanded angular acceleration over this horizon \[s\].
-    pub rate_horizon_s: f64,
+    /// commanded angular acceleration over this horizon \[s\], per axis: roll, pitch, yaw
+    /// (about forward, right, down), to match each axis of the autopilot's rate loop.
+    pub rate_horizon_s: [f64; 3],
     /// The largest body rate set-point \[rad/s\], per axis: the bridge clamps to it (counted),
     /// the sim-autopilot refuses a #82 beyond it.
     pub rate_max_rad_s: f64,
@@ -242,24 +243,29 @@ pub const MAVLINK: SectionSpec = SectionSpec {
           "What the bridge sends: SET_ACTUATOR_CONTROL_TARGET (#139, normalised thrust and torque), \
            or SET_ATTITUDE_TARGET (#82) with body rates and normalised thrust, attitude ignored, \
            for the autopilot's own rate loop (PX4 offboard, ArduPilot guided); docs/rates.md."),
-        k("rate_horizon_ms", Kind::Float, "ms", D::Float(5.0), R::Closed(0.1, 1000.0),
-          "attitude_target_rates: the rate set-point is the measured body rate plus the commanded \
-           angular acceleration (torque through the inertia, gyroscopic term included) over this \
-           horizon; it must match the autopilot's rate-loop P gain (docs/rates.md)."),
+        k("rate_horizon_ms", Kind::Floats(3), "ms", D::Floats(&[6.0, 6.0, 6.0]), R::Closed(0.1, 1000.0),
+          "attitude_target_rates: per axis (roll, pitch, yaw: about forward, right, down), the \
+           rate set-point is the measured body rate plus the commanded angular acceleration (torque \
+           through the inertia, gyroscopic term included) over this horizon; matched to the \
+           autopilot's rate loop: (J + D tau_max) / (P tau_max) plus the age of the measured rate \
+           when the loop acts on it (docs/rates.md)."),
         k("rate_max_dps", Kind::Float, "deg/s", D::Float(360.0), R::OpenClosed(0.0, 3600.0),
           "attitude_target_rates: the largest body rate set-point per axis; the bridge clamps to it \
            (counted as clamped), the sim-autopilot refuses a #82 beyond it."),
         k("rate_loop_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
           "Sim-autopilot: the rate of its body-rate loop for #82; divides controller.rate_hz (one \
            update every whole number of plant steps)."),
-        k("rate_p", Kind::Floats(3), "", D::Floats(&[0.15, 0.15, 0.2]), R::NonNegative,
+        k("rate_p", Kind::Floats(3), "", D::Floats(&[4.52, 1.14, 3.732]), R::NonNegative,
           "Sim-autopilot rate loop: P for roll, pitch, yaw (about forward, right, down), normalised \
-           torque per rad/s (PX4's MC_ROLLRATE_P, MC_PITCHRATE_P, MC_YAWRATE_P; the default is PX4's)."),
+           torque per rad/s (PX4's MC_ROLLRATE_P, MC_PITCHRATE_P, MC_YAWRATE_P); the default is \
+           tuned for the paper's drone: J / (5 ms tau_max) with J = (J3, J2, J1), tau_max 0.5 N m \
+           (PX4's own defaults, 0.15, 0.15, 0.2, deliver 3-13 % of the torque here: docs/rates.md)."),
         k("rate_i", Kind::Floats(3), "", D::Floats(&[0.2, 0.2, 0.1]), R::NonNegative,
           "Sim-autopilot rate loop: I, normalised torque per rad (PX4's MC_*RATE_I; default PX4's)."),
-        k("rate_d", Kind::Floats(3), "", D::Floats(&[0.003, 0.003, 0.0]), R::NonNegative,
+        k("rate_d", Kind::Floats(3), "", D::Floats(&[0.0, 0.0, 0.0]), R::NonNegative,
           "Sim-autopilot rate loop: D on the measured rate, normalised torque per rad/s^2 (PX4's \
-           MC_*RATE_D; default PX4's)."),
+           MC_*RATE_D); default 0: PX4's 0.003 acts as 0.0015 kg m^2 of extra inertia, half the \
+           paper's drone's pitch inertia, and the plant has no noise for it to damp."),
         k("rate_ff", Kind::Floats(3), "", D::Floats(&[0.0, 0.0, 0.0]), R::NonNegative,
           "Sim-autopilot rate loop: feed-forward of the rate set-point, normalised torque per rad/s \
            (PX4's MC_*RATE_FF; default PX4's)."),
@@ -362,7 +368,7 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         signing_state_dir,
         insecure_unsigned,
         output,
-        rate_horizon_s: m.f64("rate_horizon_ms")? * 1e-3,
+        rate_horizon_s: m.f64s("rate_horizon_ms")?.map(|v| v * 1e-3),
         rate_max_rad_s: m.f64("rate_max_dps")?.to_radians(),
         rate_loop: RateLoopParams {
             rate_hz: m.f64("rate_loop_hz")?,

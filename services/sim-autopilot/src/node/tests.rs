@@ -447,12 +447,13 @@ fn a_body_rate_command_is_followed_by_the_rate_loop() {
     let mut h = Harness::new(|_| {});
     let m = h.scenario.mavlink.clone().unwrap_or_else(|| panic!());
     let hover = h.normalised().controls[3];
-    // At rest, a roll rate of 0.5 rad/s: the rate loop's first torque is P e (+ one step of
+    // At rest, a roll rate of 0.1 rad/s: the rate loop's first torque is P e (+ one step of
     // I) about forward, which is gecko's b3; nothing about the other axes.
-    let f = rate_frame(&h, [0.5, 0.0, 0.0], hover, 0);
+    let f = rate_frame(&h, [0.1, 0.0, 0.0], hover, 0);
     let t = truth(&h.update(1, &[(f, T0 + MS / 2)]));
-    let p = m.rate_loop.p[0] * 0.5;
-    let i = m.rate_loop.i[0] * 0.5 * 1e-3;
+    let p = m.rate_loop.p[0] * 0.1;
+    let i = m.rate_loop.i[0] * 0.1 * 1e-3;
+    assert!(p + i < 1.0, "saturated: pick a smaller rate");
     let tau_max = h.limits().torque_max_nm[2];
     assert!(
         (t.torque_nm[2] - (p + i) * tau_max).abs() < 1e-3 * tau_max,
