@@ -217,6 +217,16 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
         },
     };
     checks::together(&c, &scenario, rate_hz)?;
+    let mut scenario = scenario;
+    if let Some(m) = &scenario.mavlink {
+        let w = mavlink::horizon_mismatch(
+            m,
+            scenario.plant.model.inertia_kg_m2,
+            scenario.controller.limits.torque_max_nm,
+            scenario.controller.dt_s,
+        );
+        scenario.warnings.extend(w);
+    }
     Ok(scenario)
 }
 

@@ -381,12 +381,75 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
     })
 }
 
+/// The horizon per axis (roll, pitch, yaw) \[s\] at which the rate loop of `r` gives back the
+/// torque the bridge's set-point carries, for the drone's `inertia` (body axes b1, b2, b3)
+/// [kg m^2] and `torque_max` [N m], when the set-point's state is `age_s` old as the loop
+/// acts: `(J + D tau_max) / (P tau_max) + age` (docs/rates.md); infinite where P is 0.
+pub fn matched_horizon_s(
+    r: &RateLoopParams,
+    inertia: [f64; 3],
+    torque_max: [f64; 3],
+    age_s: f64,
+) -> [f64; 3] {
+    // Roll is about b3, pitch about b2, yaw about -b1.
+    let along = |v: [f64; 3]| [v[2], v[1], v[0]];
+    let (j, t) = (along(inertia), along(torque_max));
+    [0, 1, 2].map(|i| (j[i] + r.d[i] * t[i]) / (r.p[i] * t[i]) + age_s)
+}
+
+/// A HIL config's warnings when the bridge sends body rates: the sim-autopilot's rate loop
+/// and the bridge's horizon must match per axis within 10 % (one plant step of state age),
+/// else the loop gives the drone another torque than the filter chose.
+pub(crate) fn horizon_mismatch(
+    m: &MavlinkParams,
+    inertia: [f64; 3],
+    torque_max: [f64; 3],
+    dt_s: f64,
+) -> Vec<String> {
+    if m.output != OutputMode::AttitudeTargetRates || m.autopilot_link.is_none() {
+        return Vec::new();
+    }
+    let matched = matched_horizon_s(&m.rate_loop, inertia, torque_max, dt_s);
+    let off = (0..3).any(|i| {
+        !matched[i].is_finite() || (m.rate_horizon_s[i] - matched[i]).abs() > 0.1 * matched[i]
+    });
+    if !off {
+        return Vec::new();
+    }
+    let ms = |v: [f64; 3]| v.map(|s| (s * 1e4).round() / 10.0);
+    vec![format!(
+        "mavlink.rate_horizon_ms = {:?} does not match the sim-autopilot's rate loop \
+         (mavlink.rate_p, rate_d, the inertia and limits.torque_max_nm), which needs {:?}: the \
+         loop gives the drone another torque than the filter chose, and the barriers may not \
+         hold (docs/rates.md)",
+        ms(m.rate_horizon_s),
+        ms(matched)
+    )]
+}
+
 /// The bridge's MAVLink component id: MAV_COMP_ID_ONBOARD_COMPUTER.
 pub const BRIDGE_COMPONENT_ID: u8 = 191;
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_matched_horizon_is_the_loops_time_constant_plus_the_age() {
+        // configs/hil-udp-rates-px4.toml's figures: PX4's default gains on the paper's drone.
+        let r = RateLoopParams {
+            rate_hz: 1000.0,
+            p: [0.15, 0.15, 0.2],
+            i: [0.2, 0.2, 0.1],
+            d: [0.003, 0.003, 0.0],
+            ff: [0.0; 3],
+            i_limit: [0.3; 3],
+        };
+        let t = matched_horizon_s(&r, [0.00933, 0.00285, 0.01130], [0.5; 3], 0.001);
+        for (got, want) in t.iter().zip([0.1717, 0.0590, 0.0943]) {
+            assert!((got - want).abs() < 1e-4, "{t:?}");
+        }
+    }
 
     #[test]
     fn link_addresses_parse_and_print_back() {

@@ -250,3 +250,30 @@ fn a_working_area_that_is_empty_or_leaves_out_the_start_is_refused() {
         "outside wall.area_m",
     );
 }
+
+#[test]
+fn body_rates_with_a_horizon_that_the_rate_loop_does_not_match_warn() {
+    let rates = |extra: &str| {
+        let text = config(
+            true,
+            &[(
+                "\n[mavlink]\n",
+                &format!("\n[mavlink]\noutput = \"attitude_target_rates\"\n{extra}"),
+            )],
+        );
+        Scenario::from_toml(&text, Path::new("configs/case.toml"))
+            .unwrap_or_else(|e| panic!("{e}"))
+            .warnings
+    };
+    let horizon = |w: &Vec<String>| w.iter().any(|l| l.contains("rate_horizon_ms"));
+    // The defaults match (the loop tuned for the paper's drone, 6 ms).
+    assert!(!horizon(&rates("")), "{:?}", rates(""));
+    // PX4's default gains with the default horizon do not; with their own horizon they do.
+    let px4 = "rate_p = [0.15, 0.15, 0.2]\nrate_d = [0.003, 0.003, 0.0]\n";
+    assert!(horizon(&rates(px4)));
+    assert!(!horizon(&rates(&format!(
+        "{px4}rate_horizon_ms = [171.7, 59.0, 94.3]\n"
+    ))));
+    // A P of 0 gives no torque at all.
+    assert!(horizon(&rates("rate_p = [0.0, 1.14, 3.732]\n")));
+}
