@@ -14,7 +14,8 @@ use clap::Parser;
     name = "gecko-sim-autopilot",
     version,
     about = "Simulated autopilot for HIL: the plant physics behind a MAVLink link, applying \
-             SET_ACTUATOR_CONTROL_TARGET and streaming attitude and position",
+             SET_ACTUATOR_CONTROL_TARGET (or following SET_ATTITUDE_TARGET body rates with its \
+             rate loop) and streaming attitude and position",
     after_help = "The link, rates, offboard-loss timeout and signing key come from the config's \
                   [mavlink] table (see configs/hil-udp.toml); it runs the scenario for its \
                   sim.duration_s. Exit codes: 0 done; 1 the drone left the wall; 2 bad \
