@@ -85,6 +85,50 @@ impl std::fmt::Display for LinkAddress {
     }
 }
 
+/// What the bridge sends the autopilot (`mavlink.output`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OutputMode {
+    /// SET_ACTUATOR_CONTROL_TARGET (#139): the controller's thrust and torque, normalised.
+    #[default]
+    ActuatorControlTarget,
+    /// SET_ATTITUDE_TARGET (#82) with body rates and normalised thrust, attitude ignored: the
+    /// autopilot's own rate loop makes the torque.
+    AttitudeTargetRates,
+}
+
+impl OutputMode {
+    /// The names `mavlink.output` accepts, in the order of the variants.
+    pub const NAMES: &'static [&'static str] =
+        &["actuator_control_target", "attitude_target_rates"];
+
+    /// The config's name of the mode.
+    pub fn name(self) -> &'static str {
+        match self {
+            OutputMode::ActuatorControlTarget => Self::NAMES[0],
+            OutputMode::AttitudeTargetRates => Self::NAMES[1],
+        }
+    }
+}
+
+/// The sim-autopilot's body-rate loop for SET_ATTITUDE_TARGET (#82), in PX4's units: gains on
+/// the normalised torque (-1..1 of `limits.torque_max_nm`) per rad/s of rate error, each for
+/// MAVLink's roll, pitch, yaw (about forward, right, down).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateLoopParams {
+    /// The loop's rate \[Hz\] (divides `controller.rate_hz`: one update every few plant steps).
+    pub rate_hz: f64,
+    /// P (PX4's MC_ROLLRATE_P, ..) per rad/s.
+    pub p: [f64; 3],
+    /// I (MC_ROLLRATE_I, ..) per rad.
+    pub i: [f64; 3],
+    /// D on the measured rate (MC_ROLLRATE_D, ..) per rad/s^2.
+    pub d: [f64; 3],
+    /// Feed-forward of the rate set-point (MC_ROLLRATE_FF, ..) per rad/s.
+    pub ff: [f64; 3],
+    /// The integrator's limit (MC_RR_INT_LIM, ..), normalised torque.
+    pub i_limit: [f64; 3],
+}
+
 /// The validated `[mavlink]` table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MavlinkParams {
@@ -130,6 +174,17 @@ pub struct MavlinkParams {
     /// Frames to the ground stations are signed with the link's key, and only frames from
     /// them signed with it are forwarded to the autopilot.
     pub gcs_signed: bool,
+    /// What the bridge sends the autopilot.
+    pub output: OutputMode,
+    /// `attitude_target_rates`: the bridge's rate set-point is the measured rate plus the
+    /// commanded angular acceleration over this horizon \[s\], per axis: roll, pitch, yaw
+    /// (about forward, right, down), to match each axis of the autopilot's rate loop.
+    pub rate_horizon_s: [f64; 3],
+    /// The largest body rate set-point \[rad/s\], per axis: the bridge clamps to it (counted),
+    /// the sim-autopilot refuses a #82 beyond it.
+    pub rate_max_rad_s: f64,
+    /// The sim-autopilot's rate loop for #82.
+    pub rate_loop: RateLoopParams,
 }
 
 impl MavlinkParams {
@@ -210,6 +265,39 @@ pub const MAVLINK: SectionSpec = SectionSpec {
           "Sign the frames to the ground stations with signing_key_file, and forward to the \
            autopilot only ground-station frames signed with it; false: ground-station links \
            are unsigned (telemetry out, nothing in). Needs a signing_key_file."),
+        k("output", Kind::Text, "", D::Text("actuator_control_target"), R::OneOf(OutputMode::NAMES),
+          "What the bridge sends: SET_ACTUATOR_CONTROL_TARGET (#139, normalised thrust and torque), \
+           or SET_ATTITUDE_TARGET (#82) with body rates and normalised thrust, attitude ignored, \
+           for the autopilot's own rate loop (PX4 offboard, ArduPilot guided); docs/rates.md."),
+        k("rate_horizon_ms", Kind::Floats(3), "ms", D::Floats(&[6.0, 6.0, 6.0]), R::Closed(0.1, 1000.0),
+          "attitude_target_rates: per axis (roll, pitch, yaw: about forward, right, down), the \
+           rate set-point is the measured body rate plus the commanded angular acceleration (torque \
+           through the inertia, gyroscopic term included) over this horizon; matched to the \
+           autopilot's rate loop: (J + D tau_max) / (P tau_max) plus the age of the measured rate \
+           when the loop acts on it (docs/rates.md)."),
+        k("rate_max_dps", Kind::Float, "deg/s", D::Float(360.0), R::OpenClosed(0.0, 3600.0),
+          "attitude_target_rates: the largest body rate set-point per axis; the bridge clamps to it \
+           (counted as clamped), the sim-autopilot refuses a #82 beyond it."),
+        k("rate_loop_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
+          "Sim-autopilot: the rate of its body-rate loop for #82; divides controller.rate_hz (one \
+           update every whole number of plant steps)."),
+        k("rate_p", Kind::Floats(3), "", D::Floats(&[4.52, 1.14, 3.732]), R::NonNegative,
+          "Sim-autopilot rate loop: P for roll, pitch, yaw (about forward, right, down), normalised \
+           torque per rad/s (PX4's MC_ROLLRATE_P, MC_PITCHRATE_P, MC_YAWRATE_P); the default is \
+           tuned for the paper's drone: J / (5 ms tau_max) with J = (J3, J2, J1), tau_max 0.5 N m \
+           (PX4's own defaults, 0.15, 0.15, 0.2, deliver 3-13 % of the torque here: docs/rates.md)."),
+        k("rate_i", Kind::Floats(3), "", D::Floats(&[0.2, 0.2, 0.1]), R::NonNegative,
+          "Sim-autopilot rate loop: I, normalised torque per rad (PX4's MC_*RATE_I; default PX4's)."),
+        k("rate_d", Kind::Floats(3), "", D::Floats(&[0.0, 0.0, 0.0]), R::NonNegative,
+          "Sim-autopilot rate loop: D on the measured rate, normalised torque per rad/s^2 (PX4's \
+           MC_*RATE_D); default 0: PX4's 0.003 acts as 0.0015 kg m^2 of extra inertia, half the \
+           paper's drone's pitch inertia, and the plant has no noise for it to damp."),
+        k("rate_ff", Kind::Floats(3), "", D::Floats(&[0.0, 0.0, 0.0]), R::NonNegative,
+          "Sim-autopilot rate loop: feed-forward of the rate set-point, normalised torque per rad/s \
+           (PX4's MC_*RATE_FF; default PX4's)."),
+        k("rate_i_limit", Kind::Floats(3), "", D::Floats(&[0.3, 0.3, 0.3]), R::Closed(0.0, 1.0),
+          "Sim-autopilot rate loop: the integrator's limit, normalised torque (PX4's MC_RR_INT_LIM, \
+           MC_PR_INT_LIM, MC_YR_INT_LIM; default PX4's)."),
     ],
 };
 
@@ -357,6 +445,10 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
              accept, whatever anyone sent to a ground-station link",
         ));
     }
+    let output = match m.str("output")? {
+        "attitude_target_rates" => OutputMode::AttitudeTargetRates,
+        _ => OutputMode::ActuatorControlTarget,
+    };
     Ok(MavlinkParams {
         bridge_link,
         autopilot_link,
@@ -376,7 +468,64 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         gcs_rate_hz: m.f64("gcs_rate_hz")?,
         gcs_forward_to_autopilot,
         gcs_signed,
+        output,
+        rate_horizon_s: m.f64s("rate_horizon_ms")?.map(|v| v * 1e-3),
+        rate_max_rad_s: m.f64("rate_max_dps")?.to_radians(),
+        rate_loop: RateLoopParams {
+            rate_hz: m.f64("rate_loop_hz")?,
+            p: m.f64s("rate_p")?,
+            i: m.f64s("rate_i")?,
+            d: m.f64s("rate_d")?,
+            ff: m.f64s("rate_ff")?,
+            i_limit: m.f64s("rate_i_limit")?,
+        },
     })
+}
+
+/// The horizon per axis (roll, pitch, yaw) \[s\] at which the rate loop of `r` gives back the
+/// torque the bridge's set-point carries, for the drone's `inertia` (body axes b1, b2, b3)
+/// [kg m^2] and `torque_max` [N m], when the set-point's state is `age_s` old as the loop
+/// acts: `(J + D tau_max) / (P tau_max) + age` (docs/rates.md); infinite where P is 0.
+pub fn matched_horizon_s(
+    r: &RateLoopParams,
+    inertia: [f64; 3],
+    torque_max: [f64; 3],
+    age_s: f64,
+) -> [f64; 3] {
+    // Roll is about b3, pitch about b2, yaw about -b1.
+    let along = |v: [f64; 3]| [v[2], v[1], v[0]];
+    let (j, t) = (along(inertia), along(torque_max));
+    [0, 1, 2].map(|i| (j[i] + r.d[i] * t[i]) / (r.p[i] * t[i]) + age_s)
+}
+
+/// A HIL config's warnings when the bridge sends body rates: the sim-autopilot's rate loop
+/// and the bridge's horizon must match per axis within 10 % (one plant step of state age),
+/// else the loop gives the drone another torque than the filter chose.
+pub(crate) fn horizon_mismatch(
+    m: &MavlinkParams,
+    inertia: [f64; 3],
+    torque_max: [f64; 3],
+    dt_s: f64,
+) -> Vec<String> {
+    if m.output != OutputMode::AttitudeTargetRates || m.autopilot_link.is_none() {
+        return Vec::new();
+    }
+    let matched = matched_horizon_s(&m.rate_loop, inertia, torque_max, dt_s);
+    let off = (0..3).any(|i| {
+        !matched[i].is_finite() || (m.rate_horizon_s[i] - matched[i]).abs() > 0.1 * matched[i]
+    });
+    if !off {
+        return Vec::new();
+    }
+    let ms = |v: [f64; 3]| v.map(|s| (s * 1e4).round() / 10.0);
+    vec![format!(
+        "mavlink.rate_horizon_ms = {:?} does not match the sim-autopilot's rate loop \
+         (mavlink.rate_p, rate_d, the inertia and limits.torque_max_nm), which needs {:?}: the \
+         loop gives the drone another torque than the filter chose, and the barriers may not \
+         hold (docs/rates.md)",
+        ms(m.rate_horizon_s),
+        ms(matched)
+    )]
 }
 
 /// The bridge's MAVLink component id: MAV_COMP_ID_ONBOARD_COMPUTER.
@@ -385,6 +534,23 @@ pub const BRIDGE_COMPONENT_ID: u8 = 191;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_matched_horizon_is_the_loops_time_constant_plus_the_age() {
+        // configs/hil-udp-rates-px4.toml's figures: PX4's default gains on the paper's drone.
+        let r = RateLoopParams {
+            rate_hz: 1000.0,
+            p: [0.15, 0.15, 0.2],
+            i: [0.2, 0.2, 0.1],
+            d: [0.003, 0.003, 0.0],
+            ff: [0.0; 3],
+            i_limit: [0.3; 3],
+        };
+        let t = matched_horizon_s(&r, [0.00933, 0.00285, 0.01130], [0.5; 3], 0.001);
+        for (got, want) in t.iter().zip([0.1717, 0.0590, 0.0943]) {
+            assert!((got - want).abs() < 1e-4, "{t:?}");
+        }
+    }
 
     #[test]
     fn link_addresses_parse_and_print_back() {
