@@ -1,6 +1,11 @@
 //! MAVLink 2 framing with counters: the receive path that turns untrusted bytes into
 //! messages, and the send path that numbers and (optionally) signs frames.
 //!
+//! MAVLink 1 frames (marker 0xFE) are decoded too when signing is off, as PX4 and the ground
+//! stations do (QGroundControl and MAVProxy start a link in MAVLink 1 until they hear
+//! MAVLink 2); with signing on they cannot be authenticated and are refused and counted
+//! (`v1_refused`). The send path always speaks MAVLink 2.
+//!
 //! The mavlink crate's own readers drop bad frames silently; the bridge must count what it
 //! drops (CRC errors, unknown ids, lost frames, signature failures, replays), so it scans the
 //! bytes itself and leaves the rest to the crate: header fields, CRC with the dialect's extra
@@ -17,10 +22,14 @@
 //! on the stack, and the signing streams are a fixed table.
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 
 /// MAVLink 2's start-of-frame marker.
 pub const STX_V2: u8 = 0xFD;
+/// MAVLink 1's start-of-frame marker.
+pub const STX_V1: u8 = 0xFE;
+/// MAVLink 1's header after the marker: length, sequence, system, component, message id.
+const HEADER_V1: usize = 6;
 /// The largest MAVLink 2 frame: marker, 9-byte header, 255-byte payload, CRC, signature.
 pub const MAX_FRAME: usize = 1 + 9 + 255 + 2 + 13;
 const HEADER: usize = 10;
@@ -51,8 +60,12 @@ pub struct RxCounters {
     pub truncated: u64,
     /// Frames lost, from gaps in each sender's sequence numbers.
     pub seq_lost: u64,
-    /// Bytes outside any frame (noise, MAVLink 1, or the rest of a refused candidate).
+    /// Bytes outside any frame (noise, or the rest of a refused candidate).
     pub junk_bytes: u64,
+    /// MAVLink 1 frames (good CRC) refused because signing is on: MAVLink 1 has no signature.
+    pub v1_refused: u64,
+    /// MAVLink 1 frames that passed CRC and decoded (signing off; also in `frames_ok`).
+    pub v1_frames: u64,
 }
 
 /// MAVLink 2 signing's epoch, 2015-01-01T00:00:00Z, in Unix seconds.
@@ -354,7 +367,7 @@ impl Decoder {
     pub fn push_datagram(&mut self, bytes: &[u8], on_frame: &mut impl FnMut(Frame)) {
         self.push_stream(bytes, on_frame);
         if self.len > 0 {
-            if self.buf[0] == STX_V2 {
+            if self.buf[0] == STX_V2 || self.buf[0] == STX_V1 {
                 self.counters.truncated += 1;
                 self.counters.junk_bytes += self.len as u64 - 1;
             } else {
@@ -369,7 +382,10 @@ impl Decoder {
         let mut pos = 0;
         loop {
             // Resynchronise on the next marker.
-            match self.buf[pos..self.len].iter().position(|&b| b == STX_V2) {
+            match self.buf[pos..self.len]
+                .iter()
+                .position(|&b| b == STX_V2 || b == STX_V1)
+            {
                 Some(i) => {
                     self.counters.junk_bytes += i as u64;
                     pos += i;
@@ -381,6 +397,15 @@ impl Decoder {
                 }
             }
             let avail = self.len - pos;
+            if self.buf[pos] == STX_V1 {
+                match self.scan_v1(pos, on_frame) {
+                    Some(next) => {
+                        pos = next;
+                        continue;
+                    }
+                    None => break,
+                }
+            }
             if avail < HEADER {
                 break;
             }
@@ -447,6 +472,55 @@ impl Decoder {
         }
         self.buf.copy_within(pos..self.len, 0);
         self.len -= pos;
+    }
+
+    /// The MAVLink 1 candidate at `pos`: where the scan goes on (past the frame, or past
+    /// its marker when it is not one), or `None` when it is not complete yet.
+    fn scan_v1(&mut self, pos: usize, on_frame: &mut impl FnMut(Frame)) -> Option<usize> {
+        let avail = self.len - pos;
+        if avail < HEADER_V1 {
+            return None;
+        }
+        let payload_len = self.buf[pos + 1] as usize;
+        let frame_len = HEADER_V1 + payload_len + 2;
+        if avail < frame_len {
+            return None;
+        }
+        let id = u32::from(self.buf[pos + 5]);
+        if MavMessage::default_message_from_id(id).is_none() {
+            self.counters.unknown_ids += 1;
+            return Some(pos + 1);
+        }
+        let mut raw = MAVLinkV1MessageRaw::new();
+        raw.as_mut_slice()[..frame_len].copy_from_slice(&self.buf[pos..pos + frame_len]);
+        if !raw.has_valid_crc::<MavMessage>() {
+            self.counters.crc_errors += 1;
+            return Some(pos + 1);
+        }
+        let next = pos + frame_len;
+        if self.signing.is_some() {
+            self.counters.v1_refused += 1;
+            return Some(next);
+        }
+        let header = MavHeader {
+            sequence: raw.sequence(),
+            system_id: u32::from(raw.system_id()),
+            component_id: raw.component_id(),
+        };
+        count_gap(&mut self.last_seq, &mut self.counters, &header);
+        match MavMessage::parse(MavlinkVersion::V1, id, raw.payload()) {
+            Ok(message) => {
+                self.counters.frames_ok += 1;
+                self.counters.v1_frames += 1;
+                on_frame(Frame {
+                    header,
+                    signed: false,
+                    message,
+                });
+            }
+            Err(_) => self.counters.decode_errors += 1,
+        }
+        Some(next)
     }
 }
 
@@ -849,6 +923,51 @@ mod tests {
         // Noise can swallow a good frame only by overlapping it; most must pass.
         assert!(d.counters.frames_ok >= good * 9 / 10, "{:?}", d.counters);
         assert!(d.counters.junk_bytes > 0);
+    }
+
+    fn v1_frame(message: &MavMessage, sequence: u8) -> Vec<u8> {
+        let mut raw = MAVLinkV1MessageRaw::new();
+        let header = MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence,
+        };
+        raw.serialize_message(header, message);
+        raw.raw_bytes().to_vec()
+    }
+
+    #[test]
+    fn mavlink_1_frames_pass_without_signing_and_are_refused_and_counted_with_it() {
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA::default());
+        let mut bytes = v1_frame(&hb, 0);
+        let mut e = Encoder::new(1, 1, None, 0);
+        bytes.extend_from_slice(e.encode(&actuator(1)));
+        bytes.extend(v1_frame(&hb, 1));
+        for chunk in [1, 5, 1000] {
+            let mut d = Decoder::new(None);
+            let mut got = Vec::new();
+            for c in bytes.chunks(chunk) {
+                got.extend(collect(&mut d, c, false));
+            }
+            assert_eq!(got.len(), 3, "chunk {chunk}: {:?}", d.counters);
+            assert_eq!(got[0].message, hb);
+            assert_eq!((got[0].header.system_id, got[0].header.component_id), (255, 190));
+            assert!(!got[0].signed);
+            assert_eq!(got[1].message, actuator(1));
+            assert_eq!((d.counters.v1_frames, d.counters.frames_ok), (2, 3));
+            assert_eq!(d.counters.junk_bytes, 0, "{:?}", d.counters);
+        }
+        // A bad CRC is a CRC error, as for MAVLink 2.
+        let mut bad = v1_frame(&hb, 2);
+        let n = bad.len();
+        bad[n - 1] ^= 0xFF;
+        let mut d = Decoder::new(None);
+        assert!(collect(&mut d, &bad, true).is_empty());
+        assert_eq!(d.counters.crc_errors, 1);
+        // With signing on: refused (it cannot carry a signature) and counted.
+        let mut d = Decoder::new(Some([9u8; 32]));
+        assert!(collect(&mut d, &v1_frame(&hb, 3), true).is_empty());
+        assert_eq!((d.counters.v1_refused, d.counters.frames_ok), (1, 0));
     }
 
     #[test]

@@ -60,6 +60,7 @@ fn every_corpus_input_is_survived_and_accounted_for() {
             + c.signature_failures
             + c.decode_errors
             + c.truncated
+            + c.v1_refused
             + c.junk_bytes;
         assert!(counted <= data.len() as u64, "{name}: {c:?}");
     }

@@ -16,6 +16,7 @@ fn accounted(c: &RxCounters) -> u64 {
         + c.signature_failures
         + c.decode_errors
         + c.truncated
+        + c.v1_refused
         + c.junk_bytes
 }
 
