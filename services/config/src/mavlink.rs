@@ -93,6 +93,13 @@ pub struct MavlinkParams {
     /// The sim-autopilot's end (HIL only; a real autopilot is configured on its own, and a
     /// deployment config leaves it out).
     pub autopilot_link: Option<LinkAddress>,
+    /// The sim-autopilot's ground-station stream (like PX4's port 14550 beside the offboard
+    /// link's 14540): telemetry at tens of Hz and command, parameter and message-request
+    /// answers, for MAVSDK, MAVProxy or QGroundControl; `None`: none.
+    pub autopilot_gcs_link: Option<LinkAddress>,
+    /// The bridge asks for OFFBOARD (and arms) again after the autopilot left it on its own
+    /// (a failsafe, a ground station's mode change); false: it leaves the autopilot in HOLD.
+    pub reengage_offboard: bool,
     /// The vehicle's MAVLink system id (the autopilot's; the bridge uses it too).
     pub system_id: u8,
     /// The autopilot's component id (1: MAV_COMP_ID_AUTOPILOT1).
@@ -156,6 +163,15 @@ pub const MAVLINK: SectionSpec = SectionSpec {
           "The bridge's end of the link (not pty:, which is the sim-autopilot's)."),
         k("autopilot_link", Kind::Text, "", D::Absent, LINK_SYNTAX,
           "The sim-autopilot's end (HIL only; a deployment config leaves it out)."),
+        k("autopilot_gcs_link", Kind::Text, "", D::Absent, LINK_SYNTAX,
+          "The sim-autopilot's ground-station stream, e.g. udpout:127.0.0.1:14550 (PX4's GCS port \
+           beside the offboard link's 14540): HEARTBEAT, SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED at \
+           tens of Hz, and answers to commands, parameters and message requests, for MAVSDK, MAVProxy \
+           or QGroundControl; unsigned (ground stations do not sign). None: no such stream."),
+        k("reengage_offboard", Kind::Bool, "", D::Bool(false), R::Any,
+          "Bridge: after the autopilot left OFFBOARD on its own (offboard-loss failsafe, a ground \
+           station's mode change) ask for OFFBOARD and arm again; false: leave it in HOLD, as PX4 \
+           leaves the decision to the operator."),
         k("system_id", Kind::Int, "", D::Int(1), R::Ints(1, 255),
           "The vehicle's MAVLink system id (the autopilot's; the bridge uses it too); 0 is broadcast."),
         k("autopilot_component_id", Kind::Int, "", D::Int(1), R::Ints(1, 255),
@@ -260,9 +276,20 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
         _ => {}
     }
     let signing_state_dir = path("signing_state_dir")?;
+    let autopilot_link = link("autopilot_link")?;
+    let autopilot_gcs_link = link("autopilot_gcs_link")?;
+    if let Some(g) = autopilot_gcs_link.as_ref().filter(|g| Some(*g) == autopilot_link.as_ref()) {
+        return Err(c.fail(
+            "mavlink.autopilot_gcs_link",
+            format!("{:?}", g.to_string()),
+            "must differ from autopilot_link: the ground-station stream is a link of its own",
+        ));
+    }
     Ok(MavlinkParams {
         bridge_link,
-        autopilot_link: link("autopilot_link")?,
+        autopilot_link,
+        autopilot_gcs_link,
+        reengage_offboard: m.bool("reengage_offboard")?,
         system_id: m.int("system_id")?,
         autopilot_component_id,
         command_rate_hz: m.f64("command_rate_hz")?,
