@@ -1,15 +1,25 @@
 //! gecko's values as MAVLink messages and back: the actuator command (#139), the state
-//! messages (#31, #32), HEARTBEAT and TIMESYNC. Pure functions, shared by the bridge and the
+//! messages (#31, #32), ATTITUDE (#30), HEARTBEAT (PX4's, with its modes), COMMAND_LONG and
+//! COMMAND_ACK, STATUSTEXT and TIMESYNC. Pure functions, shared by the bridge and the
 //! sim-autopilot so that both ends agree by construction (and pymavlink checks them from
 //! outside).
 
 use gecko_control::{ActuatorLimits, WallState};
 use mavlink::dialects::common::{
-    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA,
-    HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA, TIMESYNC_DATA,
+    MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState, MavType,
+    ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA,
+    LOCAL_POSITION_NED_DATA, SET_ACTUATOR_CONTROL_TARGET_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 
 use crate::frames::{torque_from_frd, torque_to_frd, NedState, WallFrame};
+use crate::px4::Px4Mode;
+
+/// The vehicle type the sim-autopilot reports. gecko's drone is driven by rotor thrust and
+/// body torques (SET_ACTUATOR_CONTROL_TARGET group 0 is a multicopter's roll, pitch, yaw and
+/// thrust), not by wheel steering and throttle as a rover, so it is a multicopter to PX4 and
+/// the ground stations; QUADROTOR is PX4's multicopter default (its SITL's) and gives
+/// QGroundControl's and MAVSDK's multicopter view with PX4's HOLD and OFFBOARD modes.
+pub const VEHICLE_TYPE: MavType = MavType::MAV_TYPE_QUADROTOR;
 
 /// The normalised actuator command of SET_ACTUATOR_CONTROL_TARGET group 0: roll, pitch, yaw
 /// torque in -1..1 and thrust in 0..1, scaled by the config's actuator limits.
@@ -177,6 +187,150 @@ pub fn autopilot_heartbeat(failsafe: bool) -> MavMessage {
     })
 }
 
+/// PX4's HEARTBEAT: its mode in `custom_mode` (CUSTOM_MODE_ENABLED), SAFETY_ARMED only
+/// while armed, and the system status as PX4 reports it: STANDBY disarmed, ACTIVE armed,
+/// CRITICAL in a failsafe.
+pub fn px4_heartbeat(mode: Px4Mode, armed: bool, failsafe: bool) -> MavMessage {
+    let mut base_mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if armed {
+        base_mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    if mode == Px4Mode::OFFBOARD || mode == Px4Mode::HOLD {
+        // PX4 sets these for its auto and offboard modes.
+        base_mode |= MavModeFlag::MAV_MODE_FLAG_AUTO_ENABLED
+            | MavModeFlag::MAV_MODE_FLAG_GUIDED_ENABLED
+            | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED;
+    }
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: mode.custom_mode(),
+        mavtype: VEHICLE_TYPE,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode,
+        system_status: if failsafe {
+            MavState::MAV_STATE_CRITICAL
+        } else if armed {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_STANDBY
+        },
+        mavlink_version: 3,
+    })
+}
+
+/// What a HEARTBEAT says of a PX4 autopilot: its mode and whether it is armed; `None` when
+/// the sender is not PX4 (its `custom_mode` means something else).
+pub fn px4_status(h: &HEARTBEAT_DATA) -> Option<(Px4Mode, bool)> {
+    (h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4).then(|| {
+        (
+            Px4Mode::from_custom_mode(h.custom_mode),
+            h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
+        )
+    })
+}
+
+/// COMMAND_LONG `command` with `params` (1 to 7) to (`target_system`, `target_component`).
+pub fn command_long(
+    command: MavCmd,
+    params: [f32; 7],
+    target_system: u8,
+    target_component: u8,
+) -> MavMessage {
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1: params[0],
+        param2: params[1],
+        param3: params[2],
+        param4: params[3],
+        param5: params[4],
+        param6: params[5],
+        param7: params[6],
+        command,
+        target_system,
+        target_component,
+        confirmation: 0,
+    })
+}
+
+/// MAV_CMD_DO_SET_MODE asking a PX4 autopilot for `mode`.
+pub fn set_mode_command(mode: Px4Mode, target_system: u8, target_component: u8) -> MavMessage {
+    let base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits();
+    command_long(
+        MavCmd::MAV_CMD_DO_SET_MODE,
+        [
+            f32::from(base),
+            f32::from(mode.main),
+            f32::from(mode.sub),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ],
+        target_system,
+        target_component,
+    )
+}
+
+/// MAV_CMD_COMPONENT_ARM_DISARM: arm (`true`) or disarm.
+pub fn arm_command(arm: bool, target_system: u8, target_component: u8) -> MavMessage {
+    command_long(
+        MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        [f32::from(u8::from(arm)), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        target_system,
+        target_component,
+    )
+}
+
+/// COMMAND_ACK of `command` to its sender.
+pub fn command_ack(
+    command: MavCmd,
+    result: MavResult,
+    target_system: u8,
+    target_component: u8,
+) -> MavMessage {
+    MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+        command,
+        result,
+        progress: 0,
+        result_param2: 0,
+        target_system,
+        target_component,
+    })
+}
+
+/// STATUSTEXT: `text`, cut at MAVLink's 50 bytes (on a character boundary).
+pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
+    let mut end = text.len().min(50);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    let mut bytes = [0u8; 50];
+    bytes[..end].copy_from_slice(&text.as_bytes()[..end]);
+    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+        severity,
+        text: bytes.into(),
+        id: 0,
+        chunk_seq: 0,
+    })
+}
+
+/// ATTITUDE (#30) of a wall state at `time_boot_ms`: roll, pitch, yaw (ZYX Euler angles of
+/// the body in NED) and the body rates.
+pub fn attitude_message(frame: &WallFrame, x: &WallState, time_boot_ms: u32) -> MavMessage {
+    let n = frame.to_ned(x);
+    let [w, qx, qy, qz] = n.q;
+    let roll = (2.0 * (w * qx + qy * qz)).atan2(1.0 - 2.0 * (qx * qx + qy * qy));
+    let pitch = (2.0 * (w * qy - qz * qx)).clamp(-1.0, 1.0).asin();
+    let yaw = (2.0 * (w * qz + qx * qy)).atan2(1.0 - 2.0 * (qy * qy + qz * qz));
+    MavMessage::ATTITUDE(ATTITUDE_DATA {
+        time_boot_ms,
+        roll: roll as f32,
+        pitch: pitch as f32,
+        yaw: yaw as f32,
+        rollspeed: n.rates[0] as f32,
+        pitchspeed: n.rates[1] as f32,
+        yawspeed: n.rates[2] as f32,
+    })
+}
+
 /// A TIMESYNC request (tc1 = 0) stamped with our clock \[ns\].
 pub fn timesync_request(now_ns: i64, target_system: u8, target_component: u8) -> MavMessage {
     MavMessage::TIMESYNC(TIMESYNC_DATA {
@@ -293,6 +447,66 @@ mod tests {
         let mut bad = p.clone();
         bad.vx = f32::INFINITY;
         assert!(wall_state(&f, &a, &bad).is_none());
+    }
+
+    #[test]
+    fn px4_heartbeats_say_mode_armed_and_failsafe_and_read_back() {
+        let MavMessage::HEARTBEAT(h) = px4_heartbeat(Px4Mode::HOLD, false, false) else {
+            panic!()
+        };
+        assert_eq!(h.custom_mode, 0x0304_0000);
+        assert_eq!(h.autopilot, MavAutopilot::MAV_AUTOPILOT_PX4);
+        assert!(!h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+        assert_eq!(h.system_status, MavState::MAV_STATE_STANDBY);
+        assert_eq!(px4_status(&h), Some((Px4Mode::HOLD, false)));
+        let MavMessage::HEARTBEAT(h) = px4_heartbeat(Px4Mode::OFFBOARD, true, true) else {
+            panic!()
+        };
+        assert_eq!(h.system_status, MavState::MAV_STATE_CRITICAL);
+        assert_eq!(px4_status(&h), Some((Px4Mode::OFFBOARD, true)));
+        let MavMessage::HEARTBEAT(g) = autopilot_heartbeat(false) else {
+            panic!()
+        };
+        assert_eq!(px4_status(&g), None, "a generic autopilot has no PX4 mode");
+    }
+
+    #[test]
+    fn statustext_is_cut_at_50_bytes_on_a_character_boundary() {
+        let long = "é".repeat(40); // 80 bytes
+        let MavMessage::STATUSTEXT(t) = statustext(MavSeverity::MAV_SEVERITY_INFO, &long) else {
+            panic!()
+        };
+        assert_eq!(t.text.to_str().unwrap(), "é".repeat(25));
+    }
+
+    #[test]
+    fn attitude_gives_the_euler_angles_of_the_state_quaternion() {
+        let f = WallFrame::new(1.0);
+        let x = WallState {
+            beta: 0.4,
+            gamma: 0.2,
+            ..Default::default()
+        };
+        let (MavMessage::ATTITUDE(a), (MavMessage::ATTITUDE_QUATERNION(q), _)) =
+            (attitude_message(&f, &x, 5), state_messages(&f, &x, 5))
+        else {
+            panic!()
+        };
+        // Back to a quaternion from ZYX angles: the same rotation as #31's (up to sign).
+        let (r, p, y) = (a.roll / 2.0, a.pitch / 2.0, a.yaw / 2.0);
+        let back = [
+            r.cos() * p.cos() * y.cos() + r.sin() * p.sin() * y.sin(),
+            r.sin() * p.cos() * y.cos() - r.cos() * p.sin() * y.sin(),
+            r.cos() * p.sin() * y.cos() + r.sin() * p.cos() * y.sin(),
+            r.cos() * p.cos() * y.sin() - r.sin() * p.sin() * y.cos(),
+        ];
+        let dot: f32 = back
+            .iter()
+            .zip([q.q1, q.q2, q.q3, q.q4])
+            .map(|(a, b)| a * b)
+            .sum();
+        assert!((dot.abs() - 1.0).abs() < 1e-5, "{back:?} vs {q:?}");
+        assert_eq!(a.time_boot_ms, 5);
     }
 
     #[test]
