@@ -951,7 +951,10 @@ mod tests {
             }
             assert_eq!(got.len(), 3, "chunk {chunk}: {:?}", d.counters);
             assert_eq!(got[0].message, hb);
-            assert_eq!((got[0].header.system_id, got[0].header.component_id), (255, 190));
+            assert_eq!(
+                (got[0].header.system_id, got[0].header.component_id),
+                (255, 190)
+            );
             assert!(!got[0].signed);
             assert_eq!(got[1].message, actuator(1));
             assert_eq!((d.counters.v1_frames, d.counters.frames_ok), (2, 3));

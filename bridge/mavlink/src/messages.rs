@@ -223,7 +223,8 @@ pub fn px4_status(h: &HEARTBEAT_DATA) -> Option<(Px4Mode, bool)> {
     (h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4).then(|| {
         (
             Px4Mode::from_custom_mode(h.custom_mode),
-            h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
+            h.base_mode
+                .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
         )
     })
 }
@@ -456,7 +457,9 @@ mod tests {
         };
         assert_eq!(h.custom_mode, 0x0304_0000);
         assert_eq!(h.autopilot, MavAutopilot::MAV_AUTOPILOT_PX4);
-        assert!(!h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+        assert!(!h
+            .base_mode
+            .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
         assert_eq!(h.system_status, MavState::MAV_STATE_STANDBY);
         assert_eq!(px4_status(&h), Some((Px4Mode::HOLD, false)));
         let MavMessage::HEARTBEAT(h) = px4_heartbeat(Px4Mode::OFFBOARD, true, true) else {

@@ -278,7 +278,10 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
     let signing_state_dir = path("signing_state_dir")?;
     let autopilot_link = link("autopilot_link")?;
     let autopilot_gcs_link = link("autopilot_gcs_link")?;
-    if let Some(g) = autopilot_gcs_link.as_ref().filter(|g| Some(*g) == autopilot_link.as_ref()) {
+    if let Some(g) = autopilot_gcs_link
+        .as_ref()
+        .filter(|g| Some(*g) == autopilot_link.as_ref())
+    {
         return Err(c.fail(
             "mavlink.autopilot_gcs_link",
             format!("{:?}", g.to_string()),

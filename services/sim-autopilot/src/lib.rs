@@ -27,12 +27,14 @@
 //! 50 us between steps so that arrival times are measured.
 
 mod node;
+pub mod params;
 mod ports;
 mod report;
+pub mod vehicle;
 
 pub use node::{
-    timesync_reply, Arrived, AutopilotInputs, AutopilotNode, AutopilotOutputs, StateMessages,
-    StateSent, HEARTBEAT_PERIOD_NS, MAX_FRAMES, WAIT_FOR_OFFBOARD_NS,
+    timesync_reply, Arrived, AutopilotInputs, AutopilotNode, AutopilotOutputs, LinkId, Outbox,
+    StateMessages, StateSent, HEARTBEAT_PERIOD_NS, MAX_FRAMES, OUTBOX, WAIT_FOR_OFFBOARD_NS,
 };
 pub use ports::AutopilotPorts;
 pub use report::{AutopilotReport, Percentiles};
@@ -68,8 +70,11 @@ pub enum AutopilotError {
     /// The hold law could not be built.
     #[error(transparent)]
     Control(#[from] gecko_control::ControlError),
-    /// No valid offboard command came within [`WAIT_FOR_OFFBOARD_NS`] of the start.
-    #[error("no valid SET_ACTUATOR_CONTROL_TARGET within {waited_s} s on {link}")]
+    /// Not armed in OFFBOARD within [`WAIT_FOR_OFFBOARD_NS`] of the start.
+    #[error(
+        "not armed in OFFBOARD within {waited_s} s on {link}: it needs a stream of valid \
+         SET_ACTUATOR_CONTROL_TARGET, MAV_CMD_DO_SET_MODE OFFBOARD and MAV_CMD_COMPONENT_ARM_DISARM"
+    )]
     NoOffboard {
         /// How long it waited \[s\].
         waited_s: u64,
@@ -171,6 +176,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut ports = AutopilotPorts::open(&settings, prefix)?;
     tracing::info!(
         link = %settings.link,
+        gcs_link = ?settings.mavlink.autopilot_gcs_link.as_ref().map(ToString::to_string),
         signing = settings.signing.is_some(),
         state_rate_hz = 1.0 / scenario.controller.dt_s / settings.state_every as f64,
         steps = settings.steps,
@@ -202,6 +208,10 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut report = node.report();
     report.send_dropped = ports.send_dropped();
     report.take_counters(ports.rx_counters());
+    if let Some(g) = ports.gcs_counters() {
+        report.gcs_frames = g.frames_ok;
+        report.v1_frames += g.v1_frames;
+    }
     let peer = ports.peer_counters();
     report.peer_refused = peer.refused();
     report.peer_address_changes = peer.address_changes;

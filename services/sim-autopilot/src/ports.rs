@@ -1,7 +1,14 @@
-//! The sim-autopilot's I/O: the MAVLink link (with its decoder and encoder) and the
-//! recorder's iceoryx2 topics. No decisions but the peer gate (only the configured bridge's
-//! frames, from its address, pass: [`gecko_mavlink::peer::PeerGate`]) and one protocol
-//! echo: a TIMESYNC request is answered as it arrives ([`timesync_reply`]).
+//! The sim-autopilot's I/O: the MAVLink link (with its decoder and encoder), the optional
+//! ground-station stream, and the recorder's iceoryx2 topics. No decisions but the peer gate
+//! (only the configured bridge's frames, from its address, pass:
+//! [`gecko_mavlink::peer::PeerGate`]) and one protocol echo: a TIMESYNC request is answered
+//! as it arrives ([`timesync_reply`]).
+//!
+//! The ground-station stream (`mavlink.autopilot_gcs_link`) is unsigned and takes any sender
+//! but one that claims this autopilot's own identity (a reflection). It is read at most once
+//! a millisecond and after the offboard link, so that it never delays a set-point, and its
+//! I/O errors are logged and counted, never fatal: a ground station that goes away does not
+//! end the run.
 
 use gecko_mavlink::codec::{signing_now, Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
 use gecko_mavlink::peer::{PeerCounters, PeerGate, PeerIdentity, Verdict};
@@ -12,8 +19,50 @@ use gecko_runtime::executor::Ports;
 use gecko_runtime::{make_node, now_ns, publisher, topic, IpcNode, Publisher};
 use mavlink::dialects::common::MavMessage;
 
-use crate::node::{timesync_reply, AutopilotInputs, AutopilotNode, AutopilotOutputs, StateSent};
+use gecko_runtime::ratelimit::RateLimit;
+
+use crate::node::{
+    timesync_reply, AutopilotInputs, AutopilotNode, AutopilotOutputs, LinkId, StateSent,
+};
 use crate::{AutopilotError, Settings};
+
+/// How often the ground-station stream is read \[ns\].
+const GCS_READ_NS: u64 = 1_000_000;
+
+/// The ground-station stream: its link and codec.
+struct GcsLink {
+    link: Link,
+    decoder: Decoder,
+    encoder: Encoder,
+    own: (u8, u8),
+    next_read_ns: u64,
+    errors: u64,
+    error_log: RateLimit,
+}
+
+impl GcsLink {
+    fn send(&mut self, msg: &MavMessage, now: u64) -> bool {
+        match self.link.send(self.encoder.encode(msg)) {
+            Ok(Sent::Ok) => true,
+            Ok(Sent::Dropped) => false,
+            Err(e) => {
+                self.error(now, &e);
+                false
+            }
+        }
+    }
+
+    fn error(&mut self, now: u64, e: &std::io::Error) {
+        self.errors += 1;
+        if let Some(more) = self.error_log.allow(now) {
+            tracing::warn!(
+                errors = self.errors,
+                more_since_last_line = more,
+                "ground-station stream: {e}"
+            );
+        }
+    }
+}
 
 /// Bytes taken from the link per read.
 const RECV_BYTES: usize = 4096;
@@ -40,6 +89,7 @@ pub struct AutopilotPorts {
     health: Publisher<topic::Health>,
     state_sent: Option<StateSent>,
     send_dropped: u64,
+    gcs: Option<GcsLink>,
 }
 
 impl AutopilotPorts {
@@ -49,6 +99,18 @@ impl AutopilotPorts {
         // Before the link opens: whatever it then reads was stamped after this.
         let start = signing_now();
         let link = Link::open(&settings.link)?;
+        let gcs = match &m.autopilot_gcs_link {
+            Some(a) => Some(GcsLink {
+                link: Link::open(a)?,
+                decoder: Decoder::new(None),
+                encoder: Encoder::new(m.system_id, m.autopilot_component_id, None, 0),
+                own: (m.system_id, m.autopilot_component_id),
+                next_read_ns: 0,
+                errors: 0,
+                error_log: RateLimit::per_second(),
+            }),
+            None => None,
+        };
         let rig_prefix = format!("{prefix}/rig");
         let node = make_node("gecko-sim-autopilot")?;
         Ok(AutopilotPorts {
@@ -75,7 +137,58 @@ impl AutopilotPorts {
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             state_sent: None,
             send_dropped: 0,
+            gcs,
         })
+    }
+
+    /// The ground-station stream's receive counters (`None`: no such stream).
+    pub fn gcs_counters(&self) -> Option<RxCounters> {
+        self.gcs.as_ref().map(|g| g.decoder.counters)
+    }
+
+    /// Reads the ground-station stream into `inputs`, once a millisecond, leaving room for
+    /// a read of the offboard link.
+    fn read_gcs(&mut self, now: u64, inputs: &mut AutopilotInputs) {
+        let Some(g) = self.gcs.as_mut() else {
+            return;
+        };
+        if now < g.next_read_ns {
+            return;
+        }
+        g.next_read_ns = now + GCS_READ_NS;
+        while inputs.room() >= 2 * MAX_FRAMES_PER_READ {
+            let n = match g.link.recv(&mut self.buf) {
+                Ok(Some(n)) => n,
+                Ok(None) => break,
+                Err(e) => {
+                    g.error(now, &e);
+                    break;
+                }
+            };
+            if let Some(from) = g.link.last_sender() {
+                // A udpin stream answers whoever spoke last.
+                g.link.follow(from);
+            }
+            let own = g.own;
+            let mut reply = None;
+            let mut take = |f: Frame| {
+                if (f.header.system_id as u8, f.header.component_id) == own {
+                    return;
+                }
+                match timesync_reply(&f, now) {
+                    Some(r) => reply = Some(r),
+                    None => inputs.push_from(f, now, LinkId::Gcs),
+                }
+            };
+            if g.link.is_datagram() {
+                g.decoder.push_datagram(&self.buf[..n], &mut take);
+            } else {
+                g.decoder.push_stream(&self.buf[..n], &mut take);
+            }
+            if let Some(r) = reply {
+                g.send(&r, now);
+            }
+        }
     }
 
     /// The receive path's counters.
@@ -154,6 +267,7 @@ impl Ports<AutopilotNode> for AutopilotPorts {
                 self.send(&r)?;
             }
         }
+        self.read_gcs(now_ns(), inputs);
         Ok(())
     }
 
@@ -177,6 +291,19 @@ impl Ports<AutopilotNode> for AutopilotPorts {
         }
         if let Some(h) = &out.heartbeat {
             self.send(h)?;
+            if let Some(g) = self.gcs.as_mut() {
+                g.send(h, tick_ns);
+            }
+        }
+        for (link, m) in out.messages.iter() {
+            match link {
+                LinkId::Offboard => self.send(m)?,
+                LinkId::Gcs => {
+                    if let Some(g) = self.gcs.as_mut() {
+                        g.send(m, tick_ns);
+                    }
+                }
+            }
         }
         if let Some(h) = out.health {
             self.health.publish(h)?;

@@ -59,6 +59,30 @@ pub struct AutopilotReport {
     /// stale_command_ms` when it would have been applied (a link or router that delays the
     /// round trip): the hold took over.
     pub commands_late: u64,
+    /// COMMAND_LONG for this autopilot, answered (COMMAND_ACK) on either link.
+    pub command_longs: u64,
+    /// Of those, answered with another result than ACCEPTED.
+    pub commands_refused: u64,
+    /// PARAM_SET taken.
+    pub params_set: u64,
+    /// PARAM_SET refused (unknown name, not REAL32, not finite or out of range).
+    pub params_refused: u64,
+    /// STATUSTEXT sent (failsafes, refusals, arming).
+    pub statustexts_sent: u64,
+    /// STATUSTEXT not sent: more than one a second.
+    pub statustexts_suppressed: u64,
+    /// Answers or stream messages that found an update's outbox full.
+    pub outbox_dropped: u64,
+    /// Armed at the end.
+    pub armed: bool,
+    /// In OFFBOARD at the end.
+    pub offboard: bool,
+    /// MAVLink 1 frames taken (signing off), on either link.
+    pub v1_frames: u64,
+    /// MAVLink 1 frames refused because the offboard link is signed.
+    pub v1_refused: u64,
+    /// Frames taken from the ground-station stream.
+    pub gcs_frames: u64,
     /// State updates sent (pairs of #31 and #32).
     pub states_sent: u64,
     /// Frames that could not be sent (the link's buffer was full).
@@ -101,6 +125,8 @@ impl AutopilotReport {
         self.signature_failures = c.signature_failures;
         self.replays = c.replays;
         self.truncated = c.truncated;
+        self.v1_frames += c.v1_frames;
+        self.v1_refused += c.v1_refused;
     }
 
     /// Writes the report as JSON.

@@ -122,9 +122,27 @@ impl Harness {
 
     /// Update n with a command answering the state of the node's current step (sent by
     /// the update before; step 0's time is 0, "unknown"), arrived half a period before.
+    /// Before the scenario has started, the bridge's start-up follows it in the same
+    /// update: OFFBOARD, then arm (so the rig steps from this update on).
     fn commanded(&mut self, n: u64) -> AutopilotOutputs {
         let c = self.command(self.node.rig.steps() * 1000);
-        self.update(n, &[(c, T0 + n * MS - MS / 2)])
+        let at = T0 + n * MS - MS / 2;
+        let mut frames = vec![(c, at)];
+        if !self.node.vehicle.flying() {
+            frames.extend(self.start_up().into_iter().map(|f| (f, at)));
+        }
+        self.update(n, &frames)
+    }
+
+    /// The bridge's start-up: MAV_CMD_DO_SET_MODE OFFBOARD, then arm.
+    fn start_up(&self) -> [Frame; 2] {
+        [
+            self.frame(
+                BRIDGE_COMPONENT_ID,
+                messages::set_mode_command(Px4Mode::OFFBOARD, 1, 1),
+            ),
+            self.frame(BRIDGE_COMPONENT_ID, messages::arm_command(true, 1, 1)),
+        ]
     }
 }
 
@@ -163,24 +181,36 @@ fn offboard_loss_holds_from_the_first_step_past_the_timeout_and_records_when() {
 }
 
 #[test]
-fn commands_again_after_a_hold_are_followed_on_the_next_step() {
+fn after_offboard_loss_it_stays_in_hold_until_offboard_is_asked_again() {
     let mut h = Harness::new(|_| {});
     h.commanded(1);
     for n in 2..=120 {
         h.update(n, &[]);
     }
     assert_eq!(truth(&h.update(121, &[])).holding, 1);
+    assert_eq!(h.node.vehicle.mode(), Px4Mode::HOLD);
+    assert!(h.node.vehicle.failsafe() && h.node.vehicle.armed());
+    // Set-points again: the failsafe ends, but PX4 stays in HOLD.
     let t = truth(&h.commanded(122));
-    assert_eq!((t.holding, t.seq, t.command_seq), (0, 121, 121));
-    assert_eq!(t.command_received_ns, T0 + 122 * MS - MS / 2);
+    assert_eq!((t.holding, t.seq), (1, 121));
+    assert!(!h.node.vehicle.failsafe());
+    // Asked for OFFBOARD again (still armed): followed from that step on.
+    let c = h.command(h.node.rig.steps() * 1000);
+    let [mode, _] = h.start_up();
+    let at = T0 + 123 * MS - MS / 2;
+    let t = truth(&h.update(123, &[(c, at), (mode, at)]));
+    assert_eq!((t.holding, t.seq, t.command_seq), (0, 122, 122));
+    assert_eq!(t.command_received_ns, at);
     // The same command again on the next step: followed, its arrival not reported twice.
-    let t = truth(&h.update(123, &[]));
+    let t = truth(&h.update(124, &[]));
     assert_eq!(
         (t.holding, t.command_seq, t.command_received_ns),
-        (0, 121, 0)
+        (0, 122, 0)
     );
     let r = h.node.report();
-    assert_eq!((r.offboard_loss_events, r.hold_steps), (1, 21));
+    assert_eq!((r.offboard_loss_events, r.hold_steps), (1, 22));
+    // Told on the link: the failsafe, then its end.
+    assert_eq!(r.statustexts_sent, 3, "armed, failsafe, set-points again");
 }
 
 #[test]
@@ -195,8 +225,10 @@ fn a_command_answering_a_step_not_reached_is_another_runs_and_is_rejected() {
     assert_eq!((r.commands, r.commands_rejected, r.steps), (0, 1, 0));
     // An answer of unknown time (0) starts it; steps 0 to 4 follow it.
     let unknown = h.command(0);
+    let [mode, arm] = h.start_up();
+    let at = T0 + 2 * MS;
     assert_eq!(
-        truth(&h.update(2, &[(unknown, T0 + 2 * MS)])).command_seq,
+        truth(&h.update(2, &[(unknown, at), (mode, at), (arm, at)])).command_seq,
         0
     );
     for n in 3..=6 {
@@ -237,7 +269,8 @@ fn commands_not_for_this_autopilot_or_out_of_range_are_rejected() {
         &[(other_target, at), (not_the_bridge, at), (not_finite, at)],
     );
     assert!(o.truth.is_none());
-    assert!(truth(&h.update(2, &[(broadcast, at)])).holding == 0);
+    let [mode, arm] = h.start_up();
+    assert!(truth(&h.update(2, &[(broadcast, at), (mode, at), (arm, at)])).holding == 0);
     let r = h.node.report();
     assert_eq!((r.commands, r.commands_rejected), (1, 3));
 }
@@ -331,7 +364,7 @@ fn the_first_command_answering_a_state_measures_the_round_trip() {
     let mut h = Harness::new(|_| {});
     // Update 1 sends the state of step 0 at T0 + 1 ms; its answer (time_usec 0 is
     // "unknown") measures nothing. Update 2 sends step 1's at T0 + 2 ms.
-    h.update(1, &[(h.command(0), T0 + MS / 2)]);
+    h.commanded(1);
     h.update(2, &[]);
     // Step 1's answer 700 us later, then a second answer to it: one sample of 700 us.
     let first = h.command(1_000);
@@ -404,7 +437,9 @@ fn without_a_command_within_wait_for_offboard_it_gives_up() {
     match h.try_update(last_ok + 1, &[]) {
         Err(e @ AutopilotError::NoOffboard { waited_s: 30, .. }) => assert_eq!(
             e.to_string(),
-            "no valid SET_ACTUATOR_CONTROL_TARGET within 30 s on udpout:127.0.0.1:14540"
+            "not armed in OFFBOARD within 30 s on udpout:127.0.0.1:14540: it needs a stream of \
+             valid SET_ACTUATOR_CONTROL_TARGET, MAV_CMD_DO_SET_MODE OFFBOARD and \
+             MAV_CMD_COMPONENT_ARM_DISARM"
         ),
         other => panic!("{other:?}"),
     }
