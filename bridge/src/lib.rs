@@ -17,6 +17,10 @@
 //! decisions are [`BridgeNode`]'s, with time injected; [`BridgePorts`] hold the I/O:
 //! * **command stale** (none for `mavlink.command_timeout_ms`): the bridge sends the hold law
 //!   of [`gecko_control::Controller::hold_command`] from the newest state, counts and logs it;
+//! * **PX4's offboard start-up** ([`OffboardStart`]): with the controller's set-points
+//!   streaming, MAV_CMD_DO_SET_MODE OFFBOARD and arm, again about once a second until the
+//!   autopilot's HEARTBEAT says OFFBOARD and armed; after the autopilot left OFFBOARD on its
+//!   own it is left in HOLD unless `mavlink.reengage_offboard`;
 //! * **heartbeat**: sent at 1 Hz only while the controller's commands are fresh, so a hung
 //!   controller is not hidden behind a healthy bridge;
 //! * **link lost** (no autopilot HEARTBEAT for `mavlink.heartbeat_timeout_ms`, or an I/O
@@ -62,6 +66,7 @@
 mod node;
 mod ports;
 
+pub use node::offboard::{OffboardCounters, OffboardStart, Phase, Requests};
 pub use node::{
     ActuatorCommand, Arrived, BridgeInputs, BridgeNode, BridgeOutputs, FrameInbox, TimesyncAnswer,
     TimesyncRequest, FRAMES_PER_UPDATE, HEARTBEAT_PERIOD_NS, STATES_PER_UPDATE, TIMESYNC_PERIOD_NS,
@@ -117,6 +122,8 @@ impl From<std::convert::Infallible> for BridgeError {
 pub struct BridgeReport {
     /// The link topic's figures at the end.
     pub link: LinkSample,
+    /// What PX4's offboard start-up sent and heard.
+    pub offboard: OffboardCounters,
 }
 
 /// Checks what the bridge checks before it opens anything: the `[mavlink]` table, the
@@ -183,7 +190,11 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         link = ?link,
         dropped = ports.send_dropped(),
         frames_dropped = node.frames_dropped(),
+        offboard = ?node.offboard_counters(),
         "bridge stopped"
     );
-    Ok(BridgeReport { link })
+    Ok(BridgeReport {
+        link,
+        offboard: node.offboard_counters(),
+    })
 }

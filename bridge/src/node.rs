@@ -1,6 +1,6 @@
 //! The bridge's decisions, one update per tick with the time injected: what goes to the
-//! autopilot, what goes on gecko's topics, and the watchdogs. No ports, no clock, no
-//! allocation per update.
+//! autopilot, what goes on gecko's topics, the watchdogs, and PX4's offboard start-up
+//! ([`offboard`]). No ports, no clock, no allocation per update.
 
 use std::convert::Infallible;
 
@@ -21,6 +21,9 @@ use mavlink::dialects::common::{
 };
 
 use crate::BridgeError;
+
+pub mod offboard;
+use offboard::{OffboardCounters, OffboardStart, Requests};
 
 /// The most frames one update takes. The ports stop reading the link when the inbox is full
 /// (the rest waits in the socket or the tty), so this bounds the update's outputs.
@@ -205,6 +208,8 @@ pub struct BridgeOutputs {
     pub heartbeat: bool,
     /// The periodic TIMESYNC request.
     pub timesync_request: Option<TimesyncRequest>,
+    /// PX4's offboard start-up: MAV_CMD_DO_SET_MODE OFFBOARD and arm, when due.
+    pub offboard: Requests,
     /// `<prefix>/link`, at the health period. The link's own counters (frames, CRC errors,
     /// unknown ids, lost frames, signature failures, commands sent) are the ports': they
     /// fill them in as they publish it.
@@ -281,6 +286,12 @@ pub struct BridgeNode {
     clock_offset_ms: i64,
     /// One "state refused" line a second under a flood.
     refused_log: RateLimit,
+    /// PX4's offboard start-up.
+    offboard: OffboardStart,
+    /// When a controller command (not the bridge's hold) last went out \[ns\].
+    setpoint_sent_ns: Option<u64>,
+    /// One line a second of the autopilot's STATUSTEXT.
+    statustext_log: RateLimit,
     /// When the next "running unsigned" warning is due (unsigned links only).
     next_unsigned_warning_ns: Option<u64>,
     unsigned_warnings: u64,
@@ -324,6 +335,9 @@ impl BridgeNode {
             last_boot: None,
             clock_offset_ms: 0,
             refused_log: RateLimit::per_second(),
+            offboard: OffboardStart::new(m.reengage_offboard),
+            setpoint_sent_ns: None,
+            statustext_log: RateLimit::per_second(),
             // Due at the first update: the warning comes at start.
             next_unsigned_warning_ns: m.insecure_unsigned.then_some(0),
             unsigned_warnings: 0,
@@ -344,6 +358,11 @@ impl BridgeNode {
     /// Frames dropped because an update's inbox was full.
     pub fn frames_dropped(&self) -> u64 {
         self.frames_dropped
+    }
+
+    /// What PX4's offboard start-up sent and heard.
+    pub fn offboard_counters(&self) -> OffboardCounters {
+        self.offboard.counters()
     }
 
     /// How many times it warned that the link runs unsigned.
@@ -435,7 +454,8 @@ impl BridgeNode {
                 }
             }
             _ if !self.is_autopilot(f) => {}
-            MavMessage::HEARTBEAT(_) => {
+            MavMessage::HEARTBEAT(h) => {
+                self.offboard.on_heartbeat(h);
                 if self.ls.link != link_state::UP {
                     tracing::info!(
                         system = self.m.system_id,
@@ -453,6 +473,17 @@ impl BridgeNode {
             MavMessage::LOCAL_POSITION_NED(p) => {
                 self.pairing.pos = Some(p.clone());
                 self.publish_state(now, out);
+            }
+            MavMessage::COMMAND_ACK(a) => self.offboard.on_ack(a, now),
+            MavMessage::STATUSTEXT(t) => {
+                if let Some(more) = self.statustext_log.allow(now) {
+                    tracing::warn!(
+                        severity = ?t.severity,
+                        more_since_last_line = more,
+                        "autopilot says: {}",
+                        t.text.to_str().unwrap_or("(not UTF-8)")
+                    );
+                }
             }
             _ => {}
         }
@@ -591,7 +622,17 @@ impl BridgeNode {
             // repeat or a hold is followed by the next slot a period later.
             let sent_new = new_command && out.command.is_some_and(|c| !c.hold);
             due.command = now + if sent_new { 2 * period } else { period };
+            if out.command.is_some_and(|c| !c.hold) {
+                self.setpoint_sent_ns = Some(now);
+            }
         }
+        // The controller's set-points stream (not the bridge's hold) while the link is up:
+        // PX4 may be asked for OFFBOARD.
+        let streaming = self.ls.link == link_state::UP
+            && self
+                .setpoint_sent_ns
+                .is_some_and(|t| now.saturating_sub(t) <= self.m.command_timeout_ns);
+        out.offboard = self.offboard.poll(now, streaming);
         if now >= due.heartbeat {
             due.heartbeat = now + HEARTBEAT_PERIOD_NS;
             let alive = self.fresh_command(now).is_some();

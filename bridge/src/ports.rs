@@ -49,6 +49,8 @@ pub struct BridgePorts {
     buf: Box<[u8]>,
     commands_sent: u64,
     send_dropped: u64,
+    /// The autopilot (system, component), the target of the offboard start-up.
+    autopilot: (u8, u8),
 }
 
 impl BridgePorts {
@@ -90,6 +92,7 @@ impl BridgePorts {
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             commands_sent: 0,
             send_dropped: 0,
+            autopilot: (m.system_id, m.autopilot_component_id),
         })
     }
 
@@ -251,6 +254,10 @@ impl Ports<BridgeNode> for BridgePorts {
         }
         if out.heartbeat {
             self.send(now_ns, &messages::bridge_heartbeat());
+        }
+        let (sys, comp) = self.autopilot;
+        for m in out.offboard.messages(sys, comp) {
+            self.send(now_ns, &m);
         }
         if let Some(r) = &out.timesync_request {
             self.send(now_ns, &r.message());
