@@ -582,16 +582,24 @@ fn a_hung_controller_makes_the_bridge_hold_and_it_is_followed_again_after() {
     assert_safe(&s, &o);
 }
 
-/// SIGSTOP of the bridge for 1 s: the sim-autopilot's offboard-loss failsafe fires, and it
-/// follows the commands again when the bridge continues.
+/// SIGSTOP of the bridge for 1 s: the sim-autopilot's offboard-loss failsafe fires (HOLD, as
+/// PX4), and, configured to (`reengage_offboard`), the bridge asks for OFFBOARD again when
+/// it continues and the autopilot follows the commands again.
 #[test]
 fn a_hung_bridge_fires_the_offboard_loss_failsafe_until_it_continues() {
     let dir = scratch("stop-bridge");
-    let (s, _) = hil(
-        &udp_config(&dir, 7.0),
-        &dir.join("out"),
-        &["--stop-bridge-at-s", "3"],
+    let port = free_udp_port();
+    let config = hil_config(
+        &dir,
+        "hil-udp.toml",
+        (
+            &format!("udpin:127.0.0.1:{port}"),
+            &format!("udpout:127.0.0.1:{port}"),
+        ),
+        7.0,
+        "reengage_offboard = true\n",
     );
+    let (s, _) = hil(&config, &dir.join("out"), &["--stop-bridge-at-s", "3"]);
     let a = &s["link"]["autopilot"];
     assert!(a["offboard_loss_events"].as_u64().unwrap() >= 1, "{a}");
     let detect = a["offboard_loss_detect_ms"][0].as_f64().unwrap();
@@ -678,6 +686,16 @@ fn commands_recorded_before_a_restart_are_refused_and_counted_by_the_restarted_s
                 record.push(f);
             }
             fresh += 1;
+            if fresh % 200 == 10 {
+                // PX4's start-up, as the bridge does it: OFFBOARD once set-points stream,
+                // then arm (again every 200 commands until the run ends).
+                for m in [
+                    messages::set_mode_command(gecko_mavlink::px4::Px4Mode::OFFBOARD, 1, 1),
+                    messages::arm_command(true, 1, 1),
+                ] {
+                    sock.send_to(peer.encode(&m), ap_addr).unwrap();
+                }
+            }
             // The states are not needed: drained so the socket never fills.
             while sock.recv_from(&mut buf).is_ok() {}
             std::thread::sleep(Duration::from_millis(1));

@@ -29,6 +29,11 @@ use crate::{AutopilotError, Settings};
 /// How often the ground-station stream is read \[ns\].
 const GCS_READ_NS: u64 = 1_000_000;
 
+/// Datagrams (or stream reads) taken from the ground-station stream per read: a ground
+/// station sends a few messages a millisecond at most, and a flood from it can take no
+/// more than this much of the inbox before the next update empties it.
+const GCS_READS: usize = 8;
+
 /// The ground-station stream: its link and codec.
 struct GcsLink {
     link: Link,
@@ -156,7 +161,10 @@ impl AutopilotPorts {
             return;
         }
         g.next_read_ns = now + GCS_READ_NS;
-        while inputs.room() >= 2 * MAX_FRAMES_PER_READ {
+        for _ in 0..GCS_READS {
+            if inputs.room() < MAX_FRAMES_PER_READ {
+                break;
+            }
             let n = match g.link.recv(&mut self.buf) {
                 Ok(Some(n)) => n,
                 Ok(None) => break,
