@@ -29,6 +29,7 @@ def main():
     p.add_argument("--port", type=int, required=True, help="UDP port to listen on")
     p.add_argument("--timeout", type=float, default=20.0, help="seconds to wait for the autopilot")
     p.add_argument("--arm", action="store_true", help="arm with action.arm()")
+    p.add_argument("--wait-mode", help="wait (up to --timeout) for this flight mode and armed")
     args = p.parse_args()
 
     mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
@@ -39,11 +40,17 @@ def main():
         out["error"] = "no autopilot"
         print(json.dumps(out))
         return 2
-    out["autopilot_type"] = str(system.autopilot_type())
-    out["vehicle_type"] = str(system.vehicle_type())
+    out["autopilot_type"] = system.autopilot_type().name
+    out["vehicle_type"] = system.vehicle_type().name
     telemetry = Telemetry(system)
     # The first heartbeats carry the mode and arming; give them a moment to be read.
     time.sleep(1.5)
+    if args.wait_mode:
+        until = time.monotonic() + args.timeout
+        while time.monotonic() < until and not (
+            telemetry.flight_mode().name == args.wait_mode and telemetry.armed()
+        ):
+            time.sleep(0.1)
     out["flight_mode"] = telemetry.flight_mode().name
     out["armed"] = bool(telemetry.armed())
     info = Info(system)

@@ -450,6 +450,10 @@ fn write(
             "offboard_loss_events": report["offboard_loss_events"],
             "offboard_loss_detect_ms": report["offboard_loss_detect_ms"],
             "hold_steps": report["hold_steps"],
+            "armed": report["armed"],
+            "offboard": report["offboard"],
+            "command_longs": report["command_longs"],
+            "commands_refused": report["commands_refused"],
         },
     });
     let extra = vec![

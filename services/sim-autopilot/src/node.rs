@@ -46,7 +46,7 @@ use crate::vehicle::{Transition, Vehicle};
 use crate::{AutopilotError, AutopilotReport, Percentiles, Settings};
 
 /// The link a frame came from or a message goes to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum LinkId {
     /// `mavlink.autopilot_link`: the bridge's, 1 kHz.
     #[default]
@@ -569,10 +569,30 @@ impl AutopilotNode {
                 if result != MavResult::MAV_RESULT_ACCEPTED {
                     self.report.commands_refused += 1;
                 }
-                tracing::info!(command = ?c.command, ?result, ?link, "COMMAND_LONG answered");
+                tracing::info!(
+                    command = ?c.command,
+                    param1 = c.param1,
+                    ?result,
+                    ?link,
+                    "COMMAND_LONG answered"
+                );
                 out.push(
                     link,
                     messages::command_ack(c.command, result, from.0, from.1),
+                );
+            }
+            MavMessage::COMMAND_INT(c) if self.for_us(c.target_system, c.target_component) => {
+                // No command is taken in COMMAND_INT form here (PX4 takes some).
+                self.report.command_longs += 1;
+                self.report.commands_refused += 1;
+                out.push(
+                    link,
+                    messages::command_ack(
+                        c.command,
+                        MavResult::MAV_RESULT_UNSUPPORTED,
+                        from.0,
+                        from.1,
+                    ),
                 );
             }
             MavMessage::PARAM_REQUEST_LIST(r)

@@ -59,7 +59,7 @@ pub struct AutopilotReport {
     /// stale_command_ms` when it would have been applied (a link or router that delays the
     /// round trip): the hold took over.
     pub commands_late: u64,
-    /// COMMAND_LONG for this autopilot, answered (COMMAND_ACK) on either link.
+    /// COMMAND_LONG (and COMMAND_INT) for this autopilot, answered (COMMAND_ACK) on either link.
     pub command_longs: u64,
     /// Of those, answered with another result than ACCEPTED.
     pub commands_refused: u64,

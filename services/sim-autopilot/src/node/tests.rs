@@ -6,9 +6,11 @@
 //! sent at the update's time.
 
 use super::*;
+use crate::vehicle;
 use gecko_mavlink::messages::Normalised;
-use mavlink::dialects::common::{MavState, TIMESYNC_DATA};
+use mavlink::dialects::common::{MavModeFlag, MavState, TIMESYNC_DATA};
 use mavlink::MavHeader;
+use mavlink::Message;
 
 const MS: u64 = 1_000_000;
 const T0: u64 = 1_000 * MS;
@@ -462,4 +464,313 @@ fn a_command_for_a_state_older_than_the_stale_limit_is_late_and_the_hold_takes_o
     // A fresh answer is followed again.
     assert_eq!(truth(&h.commanded(23)).holding, 0);
     assert_eq!(h.node.report().commands_late, 1);
+}
+
+/// A COMMAND_LONG from a ground station (system 255, component 190).
+fn gcs_command(command: MavCmd, params: [f32; 7]) -> Frame {
+    Frame {
+        header: MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 0,
+        },
+        signed: false,
+        message: messages::command_long(command, params, 1, 1),
+    }
+}
+
+fn with_gcs(s: &mut Scenario) {
+    if let Some(m) = s.mavlink.as_mut() {
+        m.autopilot_gcs_link = Some(gecko_config::mavlink::LinkAddress::UdpOut(
+            "127.0.0.1:14550".into(),
+        ));
+    }
+}
+
+/// Update n with `frames` arrived on the ground-station stream at T0 + n ms.
+fn from_gcs(h: &mut Harness, n: u64, frames: Vec<Frame>) -> AutopilotOutputs {
+    for f in frames {
+        h.inputs.push_from(f, T0 + n * MS, LinkId::Gcs);
+    }
+    h.update(n, &[])
+}
+
+fn acks(o: &AutopilotOutputs) -> Vec<(LinkId, MavCmd, MavResult, u8)> {
+    o.messages
+        .iter()
+        .filter_map(|(l, m)| match m {
+            MavMessage::COMMAND_ACK(a) => Some((*l, a.command, a.result, a.target_system)),
+            _ => None,
+        })
+        .collect()
+}
+
+fn sent<'a>(o: &'a AutopilotOutputs, kind: &str) -> Vec<&'a MavMessage> {
+    o.messages
+        .iter()
+        .map(|(_, m)| m)
+        .filter(|m| m.message_name() == kind)
+        .collect()
+}
+
+const NO_PARAMS: [f32; 7] = [0.0; 7];
+
+#[test]
+fn commands_are_answered_on_the_link_they_came_from_unknown_ones_unsupported() {
+    let mut h = Harness::new(with_gcs);
+    let frames = vec![
+        gcs_command(MavCmd::MAV_CMD_NAV_TAKEOFF, NO_PARAMS),
+        gcs_command(
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [148.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ),
+        gcs_command(
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [9999.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ),
+        // OFFBOARD before any set-point: PX4 refuses, for now.
+        gcs_command(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ),
+        gcs_command(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ),
+    ];
+    let o = from_gcs(&mut h, 1, frames);
+    use MavResult::*;
+    assert_eq!(
+        acks(&o),
+        vec![
+            (
+                LinkId::Gcs,
+                MavCmd::MAV_CMD_NAV_TAKEOFF,
+                MAV_RESULT_UNSUPPORTED,
+                255
+            ),
+            (
+                LinkId::Gcs,
+                MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                MAV_RESULT_ACCEPTED,
+                255
+            ),
+            (
+                LinkId::Gcs,
+                MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                MAV_RESULT_DENIED,
+                255
+            ),
+            (
+                LinkId::Gcs,
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                MAV_RESULT_TEMPORARILY_REJECTED,
+                255
+            ),
+            (
+                LinkId::Gcs,
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                MAV_RESULT_ACCEPTED,
+                255
+            ),
+        ]
+    );
+    assert_eq!(sent(&o, "AUTOPILOT_VERSION").len(), 1);
+    // The refusal and the arming are told on both links.
+    let texts: Vec<_> = o
+        .messages
+        .iter()
+        .filter(|(_, m)| m.message_name() == "STATUSTEXT")
+        .map(|(l, _)| *l)
+        .collect();
+    assert_eq!(
+        texts,
+        vec![LinkId::Offboard, LinkId::Gcs, LinkId::Offboard, LinkId::Gcs]
+    );
+    // Armed in HOLD: nothing moves, and the heartbeat says armed.
+    assert!(o.truth.is_none());
+    let Some(MavMessage::HEARTBEAT(hb)) = &o.heartbeat else {
+        panic!("{o:?}")
+    };
+    assert_eq!(
+        (
+            hb.custom_mode,
+            hb.base_mode
+                .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED)
+        ),
+        (Px4Mode::HOLD.custom_mode(), true)
+    );
+    let r = h.node.report();
+    assert_eq!((r.command_longs, r.commands_refused), (5, 3));
+    // A command for another system is not ours: no answer.
+    let mut other = gcs_command(MavCmd::MAV_CMD_NAV_TAKEOFF, NO_PARAMS);
+    if let MavMessage::COMMAND_LONG(c) = &mut other.message {
+        c.target_system = 2;
+    }
+    assert!(acks(&from_gcs(&mut h, 2, vec![other])).is_empty());
+}
+
+#[test]
+fn set_points_from_the_ground_station_are_refused_and_start_nothing() {
+    let mut h = Harness::new(with_gcs);
+    let c = h.command(0);
+    let [mode, arm] = h.start_up();
+    let o = from_gcs(&mut h, 1, vec![c, mode, arm]);
+    assert!(o.truth.is_none());
+    assert_eq!(
+        acks(&o).iter().map(|a| a.2).collect::<Vec<_>>(),
+        vec![
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+            MavResult::MAV_RESULT_ACCEPTED
+        ]
+    );
+    let r = h.node.report();
+    assert_eq!((r.commands, r.commands_rejected), (0, 1));
+}
+
+#[test]
+fn the_parameter_list_goes_out_over_updates_and_a_bad_set_changes_nothing() {
+    let mut h = Harness::new(with_gcs);
+    let list = Frame {
+        message: MavMessage::PARAM_REQUEST_LIST(
+            mavlink::dialects::common::PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            },
+        ),
+        ..gcs_command(MavCmd::MAV_CMD_NAV_TAKEOFF, NO_PARAMS)
+    };
+    let mut got = Vec::new();
+    let mut o = from_gcs(&mut h, 1, vec![list]);
+    for n in 2..=5 {
+        got.extend(sent(&o, "PARAM_VALUE").into_iter().cloned());
+        o = h.update(n, &[]);
+    }
+    let names: Vec<(u16, u16, String)> = got
+        .iter()
+        .map(|m| match m {
+            MavMessage::PARAM_VALUE(p) => (
+                p.param_index,
+                p.param_count,
+                p.param_id.to_str().unwrap().to_string(),
+            ),
+            _ => unreachable!(),
+        })
+        .collect();
+    let want: Vec<_> = SPECS
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (i as u16, params::COUNT as u16, s.name.to_string()))
+        .collect();
+    assert_eq!(names, want);
+    let set = |name: &str, v: f32| Frame {
+        message: MavMessage::PARAM_SET(mavlink::dialects::common::PARAM_SET_DATA {
+            param_value: v,
+            target_system: 1,
+            target_component: 1,
+            param_id: name.into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        }),
+        ..gcs_command(MavCmd::MAV_CMD_NAV_TAKEOFF, NO_PARAMS)
+    };
+    let value = |o: &AutopilotOutputs| match sent(o, "PARAM_VALUE").first() {
+        Some(MavMessage::PARAM_VALUE(p)) => Some(p.param_value),
+        _ => None,
+    };
+    let o = from_gcs(&mut h, 6, vec![set("COM_OF_LOSS_T", f32::NAN)]);
+    assert_eq!(value(&o), Some(0.1), "the unchanged value");
+    assert_eq!(sent(&o, "STATUSTEXT").len(), 2);
+    let o = from_gcs(&mut h, 7, vec![set("COM_OF_LOSS_T", 0.05)]);
+    assert_eq!(value(&o), Some(0.05));
+    let o = from_gcs(&mut h, 8, vec![set("NO_SUCH_PARAM", 1.0)]);
+    assert_eq!(value(&o), None);
+    let r = h.node.report();
+    assert_eq!((r.params_set, r.params_refused), (1, 2));
+    // The new COM_OF_LOSS_T is the failsafe's: the set-point came at 8.5 ms; at update 59
+    // it is 50.5 ms old, past 50 ms: HOLD.
+    h.commanded(9);
+    let mut first_hold = None;
+    for n in 10..=80 {
+        if truth(&h.update(n, &[])).holding == 1 && first_hold.is_none() {
+            first_hold = Some(n);
+        }
+    }
+    assert_eq!(first_hold, Some(59));
+}
+
+#[test]
+fn the_ground_station_streams_go_out_at_their_rates_and_message_intervals_set_them() {
+    let mut h = Harness::new(with_gcs);
+    let count = |h: &mut Harness, from: u64, to: u64| {
+        let mut by = std::collections::HashMap::<(LinkId, &'static str), usize>::new();
+        for n in from..=to {
+            let o = h.update(n, &[]);
+            for (l, m) in o.messages.iter() {
+                *by.entry((*l, m.message_name())).or_default() += 1;
+            }
+        }
+        by
+    };
+    let by = count(&mut h, 1, 1000);
+    assert_eq!(by.get(&(LinkId::Gcs, "ATTITUDE")), Some(&25));
+    assert_eq!(by.get(&(LinkId::Gcs, "LOCAL_POSITION_NED")), Some(&10));
+    assert_eq!(by.get(&(LinkId::Gcs, "SYS_STATUS")), Some(&1));
+    assert_eq!(by.get(&(LinkId::Offboard, "SYS_STATUS")), Some(&1));
+    assert_eq!(
+        by.get(&(LinkId::Offboard, "ATTITUDE")),
+        None,
+        "off by default"
+    );
+    // 20 ms ATTITUDE interval (50 Hz) accepted; 10 ms (100 Hz) is beyond the stream's limit.
+    let interval = |us: f32| {
+        gcs_command(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [30.0, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+    };
+    let fast = interval(10_000.0);
+    let ok = interval(20_000.0);
+    let o = from_gcs(&mut h, 1001, vec![fast, ok]);
+    assert_eq!(
+        acks(&o).iter().map(|a| a.2).collect::<Vec<_>>(),
+        vec![MavResult::MAV_RESULT_DENIED, MavResult::MAV_RESULT_ACCEPTED]
+    );
+    let by = count(&mut h, 1002, 2001);
+    assert_eq!(by.get(&(LinkId::Gcs, "ATTITUDE")), Some(&50));
+    // -1: off.
+    let off = interval(-1.0);
+    from_gcs(&mut h, 2002, vec![off]);
+    let by = count(&mut h, 2003, 3002);
+    assert_eq!(by.get(&(LinkId::Gcs, "ATTITUDE")), None);
+    assert_eq!(h.node.params.get(params::GCS_ATTITUDE_HZ), 0.0);
+}
+
+#[test]
+fn disarming_on_the_wall_is_denied_unless_forced_and_then_the_motors_stop() {
+    let mut h = Harness::new(|_| {});
+    for n in 1..=5 {
+        h.commanded(n);
+    }
+    let disarm = |h: &Harness, force: f32| {
+        h.frame(
+            BRIDGE_COMPONENT_ID,
+            messages::command_long(
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                [0.0, force, 0.0, 0.0, 0.0, 0.0, 0.0],
+                1,
+                1,
+            ),
+        )
+    };
+    let at = T0 + 6 * MS;
+    let o = h.update(6, &[(disarm(&h, 0.0), at)]);
+    assert_eq!(acks(&o)[0].2, MavResult::MAV_RESULT_DENIED);
+    assert_eq!(acks(&o)[0].0, LinkId::Offboard);
+    assert_eq!(truth(&o).holding, 0);
+    let at = T0 + 7 * MS;
+    let o = h.update(7, &[(disarm(&h, vehicle::FORCE_DISARM), at)]);
+    assert_eq!(acks(&o)[0].2, MavResult::MAV_RESULT_ACCEPTED);
+    let t = truth(&o);
+    assert_eq!((t.thrust_n, t.torque_nm), (0.0, [0.0; 3]));
+    assert!(!h.node.report().armed || !h.node.vehicle.armed());
 }
