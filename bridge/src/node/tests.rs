@@ -748,3 +748,38 @@ fn a_signed_bridge_never_warns_about_signing() {
     }
     assert_eq!(n.unsigned_warnings(), 0);
 }
+
+#[test]
+fn px4_start_up_asks_for_offboard_and_arm_once_the_controllers_commands_stream() {
+    use gecko_mavlink::px4::Px4Mode;
+    let mut n = node();
+    let px4 = |mode, armed| autopilot(messages::px4_heartbeat(mode, armed, false));
+    let [att, pos] = pair(0);
+    step(&mut n, T0, &[], &[px4(Px4Mode::HOLD, false), att, pos]);
+    let mut asked = Vec::new();
+    // The controller answers every ms; the start-up waits 100 ms of that, then asks at 1 Hz
+    // (no ACK ever comes) until the heartbeat says OFFBOARD and armed.
+    for ms in 1..=2500u64 {
+        let now = T0 + ms * MS;
+        let hb = match ms {
+            1500 => vec![px4(Px4Mode::OFFBOARD, true)],
+            _ => vec![],
+        };
+        let out = step(&mut n, now, &[command(now - 10 * US, 1)], &hb);
+        assert!(
+            out.command.is_some_and(|c| !c.hold),
+            "set-points stream regardless"
+        );
+        if out.offboard != Requests::default() {
+            asked.push((ms, out.offboard));
+        }
+    }
+    let both = Requests {
+        set_mode: true,
+        arm: true,
+    };
+    // Streaming from the first command slot (1 ms): asked at 101 ms and 1101 ms.
+    assert_eq!(asked, vec![(101, both), (1101, both)]);
+    let c = n.offboard_counters();
+    assert_eq!((c.mode_requests, c.arm_requests, c.engaged), (2, 2, 1));
+}
