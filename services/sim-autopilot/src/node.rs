@@ -139,38 +139,41 @@ const STREAMS: [(usize, LinkId, StreamKind, u32); 5] = [
         params::GCS_ATTITUDE_HZ,
         LinkId::Gcs,
         StreamKind::Attitude,
-        30,
+        ATTITUDE_ID,
     ),
     (
         params::GCS_POSITION_HZ,
         LinkId::Gcs,
         StreamKind::Position,
-        32,
+        LOCAL_POSITION_NED_ID,
     ),
     (
         params::GCS_SYS_STATUS_HZ,
         LinkId::Gcs,
         StreamKind::SysStatus,
-        1,
+        SYS_STATUS_ID,
     ),
     (
         params::OFFBOARD_SYS_STATUS_HZ,
         LinkId::Offboard,
         StreamKind::SysStatus,
-        1,
+        SYS_STATUS_ID,
     ),
     (
         params::OFFBOARD_ATTITUDE_HZ,
         LinkId::Offboard,
         StreamKind::Attitude,
-        30,
+        ATTITUDE_ID,
     ),
 ];
 
-/// Message ids it sends on request (MAV_CMD_REQUEST_MESSAGE).
-const AUTOPILOT_VERSION_ID: u32 = 148;
+/// Message ids it sends on request (MAV_CMD_REQUEST_MESSAGE) and streams.
 const HEARTBEAT_ID: u32 = 0;
+const SYS_STATUS_ID: u32 = 1;
+const ATTITUDE_ID: u32 = 30;
 const ATTITUDE_QUATERNION_ID: u32 = 31;
+const LOCAL_POSITION_NED_ID: u32 = 32;
+const AUTOPILOT_VERSION_ID: u32 = 148;
 
 /// How long the autopilot waits for the first offboard command before it gives up \[ns\].
 pub const WAIT_FOR_OFFBOARD_NS: u64 = 30_000_000_000;
@@ -355,8 +358,9 @@ pub struct AutopilotNode {
     gcs: bool,
     /// When each of [`STREAMS`] is due next \[ns\].
     stream_due: [u64; STREAMS.len()],
-    /// A PARAM_REQUEST_LIST being answered: the link, the requester, the next index.
-    param_list: Option<(LinkId, u8, u8, usize)>,
+    /// A PARAM_REQUEST_LIST being answered: its link and the next index (PARAM_VALUE is
+    /// not addressed).
+    param_list: Option<(LinkId, usize)>,
     /// STATUSTEXT: at most one a second of each [`Text`].
     status_log: [RateLimit; 4],
     /// One line a second per reason under a flood: frames dropped, commands not for us or
@@ -598,7 +602,7 @@ impl AutopilotNode {
             MavMessage::PARAM_REQUEST_LIST(r)
                 if self.for_us(r.target_system, r.target_component) =>
             {
-                self.param_list = Some((link, from.0, from.1, 0));
+                self.param_list = Some((link, 0));
             }
             MavMessage::PARAM_REQUEST_READ(r)
                 if self.for_us(r.target_system, r.target_component) =>
@@ -704,7 +708,7 @@ impl AutopilotNode {
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
                 self.set_interval(c.param1, c.param2, link, now)
             }
-            MavCmd::MAV_CMD_REQUEST_MESSAGE => match self.requested(c.param1, now) {
+            MavCmd::MAV_CMD_REQUEST_MESSAGE => match self.requested(c.param1) {
                 Some(m) => {
                     out.push(link, m);
                     MavResult::MAV_RESULT_ACCEPTED
@@ -760,17 +764,17 @@ impl AutopilotNode {
     }
 
     /// The message MAV_CMD_REQUEST_MESSAGE asks for (param1: its id), if it is one it sends.
-    fn requested(&self, id: f32, _now: u64) -> Option<MavMessage> {
+    fn requested(&self, id: f32) -> Option<MavMessage> {
         let x = self.rig.state().measure();
         let t = (self.rig.steps() * self.dt_ms) as u32;
         let id = (id.is_finite() && id.fract() == 0.0 && id >= 0.0).then_some(id as u32)?;
         match id {
             AUTOPILOT_VERSION_ID => Some(self.autopilot_version()),
             HEARTBEAT_ID => Some(self.px4_heartbeat()),
-            1 => Some(self.sys_status()),
-            30 => Some(messages::attitude_message(&self.frame, &x, t)),
+            SYS_STATUS_ID => Some(self.sys_status()),
+            ATTITUDE_ID => Some(messages::attitude_message(&self.frame, &x, t)),
             ATTITUDE_QUATERNION_ID => Some(messages::state_messages(&self.frame, &x, t).0),
-            32 => Some(messages::state_messages(&self.frame, &x, t).1),
+            LOCAL_POSITION_NED_ID => Some(messages::state_messages(&self.frame, &x, t).1),
             _ => None,
         }
     }
@@ -857,12 +861,12 @@ impl AutopilotNode {
                 },
             );
         }
-        if let Some((link, _, _, next)) = self.param_list {
+        if let Some((link, next)) = self.param_list {
             let end = (next + PARAMS_PER_UPDATE).min(params::COUNT);
             for i in next..end {
                 out.push(link, self.param_value(i));
             }
-            self.param_list = (end < params::COUNT).then_some((link, 0, 0, end));
+            self.param_list = (end < params::COUNT).then_some((link, end));
         }
     }
 
