@@ -46,7 +46,7 @@ pub const OFFBOARD_ATTITUDE_HZ: usize = 5;
 pub const GCS_MAX_HZ: f32 = 50.0;
 
 /// The parameter table (index = position; the constants above name them).
-pub const SPECS: [ParamSpec; 6] = [
+pub const SPECS: &[ParamSpec] = &[
     ParamSpec {
         name: "COM_OF_LOSS_T",
         unit: "s",
@@ -138,8 +138,8 @@ impl Params {
     /// The table's defaults, with COM_OF_LOSS_T from `mavlink.offboard_loss_timeout_ms` and
     /// at least two command periods (as the config checks it).
     pub fn new(m: &MavlinkParams) -> Self {
-        let mut values = SPECS.map(|s| s.default);
-        let mut floor = SPECS.map(|s| s.min);
+        let mut values: [f32; COUNT] = std::array::from_fn(|i| SPECS[i].default);
+        let mut floor: [f32; COUNT] = std::array::from_fn(|i| SPECS[i].min);
         values[COM_OF_LOSS_T] = (m.offboard_loss_timeout_ns as f64 * 1e-9) as f32;
         floor[COM_OF_LOSS_T] = floor[COM_OF_LOSS_T].max((2.0 / m.command_rate_hz) as f32);
         Params { values, floor }
