@@ -194,7 +194,7 @@ fn mavsdk_reads_mode_arming_version_and_parameters_and_arms() {
     let r = ap.stop();
     assert!(r["gcs_frames"].as_u64().unwrap() > 0, "{r}");
     assert!(r["command_longs"].as_u64().unwrap() >= 2, "{r}");
-    assert_eq!(r["armed"], false, "armed, but the scenario never ran: {r}");
+    assert_eq!(r["armed"], true, "{r}");
     assert_eq!(r["steps"], 0, "nothing moves before OFFBOARD: {r}");
 }
 
@@ -263,11 +263,10 @@ fn mavproxy_shows_the_mode_and_the_parameters_refuses_a_bad_value_and_arms() {
         "{out}"
     );
     let r = ap.stop();
-    assert_eq!(
-        (r["params_set"].as_u64(), r["params_refused"].as_u64()),
-        (Some(1), Some(1)),
-        "{r}"
-    );
+    // MAVProxy sends a PARAM_SET again while the value it hears back is not the one it set.
+    assert_eq!(r["params_set"], 1, "{r}");
+    assert!(r["params_refused"].as_u64().unwrap() >= 1, "{r}");
+    assert_eq!(r["armed"], true, "{r}");
 }
 
 #[test]

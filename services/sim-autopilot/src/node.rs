@@ -1000,6 +1000,8 @@ impl Node for AutopilotNode {
         }
         self.watch_offboard(now, &mut out.messages);
         let following = self.vehicle.following();
+        self.report.armed = self.vehicle.armed();
+        self.report.offboard = self.vehicle.mode() == Px4Mode::OFFBOARD;
         self.streams(now, &mut out.messages);
         self.report.outbox_dropped += out.messages.dropped;
         if !self.vehicle.flying() {
@@ -1050,8 +1052,6 @@ impl Node for AutopilotNode {
         out.truth = Some(step.truth);
         let k = self.rig.steps();
         self.report.steps = k;
-        self.report.armed = self.vehicle.armed();
-        self.report.offboard = self.vehicle.mode() == Px4Mode::OFFBOARD;
         if step.ended {
             self.report.detached = step.truth.detached != 0;
             tracing::error!(
