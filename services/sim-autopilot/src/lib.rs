@@ -2,15 +2,24 @@
 //! controller, with the plant physics ([`gecko_plant::Rig`]) behind it, as a node on gecko's
 //! runtime.
 //!
-//! On the link (the config's `mavlink.autopilot_link`): it applies each valid
-//! SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge, streams ATTITUDE_QUATERNION
-//! (#31) and LOCAL_POSITION_NED (#32) at `mavlink.state_rate_hz`, sends HEARTBEAT at 1 Hz,
-//! answers TIMESYNC, and checks signatures when a key is configured.
+//! It is a PX4 to the tools (docs/hil.md): PX4's HEARTBEAT (MAV_AUTOPILOT_PX4, its modes in
+//! `custom_mode`, SAFETY_ARMED only armed), disarmed in HOLD until armed in OFFBOARD
+//! ([`vehicle`]), COMMAND_LONG answered with COMMAND_ACK, its parameters ([`params`]) over
+//! the parameter protocol, SYS_STATUS and ATTITUDE streams, STATUSTEXT for failsafes and
+//! refusals.
 //!
-//! Offboard-loss failsafe, like PX4's COM_OF_LOSS_T: no valid command for
-//! `mavlink.offboard_loss_timeout_ms` -> it applies the documented hold law
-//! ([`gecko_control::Controller::hold_command`]) itself and reports MAV_STATE_CRITICAL in its
-//! heartbeat until commands return.
+//! On the link (the config's `mavlink.autopilot_link`): while armed in OFFBOARD it applies
+//! each valid SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge; it streams
+//! ATTITUDE_QUATERNION (#31) and LOCAL_POSITION_NED (#32) at `mavlink.state_rate_hz`, sends
+//! HEARTBEAT at 1 Hz, answers TIMESYNC, and checks signatures when a key is configured. On
+//! the ground-station stream (`mavlink.autopilot_gcs_link`, unsigned): HEARTBEAT, telemetry
+//! at tens of Hz, and the same answers to commands and parameters.
+//!
+//! Offboard-loss failsafe, PX4's COM_OF_LOSS_T: no valid command for
+//! `mavlink.offboard_loss_timeout_ms` in OFFBOARD -> HOLD: it applies the documented hold
+//! law ([`gecko_control::Controller::hold_command`]) itself and reports MAV_STATE_CRITICAL
+//! in its heartbeat until commands return; the mode stays HOLD until OFFBOARD is asked
+//! again.
 //!
 //! For the recorder (the rig's side, not MAVLink): the true state and the truth of every step
 //! on `<prefix>/rig/state` and `<prefix>/rig/truth`, in the loopback plant's format, where
