@@ -250,3 +250,24 @@ fn a_working_area_that_is_empty_or_leaves_out_the_start_is_refused() {
         "outside wall.area_m",
     );
 }
+
+#[test]
+fn a_ground_station_stream_on_the_offboard_links_address_is_refused() {
+    let gcs = "# autopilot_gcs_link = \"udpout:127.0.0.1:14550\"";
+    accepted(
+        true,
+        &[(gcs, "autopilot_gcs_link = \"udpout:127.0.0.1:14550\"")],
+    );
+    refused(
+        true,
+        &[(gcs, "autopilot_gcs_link = \"udpout:127.0.0.1:14540\"")],
+        "mavlink.autopilot_gcs_link",
+        "must differ from autopilot_link",
+    );
+    refused(
+        true,
+        &[(gcs, "autopilot_gcs_link = \"udp:14550\"")],
+        "mavlink.autopilot_gcs_link",
+        "udpin:HOST:PORT",
+    );
+}
