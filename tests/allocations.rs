@@ -1,7 +1,8 @@
 //! The hot path allocates nothing of ours: a counting global allocator around controller
-//! ticks and plant steps, after start-up, and around the bridge's updates and its framing
+//! ticks and plant steps, after start-up, around the bridge's updates and its framing
 //! (decoding the autopilot's bytes, encoding what the node sends) over two seconds of
-//! stepped time with every job and watchdog firing.
+//! stepped time with every job and watchdog firing, and around the sim-autopilot's updates
+//! (PX4's start-up, its failsafe, its ground-station streams).
 //!
 //! Clarabel's `solve()` allocates once per call (its timers, as of 0.11.1); its first solve
 //! allocates more, and `JointQp::new` does that one at start-up (a warm-up). The joint QP
@@ -233,6 +234,9 @@ fn encode_all(encoder: &mut Encoder, out: &BridgeOutputs) -> usize {
     if let Some(r) = &out.timesync_request {
         bytes += encoder.encode(&r.message()).len();
     }
+    for m in out.offboard.messages(1, 1) {
+        bytes += encoder.encode(&m).len();
+    }
     bytes
 }
 
@@ -256,11 +260,9 @@ fn updates_and_framing_allocate_nothing_after_start_up() {
         // Outside the count: what the autopilot and the controller send this tick.
         let mut wire: Vec<Vec<u8>> = Vec::new();
         if k % (500 * MS / POLL) == 0 {
-            wire.push(
-                autopilot
-                    .encode(&messages::autopilot_heartbeat(false))
-                    .to_vec(),
-            );
+            // A PX4 in HOLD, disarmed: the bridge's offboard start-up asks it at 1 Hz.
+            let hb = messages::px4_heartbeat(gecko_mavlink::px4::Px4Mode::HOLD, false, false);
+            wire.push(autopilot.encode(&hb).to_vec());
             let request = messages::timesync_request(now as i64, 1, 191);
             wire.push(autopilot.encode(&request).to_vec());
         }
@@ -316,6 +318,107 @@ fn updates_and_framing_allocate_nothing_after_start_up() {
     assert_eq!(holds, 180);
     assert!(bytes > 100_000, "{bytes} bytes sent");
     assert_eq!(node.link_sample().command_stale_events, 1);
+    assert_eq!(
+        node.offboard_counters().mode_requests,
+        2,
+        "the start-up ran"
+    );
+}
+
+/// The sim-autopilot's node over two seconds of stepped time, armed in OFFBOARD with its
+/// ground-station streams on, a command every millisecond and a failsafe in the middle:
+/// its updates allocate nothing (the frames are made outside the count, as the ports do).
+#[test]
+fn sim_autopilot_updates_allocate_nothing_in_flight() {
+    use gecko_mavlink::codec::Frame;
+    use gecko_sim_autopilot::{AutopilotInputs, AutopilotNode, LinkId, Settings};
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/hil-udp.toml");
+    let mut scenario = gecko_config::Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+    if let Some(m) = scenario.mavlink.as_mut() {
+        m.signing_key_file = None;
+        m.insecure_unsigned = true;
+        m.autopilot_gcs_link = Some(gecko_config::mavlink::LinkAddress::UdpOut(
+            "127.0.0.1:14550".into(),
+        ));
+    }
+    let settings = Settings::from_scenario(&scenario).unwrap_or_else(|e| panic!("{e}"));
+    let mut node = AutopilotNode::new(&scenario, &settings).unwrap_or_else(|e| panic!("{e}"));
+    let t0 = 1_000 * MS;
+    node.start(t0);
+    let mut inputs = AutopilotInputs::default();
+    let bridge = |message| Frame {
+        header: mavlink::MavHeader {
+            system_id: 1,
+            component_id: 191,
+            sequence: 0,
+        },
+        signed: false,
+        message,
+    };
+    let law = {
+        let mut p = scenario.controller.clone();
+        p.filter.mode = FilterMode::None;
+        Controller::new(p).unwrap_or_else(|e| panic!("{e}"))
+    };
+    let (mut counted, mut messages, mut steps) = (0, 0, 0);
+    let mut x = scenario.initial.measure();
+    for n in 1..=2_000u64 {
+        let now = t0 + n * MS;
+        // Outside the count: the bridge's command (silent from 1.0 s to 1.3 s: the
+        // failsafe) and, at the start and after the failsafe, its start-up.
+        if !(1_000..1_300).contains(&n) {
+            let h = law.hold_command(&x);
+            let c = messages::normalise(h.thrust_n, h.torque_nm, &scenario.controller.limits)
+                .unwrap_or_else(|| panic!("not finite"));
+            inputs.push(bridge(messages::actuator_message(&c, 0, 1, 1)), now);
+        }
+        if n == 1 || n == 1_400 {
+            let mode = messages::set_mode_command(gecko_mavlink::px4::Px4Mode::OFFBOARD, 1, 1);
+            inputs.push(bridge(mode), now);
+            inputs.push(bridge(messages::arm_command(true, 1, 1)), now);
+        }
+        let before = allocations();
+        let tick = Tick {
+            now_ns: now,
+            lateness_ns: 0,
+            triggered: false,
+        };
+        let out = match node.update(tick, &mut inputs) {
+            Ok(Step::Publish(out)) => out,
+            other => panic!("update {n}: {other:?}"),
+        };
+        counted += allocations() - before;
+        messages += out
+            .messages
+            .iter()
+            .filter(|(l, _)| *l == LinkId::Gcs)
+            .count();
+        steps += u64::from(out.truth.is_some());
+        if let Some(s) = out.rig_state {
+            x = WallState {
+                y: s.y,
+                z: s.z,
+                y_dot: s.y_dot,
+                z_dot: s.z_dot,
+                beta: s.beta,
+                gamma: s.gamma,
+                beta_dot: s.beta_dot,
+                gamma_dot: s.gamma_dot,
+            };
+        }
+    }
+    let r = node.report();
+    assert_eq!(r.offboard_loss_events, 1, "{r:?}");
+    assert!(r.offboard, "back in OFFBOARD: {r:?}");
+    assert_eq!(steps, 2_000);
+    // About 2 s of ATTITUDE at 25 Hz, LOCAL_POSITION_NED at 10, SYS_STATUS at 1, and the
+    // STATUSTEXTs and ACKs of the start-ups.
+    assert!(
+        (70..=90).contains(&messages),
+        "{messages} messages to the ground station"
+    );
+    // (No tracing subscriber here: the log lines of the start-ups cost nothing.)
+    assert_eq!(counted, 0, "allocations in the sim-autopilot's updates");
 }
 
 // ---- the controller and the loopback plant, as nodes
