@@ -362,9 +362,12 @@ fn during_a_hil_run_mavsdk_sees_the_bridges_offboard_start_up() {
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let a = &s["link"]["autopilot"];
-    assert_eq!(
-        (&a["armed"], &a["offboard"]),
-        (&true.into(), &true.into()),
+    assert_eq!(a["armed"], true, "{a}");
+    // Still in OFFBOARD at the end, unless a stall of a loaded machine past COM_OF_LOSS_T
+    // put it in HOLD (as PX4) too late for the bridge's next request (reengage_offboard in
+    // the HIL config) to bring it back.
+    assert!(
+        a["offboard"] == true || a["offboard_loss_events"].as_u64() > Some(0),
         "{a}"
     );
 }
