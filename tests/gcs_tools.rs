@@ -90,13 +90,14 @@ struct Autopilot {
 }
 
 impl Autopilot {
-    fn start(dir: &Path, config: &Path) -> Self {
+    /// Starts it under its own iceoryx2 prefix (`name`: the tests run side by side).
+    fn start(name: &str, dir: &Path, config: &Path) -> Self {
         let report = dir.join("autopilot.json");
         let log = std::fs::File::create(dir.join("sim-autopilot.log")).unwrap();
         let child = Command::new(exe("gecko-sim-autopilot"))
             .arg("--config")
             .arg(config)
-            .args(["--prefix", &gecko_testkit::prefix("gcs")])
+            .args(["--prefix", &gecko_testkit::prefix(name)])
             .arg("--report")
             .arg(&report)
             .env("RUST_LOG", "info")
@@ -163,7 +164,7 @@ fn mavsdk_reads_mode_arming_version_and_parameters_and_arms() {
     }
     let dir = scratch("gcs-mavsdk");
     let gcs = free_udp_port();
-    let ap = Autopilot::start(&dir, &config(&dir, gcs, 5.0, ""));
+    let ap = Autopilot::start("gcs-mavsdk", &dir, &config(&dir, gcs, 5.0, ""));
     let mut cmd = Command::new("python3");
     cmd.arg(peer("mavsdk_gcs.py"))
         .args(["--port", &gcs.to_string(), "--timeout", "20", "--arm"]);
@@ -205,7 +206,7 @@ fn mavproxy_shows_the_mode_and_the_parameters_refuses_a_bad_value_and_arms() {
     }
     let dir = scratch("gcs-mavproxy");
     let gcs = free_udp_port();
-    let ap = Autopilot::start(&dir, &config(&dir, gcs, 5.0, ""));
+    let ap = Autopilot::start("gcs-mavproxy", &dir, &config(&dir, gcs, 5.0, ""));
     // MAVProxy's own command line, read from stdin (it runs headless without a terminal);
     // parameters over the parameter protocol, not MAVLink FTP, which the sim-autopilot
     // does not serve.
@@ -276,7 +277,7 @@ fn pymavlink_speaking_mavlink_1_is_answered_on_the_ground_station_stream() {
     }
     let dir = scratch("gcs-v1");
     let gcs = free_udp_port();
-    let ap = Autopilot::start(&dir, &config(&dir, gcs, 5.0, ""));
+    let ap = Autopilot::start("gcs-v1", &dir, &config(&dir, gcs, 5.0, ""));
     // A MAVLink 1 REQUEST_MESSAGE (AUTOPILOT_VERSION) and PARAM_REQUEST_READ from a
     // ground station; the answers (MAVLink 2) are parsed with pymavlink.
     let script = format!(
