@@ -204,7 +204,7 @@ impl GcsLinks {
             );
         }
         for t in out.texts.as_slice() {
-            self.send(now, &messages::statustext(t.severity, t.text));
+            self.send(now, &messages::statustext_bytes(t.severity, t.text));
         }
         for v in out.values.as_slice() {
             self.send(

@@ -52,6 +52,8 @@ pub struct BridgePorts {
     send_dropped: u64,
     /// The ground-station links (`mavlink.gcs_links`; none: nothing to do).
     gcs: GcsLinks,
+    /// The autopilot (system, component), the target of the offboard start-up.
+    autopilot: (u8, u8),
 }
 
 impl BridgePorts {
@@ -94,6 +96,7 @@ impl BridgePorts {
             commands_sent: 0,
             send_dropped: 0,
             gcs: GcsLinks::open(m, signing),
+            autopilot: (m.system_id, m.autopilot_component_id),
         })
     }
 
@@ -279,6 +282,10 @@ impl Ports<BridgeNode> for BridgePorts {
         }
         if out.heartbeat {
             self.send(now_ns, &messages::bridge_heartbeat());
+        }
+        let (sys, comp) = self.autopilot;
+        for m in out.offboard.messages(sys, comp) {
+            self.send(now_ns, &m);
         }
         if let Some(r) = &out.timesync_request {
             self.send(now_ns, &r.message());

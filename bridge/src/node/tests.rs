@@ -888,17 +888,17 @@ fn in_rate_mode_a_command_becomes_a_body_rate_set_point_from_the_measured_rate()
         Err(e) => panic!("{e}"),
     };
     link_up(&mut n);
-    let [att, pos] = pair(234);
-    step(&mut n, T0 + POLL, &[], &[att, pos]); // state seq 2
-    let out = step(&mut n, T0 + MS, &[command(T0 + MS, 2)], &[]);
+    let [att, pos] = pair(4);
+    step(&mut n, T0 + 4 * MS, &[], &[att, pos]); // state seq 2
+    let out = step(&mut n, T0 + 5 * MS, &[command(T0 + 5 * MS, 2)], &[]);
     let Some(c) = out.command else {
         panic!("no command")
     };
     let Some(r) = c.rates else {
         panic!("no rate set-point in rate mode")
     };
-    // The measured rate (the state at 234 ms) carried forward by the torque over the horizon.
-    let x = wall_state(234);
+    // The measured rate (the state at 4 ms) carried forward by the torque over the horizon.
+    let x = wall_state(4);
     let omega = gecko_control::model::body_rate(x.beta_dot, x.gamma, x.gamma_dot);
     let m = s.mavlink.as_ref().map_or([0.0; 3], |m| m.rate_horizon_s);
     let sp = crate::rates::rate_setpoint_per_axis(
@@ -918,17 +918,52 @@ fn in_rate_mode_a_command_becomes_a_body_rate_set_point_from_the_measured_rate()
     let MavMessage::SET_ATTITUDE_TARGET(t) = c.message() else {
         panic!("not #82")
     };
-    assert_eq!(t.time_boot_ms, 234);
+    assert_eq!(t.time_boot_ms, 4);
     assert_eq!(t.type_mask, messages::RATES_TYPE_MASK);
     assert_eq!((t.target_system, t.target_component), (1, 1));
     // The default output is #139.
     let mut d = node();
     link_up(&mut d);
-    let [att, pos] = pair(234);
-    step(&mut d, T0 + POLL, &[], &[att, pos]);
-    let out = step(&mut d, T0 + MS, &[command(T0 + MS, 2)], &[]);
+    let [att, pos] = pair(4);
+    step(&mut d, T0 + 4 * MS, &[], &[att, pos]);
+    let out = step(&mut d, T0 + 5 * MS, &[command(T0 + 5 * MS, 2)], &[]);
     assert!(matches!(
         out.command.map(|c| c.message()),
         Some(MavMessage::SET_ACTUATOR_CONTROL_TARGET(_))
     ));
+}
+
+#[test]
+fn px4_start_up_asks_for_offboard_and_arm_once_the_controllers_commands_stream() {
+    use gecko_mavlink::px4::Px4Mode;
+    let mut n = node();
+    let px4 = |mode, armed| autopilot(messages::px4_heartbeat(mode, armed, false));
+    let [att, pos] = pair(0);
+    step(&mut n, T0, &[], &[px4(Px4Mode::HOLD, false), att, pos]);
+    let mut asked = Vec::new();
+    // The controller answers every ms; the start-up waits 100 ms of that, then asks at 1 Hz
+    // (no ACK ever comes) until the heartbeat says OFFBOARD and armed.
+    for ms in 1..=2500u64 {
+        let now = T0 + ms * MS;
+        let hb = match ms {
+            1500 => vec![px4(Px4Mode::OFFBOARD, true)],
+            _ => vec![],
+        };
+        let out = step(&mut n, now, &[command(now - 10 * US, 1)], &hb);
+        assert!(
+            out.command.is_some_and(|c| !c.hold),
+            "set-points stream regardless"
+        );
+        if out.offboard != Requests::default() {
+            asked.push((ms, out.offboard));
+        }
+    }
+    let both = Requests {
+        set_mode: true,
+        arm: true,
+    };
+    // Streaming from the first command slot (1 ms): asked at 101 ms and 1101 ms.
+    assert_eq!(asked, vec![(101, both), (1101, both)]);
+    let c = n.offboard_counters();
+    assert_eq!((c.mode_requests, c.arm_requests, c.engaged), (2, 2, 1));
 }

@@ -366,3 +366,24 @@ fn body_rates_with_a_horizon_that_the_rate_loop_does_not_match_warn() {
     // A P of 0 gives no torque at all.
     assert!(horizon(&rates("rate_p = [0.0, 1.14, 3.732]\n")));
 }
+
+#[test]
+fn a_ground_station_stream_on_the_offboard_links_address_is_refused() {
+    let gcs = "# autopilot_gcs_link = \"udpout:127.0.0.1:14550\"";
+    accepted(
+        true,
+        &[(gcs, "autopilot_gcs_link = \"udpout:127.0.0.1:14550\"")],
+    );
+    refused(
+        true,
+        &[(gcs, "autopilot_gcs_link = \"udpout:127.0.0.1:14540\"")],
+        "mavlink.autopilot_gcs_link",
+        "must differ from autopilot_link",
+    );
+    refused(
+        true,
+        &[(gcs, "autopilot_gcs_link = \"udp:14550\"")],
+        "mavlink.autopilot_gcs_link",
+        "udpin:HOST:PORT",
+    );
+}

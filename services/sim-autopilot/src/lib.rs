@@ -2,17 +2,26 @@
 //! controller, with the plant physics ([`gecko_plant::Rig`]) behind it, as a node on gecko's
 //! runtime.
 //!
-//! On the link (the config's `mavlink.autopilot_link`): it applies each valid
-//! SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge, or follows each valid
-//! SET_ATTITUDE_TARGET (#82, body rates, attitude ignored) with its own rate loop
-//! ([`rate_loop`], like PX4's in offboard mode), streams ATTITUDE_QUATERNION
-//! (#31) and LOCAL_POSITION_NED (#32) at `mavlink.state_rate_hz`, sends HEARTBEAT at 1 Hz,
-//! answers TIMESYNC, and checks signatures when a key is configured.
+//! It is a PX4 to the tools (docs/hil.md): PX4's HEARTBEAT (MAV_AUTOPILOT_PX4, its modes in
+//! `custom_mode`, SAFETY_ARMED only armed), disarmed in HOLD until armed in OFFBOARD
+//! ([`vehicle`]), COMMAND_LONG answered with COMMAND_ACK, its parameters ([`params`]) over
+//! the parameter protocol, SYS_STATUS and ATTITUDE streams, STATUSTEXT for failsafes and
+//! refusals.
 //!
-//! Offboard-loss failsafe, like PX4's COM_OF_LOSS_T: no valid command for
-//! `mavlink.offboard_loss_timeout_ms` -> it applies the documented hold law
-//! ([`gecko_control::Controller::hold_command`]) itself and reports MAV_STATE_CRITICAL in its
-//! heartbeat until commands return.
+//! On the link (the config's `mavlink.autopilot_link`): while armed in OFFBOARD it applies
+//! each valid SET_ACTUATOR_CONTROL_TARGET (#139, group 0) from the bridge, or follows each
+//! valid SET_ATTITUDE_TARGET (#82, body rates, attitude ignored) with its own rate loop
+//! ([`rate_loop`], like PX4's in offboard mode); it streams
+//! ATTITUDE_QUATERNION (#31) and LOCAL_POSITION_NED (#32) at `mavlink.state_rate_hz`, sends
+//! HEARTBEAT at 1 Hz, answers TIMESYNC, and checks signatures when a key is configured. On
+//! the ground-station stream (`mavlink.autopilot_gcs_link`, unsigned): HEARTBEAT, telemetry
+//! at tens of Hz, and the same answers to commands and parameters.
+//!
+//! Offboard-loss failsafe, PX4's COM_OF_LOSS_T: no valid command for
+//! `mavlink.offboard_loss_timeout_ms` in OFFBOARD -> HOLD: it applies the documented hold
+//! law ([`gecko_control::Controller::hold_command`]) itself and reports MAV_STATE_CRITICAL
+//! in its heartbeat until commands return; the mode stays HOLD until OFFBOARD is asked
+//! again.
 //!
 //! For the recorder (the rig's side, not MAVLink): the true state and the truth of every step
 //! on `<prefix>/rig/state` and `<prefix>/rig/truth`, in the loopback plant's format, where
@@ -29,13 +38,15 @@
 //! 50 us between steps so that arrival times are measured.
 
 mod node;
+pub mod params;
 mod ports;
 pub mod rate_loop;
 mod report;
+pub mod vehicle;
 
 pub use node::{
-    timesync_reply, Arrived, AutopilotInputs, AutopilotNode, AutopilotOutputs, StateMessages,
-    StateSent, HEARTBEAT_PERIOD_NS, MAX_FRAMES, WAIT_FOR_OFFBOARD_NS,
+    timesync_reply, Arrived, AutopilotInputs, AutopilotNode, AutopilotOutputs, LinkId, Outbox,
+    StateMessages, StateSent, HEARTBEAT_PERIOD_NS, MAX_FRAMES, OUTBOX, WAIT_FOR_OFFBOARD_NS,
 };
 pub use ports::AutopilotPorts;
 pub use report::{AutopilotReport, Percentiles};
@@ -71,8 +82,11 @@ pub enum AutopilotError {
     /// The hold law could not be built.
     #[error(transparent)]
     Control(#[from] gecko_control::ControlError),
-    /// No valid offboard command came within [`WAIT_FOR_OFFBOARD_NS`] of the start.
-    #[error("no valid SET_ACTUATOR_CONTROL_TARGET within {waited_s} s on {link}")]
+    /// Not armed in OFFBOARD within [`WAIT_FOR_OFFBOARD_NS`] of the start.
+    #[error(
+        "not armed in OFFBOARD within {waited_s} s on {link}: it needs a stream of valid \
+         SET_ACTUATOR_CONTROL_TARGET, MAV_CMD_DO_SET_MODE OFFBOARD and MAV_CMD_COMPONENT_ARM_DISARM"
+    )]
     NoOffboard {
         /// How long it waited \[s\].
         waited_s: u64,
@@ -174,6 +188,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut ports = AutopilotPorts::open(&settings, prefix)?;
     tracing::info!(
         link = %settings.link,
+        gcs_link = ?settings.mavlink.autopilot_gcs_link.as_ref().map(ToString::to_string),
         signing = settings.signing.is_some(),
         state_rate_hz = 1.0 / scenario.controller.dt_s / settings.state_every as f64,
         steps = settings.steps,
@@ -205,6 +220,10 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     let mut report = node.report();
     report.send_dropped = ports.send_dropped();
     report.take_counters(ports.rx_counters());
+    if let Some(g) = ports.gcs_counters() {
+        report.gcs_frames = g.frames_ok;
+        report.v1_frames += g.v1_frames;
+    }
     let peer = ports.peer_counters();
     report.peer_refused = peer.refused();
     report.peer_address_changes = peer.address_changes;
