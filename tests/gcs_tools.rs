@@ -111,7 +111,13 @@ impl Autopilot {
     /// Stops it (SIGTERM) and returns its report.
     fn stop(mut self) -> serde_json::Value {
         gecko_testkit::stop(&mut self.child);
-        let text = std::fs::read_to_string(&self.report).unwrap();
+        let text = std::fs::read_to_string(&self.report).unwrap_or_else(|e| {
+            let log = self.report.with_file_name("sim-autopilot.log");
+            panic!(
+                "no report from the sim-autopilot ({e}); its log:\n{}",
+                std::fs::read_to_string(log).unwrap_or_default()
+            )
+        });
         serde_json::from_str(&text).unwrap()
     }
 }

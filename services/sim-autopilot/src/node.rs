@@ -475,10 +475,16 @@ impl AutopilotNode {
         }
         for a in &inputs.frames {
             match (&a.frame.message, a.link) {
-                (MavMessage::SET_ACTUATOR_CONTROL_TARGET(_), LinkId::Offboard) => {
+                (
+                    MavMessage::SET_ACTUATOR_CONTROL_TARGET(_) | MavMessage::SET_ATTITUDE_TARGET(_),
+                    LinkId::Offboard,
+                ) => {
                     self.on_frame(&a.frame, a.received_ns);
                 }
-                (MavMessage::SET_ACTUATOR_CONTROL_TARGET(_), LinkId::Gcs) => {
+                (
+                    MavMessage::SET_ACTUATOR_CONTROL_TARGET(_) | MavMessage::SET_ATTITUDE_TARGET(_),
+                    LinkId::Gcs,
+                ) => {
                     // Set-points come from the bridge only, never from a ground station.
                     self.report.commands_rejected += 1;
                 }

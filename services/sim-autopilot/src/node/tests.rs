@@ -487,7 +487,10 @@ fn a_body_rate_command_is_followed_by_the_rate_loop() {
     // At rest, a roll rate of 0.1 rad/s: the rate loop's first torque is P e (+ one step of
     // I) about forward, which is gecko's b3; nothing about the other axes.
     let f = rate_frame(&h, [0.1, 0.0, 0.0], hover, 0);
-    let t = truth(&h.update(1, &[(f, T0 + MS / 2)]));
+    // With the bridge's start-up in the same update: OFFBOARD, then arm.
+    let mut frames = vec![(f.clone(), T0 + MS / 2)];
+    frames.extend(h.start_up().into_iter().map(|s| (s, T0 + MS / 2)));
+    let t = truth(&h.update(1, &frames));
     let p = m.rate_loop.p[0] * 0.1;
     let i = m.rate_loop.i[0] * 0.1 * 1e-3;
     assert!(p + i < 1.0, "saturated: pick a smaller rate");
