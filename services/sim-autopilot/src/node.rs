@@ -834,6 +834,10 @@ impl AutopilotNode {
 
     /// A new value of parameter `i` takes effect at once.
     fn param_changed(&mut self, i: usize, now: u64) {
+        if Params::is_rate_gain(i) {
+            let gains = self.params.rate_loop(self.rate_loop.params());
+            self.rate_loop.set_params(gains);
+        }
         for (due, (p, ..)) in self.stream_due.iter_mut().zip(STREAMS) {
             if p == i {
                 *due = now;

@@ -5,10 +5,10 @@
 //! wire), unit, range and meaning. Every value is a REAL32 (so PX4's bytewise and C-cast
 //! encodings agree). A value comes from the row's default or the config (see
 //! [`Params::new`]), and changes only through [`Params::set`], which refuses what is not
-//! finite or outside the row's range. A new parameter (a gain of a rate loop, say) is one
-//! more row and one more index constant; the node reads values by index.
+//! finite or outside the row's range. A new parameter is one more row and one more index
+//! constant; the node reads values by index. The rate loop's gains carry PX4's names.
 
-use gecko_config::mavlink::MavlinkParams;
+use gecko_config::mavlink::{MavlinkParams, RateLoopParams};
 
 /// One parameter.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -40,6 +40,30 @@ pub const GCS_SYS_STATUS_HZ: usize = 3;
 pub const OFFBOARD_SYS_STATUS_HZ: usize = 4;
 /// ATTITUDE (#30) on the offboard link.
 pub const OFFBOARD_ATTITUDE_HZ: usize = 5;
+
+/// The rate loop's gains for #82 (PX4's names), each three rows: roll, pitch, yaw. Their
+/// defaults are `mavlink.rate_p`, `rate_i`, `rate_d`, `rate_ff` and `rate_i_limit`.
+pub const RATE_P: usize = 6;
+/// I, roll/pitch/yaw.
+pub const RATE_I: usize = 9;
+/// D, roll/pitch/yaw.
+pub const RATE_D: usize = 12;
+/// Feed-forward, roll/pitch/yaw.
+pub const RATE_FF: usize = 15;
+/// The integrator limits, roll/pitch/yaw.
+pub const RATE_I_LIMIT: usize = 18;
+
+/// A gain of the rate loop: normalised torque per unit of its input.
+const fn gain(name: &'static str, unit: &'static str, meaning: &'static str) -> ParamSpec {
+    ParamSpec {
+        name,
+        unit,
+        min: 0.0,
+        max: 100.0,
+        default: 0.0,
+        meaning,
+    }
+}
 
 /// The most a ground-station stream is sent at \[Hz\]: tens of Hz, as PX4's "normal" mode on
 /// 14550, far below the offboard link's 1 kHz.
@@ -95,6 +119,86 @@ pub const SPECS: &[ParamSpec] = &[
         default: 0.0,
         meaning: "ATTITUDE on the offboard link beside the state pair (0: off)",
     },
+    gain(
+        "MC_ROLLRATE_P",
+        "1/(rad/s)",
+        "Rate loop (#82): P of the roll rate",
+    ),
+    gain(
+        "MC_PITCHRATE_P",
+        "1/(rad/s)",
+        "Rate loop (#82): P of the pitch rate",
+    ),
+    gain(
+        "MC_YAWRATE_P",
+        "1/(rad/s)",
+        "Rate loop (#82): P of the yaw rate",
+    ),
+    gain(
+        "MC_ROLLRATE_I",
+        "1/rad",
+        "Rate loop (#82): I of the roll rate",
+    ),
+    gain(
+        "MC_PITCHRATE_I",
+        "1/rad",
+        "Rate loop (#82): I of the pitch rate",
+    ),
+    gain(
+        "MC_YAWRATE_I",
+        "1/rad",
+        "Rate loop (#82): I of the yaw rate",
+    ),
+    gain(
+        "MC_ROLLRATE_D",
+        "1/(rad/s^2)",
+        "Rate loop (#82): D of the roll rate (measured)",
+    ),
+    gain(
+        "MC_PITCHRATE_D",
+        "1/(rad/s^2)",
+        "Rate loop (#82): D of the pitch rate (measured)",
+    ),
+    gain(
+        "MC_YAWRATE_D",
+        "1/(rad/s^2)",
+        "Rate loop (#82): D of the yaw rate (measured)",
+    ),
+    gain(
+        "MC_ROLLRATE_FF",
+        "1/(rad/s)",
+        "Rate loop (#82): feed-forward of the roll rate",
+    ),
+    gain(
+        "MC_PITCHRATE_FF",
+        "1/(rad/s)",
+        "Rate loop (#82): feed-forward of the pitch rate",
+    ),
+    gain(
+        "MC_YAWRATE_FF",
+        "1/(rad/s)",
+        "Rate loop (#82): feed-forward of the yaw rate",
+    ),
+    ParamSpec {
+        max: 1.0,
+        ..gain(
+            "MC_RR_INT_LIM",
+            "",
+            "Rate loop (#82): roll integrator limit",
+        )
+    },
+    ParamSpec {
+        max: 1.0,
+        ..gain(
+            "MC_PR_INT_LIM",
+            "",
+            "Rate loop (#82): pitch integrator limit",
+        )
+    },
+    ParamSpec {
+        max: 1.0,
+        ..gain("MC_YR_INT_LIM", "", "Rate loop (#82): yaw integrator limit")
+    },
 ];
 
 /// The number of parameters (PARAM_VALUE's `param_count`).
@@ -142,7 +246,37 @@ impl Params {
         let mut floor: [f32; COUNT] = std::array::from_fn(|i| SPECS[i].min);
         values[COM_OF_LOSS_T] = (m.offboard_loss_timeout_ns as f64 * 1e-9) as f32;
         floor[COM_OF_LOSS_T] = floor[COM_OF_LOSS_T].max((2.0 / m.command_rate_hz) as f32);
+        let r = &m.rate_loop;
+        for (first, gains) in [
+            (RATE_P, r.p),
+            (RATE_I, r.i),
+            (RATE_D, r.d),
+            (RATE_FF, r.ff),
+            (RATE_I_LIMIT, r.i_limit),
+        ] {
+            for (axis, g) in gains.iter().enumerate() {
+                values[first + axis] = *g as f32;
+            }
+        }
         Params { values, floor }
+    }
+
+    /// Whether parameter `i` is a gain of the rate loop.
+    pub fn is_rate_gain(i: usize) -> bool {
+        (RATE_P..RATE_I_LIMIT + 3).contains(&i)
+    }
+
+    /// The rate loop of `base` (its rate) with the gains as they are now.
+    pub fn rate_loop(&self, base: &RateLoopParams) -> RateLoopParams {
+        let axes = |first: usize| std::array::from_fn(|a| f64::from(self.values[first + a]));
+        RateLoopParams {
+            rate_hz: base.rate_hz,
+            p: axes(RATE_P),
+            i: axes(RATE_I),
+            d: axes(RATE_D),
+            ff: axes(RATE_FF),
+            i_limit: axes(RATE_I_LIMIT),
+        }
     }
 
     /// The value of parameter `i` (one of the index constants).
@@ -205,6 +339,23 @@ mod tests {
     fn the_offboard_loss_timeout_comes_from_the_config() {
         let p = Params::new(&mavlink());
         assert!((p.get(COM_OF_LOSS_T) - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_rate_gains_come_from_the_config_and_a_set_changes_the_loop() {
+        let m = mavlink();
+        let mut p = Params::new(&m);
+        let close = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        let now = p.rate_loop(&m.rate_loop);
+        assert!(close(now.p, m.rate_loop.p) && close(now.i, m.rate_loop.i));
+        assert!(close(now.d, m.rate_loop.d) && close(now.ff, m.rate_loop.ff));
+        assert!(close(now.i_limit, m.rate_loop.i_limit));
+        assert_eq!(p.set("MC_PITCHRATE_P", 0.5), Ok(RATE_P + 1));
+        assert!(Params::is_rate_gain(RATE_P + 1) && !Params::is_rate_gain(COM_OF_LOSS_T));
+        assert!((p.rate_loop(&m.rate_loop).p[1] - 0.5).abs() < 1e-9);
+        assert!(p.set("MC_YR_INT_LIM", 1.5).is_err());
+        assert!(p.set("MC_ROLLRATE_D", -0.1).is_err());
+        assert_eq!(SPECS[RATE_I_LIMIT + 2].name, "MC_YR_INT_LIM");
     }
 
     #[test]

@@ -45,6 +45,19 @@ impl RateLoop {
         }
     }
 
+    /// Its gains and rate now.
+    pub fn params(&self) -> &RateLoopParams {
+        &self.params
+    }
+
+    /// New gains (a PARAM_SET), kept from the next update on; its rate stays.
+    pub fn set_params(&mut self, params: RateLoopParams) {
+        self.params = RateLoopParams {
+            rate_hz: self.params.rate_hz,
+            ..params
+        };
+    }
+
     /// Forgets the integrators, the last rate and the held output (as PX4 does when the rate
     /// loop is not in control); the next update runs at once.
     pub fn reset(&mut self) {

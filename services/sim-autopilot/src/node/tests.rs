@@ -726,7 +726,8 @@ fn the_parameter_list_goes_out_over_updates_and_a_bad_set_changes_nothing() {
     };
     let mut got = Vec::new();
     let mut o = from_gcs(&mut h, 1, vec![list]);
-    for n in 2..=5 {
+    // PARAMS_PER_UPDATE a period: the whole table (21) within these six updates.
+    for n in 2..=7 {
         got.extend(sent(&o, "PARAM_VALUE").into_iter().cloned());
         o = h.update(n, &[]);
     }
@@ -761,25 +762,29 @@ fn the_parameter_list_goes_out_over_updates_and_a_bad_set_changes_nothing() {
         Some(MavMessage::PARAM_VALUE(p)) => Some(p.param_value),
         _ => None,
     };
-    let o = from_gcs(&mut h, 6, vec![set("COM_OF_LOSS_T", f32::NAN)]);
+    let o = from_gcs(&mut h, 8, vec![set("COM_OF_LOSS_T", f32::NAN)]);
     assert_eq!(value(&o), Some(0.1), "the unchanged value");
     assert_eq!(sent(&o, "STATUSTEXT").len(), 2);
-    let o = from_gcs(&mut h, 7, vec![set("COM_OF_LOSS_T", 0.05)]);
+    let o = from_gcs(&mut h, 9, vec![set("COM_OF_LOSS_T", 0.05)]);
     assert_eq!(value(&o), Some(0.05));
-    let o = from_gcs(&mut h, 8, vec![set("NO_SUCH_PARAM", 1.0)]);
+    let o = from_gcs(&mut h, 10, vec![set("NO_SUCH_PARAM", 1.0)]);
     assert_eq!(value(&o), None);
+    // A rate-loop gain set is the loop's from then on.
+    let o = from_gcs(&mut h, 11, vec![set("MC_PITCHRATE_P", 0.25)]);
+    assert_eq!(value(&o), Some(0.25));
+    assert!((h.node.rate_loop.params().p[1] - 0.25).abs() < 1e-9);
     let r = h.node.report();
-    assert_eq!((r.params_set, r.params_refused), (1, 2));
-    // The new COM_OF_LOSS_T is the failsafe's: the set-point came at 8.5 ms; at update 59
+    assert_eq!((r.params_set, r.params_refused), (2, 2));
+    // The new COM_OF_LOSS_T is the failsafe's: the set-point came at 11.5 ms; at update 62
     // it is 50.5 ms old, past 50 ms: HOLD.
-    h.commanded(9);
+    h.commanded(12);
     let mut first_hold = None;
-    for n in 10..=80 {
+    for n in 13..=83 {
         if truth(&h.update(n, &[])).holding == 1 && first_hold.is_none() {
             first_hold = Some(n);
         }
     }
-    assert_eq!(first_hold, Some(59));
+    assert_eq!(first_hold, Some(62));
 }
 
 #[test]
