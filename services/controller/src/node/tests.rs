@@ -258,11 +258,20 @@ fn a_state_that_could_not_follow_the_last_one_is_rejected() {
     assert!(next(0.0099, &|s| s.seq += 1).is_ok());
     // After a gap on the receiver's clock (a link that came back), the time may advance by
     // that gap and one step more, whatever the seqs.
-    assert!(next(1.0049, &|s| s.stamp_ns += 1_000_000_000).is_ok());
-    assert_eq!(
-        next(1.0051, &|s| s.stamp_ns += 1_000_000_000),
-        Err(StateRejection::TimeJumped)
-    );
+    let a_second_before = StateSample {
+        stamp_ns: prev.stamp_ns - 1_000_000_000,
+        ..prev
+    };
+    let after_gap = |dt: f64| {
+        let s = StateSample {
+            seq: prev.seq + 1,
+            sim_time_s: prev.sim_time_s + dt,
+            ..prev
+        };
+        validate_state(&s, Some(&a_second_before), &LIMITS, NOW)
+    };
+    assert!(after_gap(1.0049).is_ok());
+    assert_eq!(after_gap(1.0051), Err(StateRejection::TimeJumped));
     // Position: 5 m/s for 1 ms is 5 mm, plus the 10 mm slack.
     assert!(next(0.001, &|s| s.y += 0.0149).is_ok());
     assert_eq!(
