@@ -110,6 +110,15 @@ impl Autopilot {
 
     /// Stops it (SIGTERM) and returns its report.
     fn stop(mut self) -> serde_json::Value {
+        // A SIGTERM before it has set up its handler (under load, a test can be that quick)
+        // would end it without its report: wait for it to say it runs.
+        let log = self.report.with_file_name("sim-autopilot.log");
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(20)
+            && !std::fs::read_to_string(&log).is_ok_and(|l| l.contains("sim-autopilot running"))
+        {
+            std::thread::sleep(Duration::from_millis(20));
+        }
         gecko_testkit::stop(&mut self.child);
         let text = std::fs::read_to_string(&self.report).unwrap_or_else(|e| {
             let log = self.report.with_file_name("sim-autopilot.log");
@@ -229,11 +238,12 @@ fn mavproxy_shows_the_mode_and_the_parameters_refuses_a_bad_value_and_arms() {
         .spawn()
         .unwrap();
     let mut stdin = mp.stdin.take().unwrap();
-    let script: [(u64, &str); 9] = [
+    let script: [(u64, &str); 10] = [
         (3000, "set param_ftp 0"),
         (0, "param fetch"),
         (3000, "param show COM_OF_LOSS_T"),
         (0, "param show GK_*"),
+        (0, "param show MC_*"),
         (0, "param set GK_GCS_ATT_HZ 500"),
         (1000, "param set GK_GCS_ATT_HZ 40"),
         (1000, "param show GK_GCS_ATT_HZ"),
