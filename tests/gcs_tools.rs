@@ -119,12 +119,15 @@ impl Autopilot {
         {
             std::thread::sleep(Duration::from_millis(20));
         }
-        gecko_testkit::stop(&mut self.child);
+        // Its exit writes the signing state and the report (fsync'ed): on a loaded machine
+        // that can take seconds.
+        let in_time = gecko_runtime::process::terminate(&mut self.child, Duration::from_secs(20));
+        let status = self.child.wait();
         let text = std::fs::read_to_string(&self.report).unwrap_or_else(|e| {
-            let log = self.report.with_file_name("sim-autopilot.log");
             panic!(
-                "no report from the sim-autopilot ({e}); its log:\n{}",
-                std::fs::read_to_string(log).unwrap_or_default()
+                "no report from the sim-autopilot ({e}; it ended {status:?}, within 20 s of \
+                 SIGTERM: {in_time}); its log:\n{}",
+                std::fs::read_to_string(&log).unwrap_or_default()
             )
         });
         serde_json::from_str(&text).unwrap()
