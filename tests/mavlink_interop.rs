@@ -158,12 +158,17 @@ fn setup_with(name: &'static str, azimuth_deg: f64, key_file: Option<&Path>, ext
     let signing = key_file.map_or("insecure_unsigned = true\n".to_string(), |k| {
         format!("signing_key_file = {:?}\n", k.display().to_string())
     });
+    // The peer's states are probes of the frame conversion, one arbitrary state after
+    // another, not a drone's motion: the bridge's innovation gate (its speed and turn-rate
+    // limits, `[sim]`) is opened wide so that it passes them (tests/peers.rs and the bridge's
+    // unit tests check the gate itself).
     let config = gecko_testkit::extending(
         &dir,
         "interop.toml",
         &gecko_testkit::config_path("hil-udp.toml"),
         &format!(
-            "[limits]\ntorque_max_nm = [0.6, 0.5, 0.4]\n\n[mavlink]\n\
+            "[sim]\nmax_speed_m_s = 1.0e5\nmax_rate_rad_s = 1.0e6\n\n\
+             [limits]\ntorque_max_nm = [0.6, 0.5, 0.4]\n\n[mavlink]\n\
              bridge_link = \"udpin:127.0.0.1:{port}\"\n\
              autopilot_link = \"udpout:127.0.0.1:{port}\"\n\
              command_timeout_ms = 250.0\nwall_azimuth_deg = {azimuth_deg:?}\n{signing}{extra}"
