@@ -32,10 +32,6 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap_or_else(|| panic!("{}", p.display()))
 }
 
-fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
-}
-
 /// PATH with the gecko under test first, as the image has it on PATH.
 fn path_with_gecko() -> String {
     let exe = gecko_testkit::gecko_exe();
@@ -199,7 +195,7 @@ fn manifest() -> Option<Vec<Value>> {
         }
     };
     assert!(
-        !ci(),
+        !gecko_testkit::ci(),
         "CI is set and {reason}; .ci/run installs it with `python3 -m pip install pyyaml`"
     );
     eprintln!("SKIPPED the manifest's test: {reason} (`python3 -m pip install pyyaml`)");

@@ -20,36 +20,13 @@ use serde_json::Value;
 /// The HIL runs take turns: each is a 1 kHz stack of three processes.
 static HIL_RUNS: Mutex<()> = Mutex::new(());
 
-fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
-}
-
-/// Whether python3 with pymavlink is there; without it the test is skipped (with the reason
-/// printed), except under CI, where it fails.
+/// Whether python3 with pymavlink is there ([`gecko_testkit::have_python`]).
 fn have_pymavlink(test: &str) -> bool {
-    let probe = Command::new("python3")
-        .args([
-            "-c",
-            "import os; os.environ['MAVLINK20'] = '1'; import pymavlink.dialects.v20.common",
-        ])
-        .output();
-    let reason = match probe {
-        Err(e) => format!("python3 cannot be run: {e}"),
-        Ok(o) if !o.status.success() => format!(
-            "pymavlink cannot be imported: {}",
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Ok(_) => return true,
-    };
-    assert!(
-        !ci(),
-        "{test}: CI is set and {reason}; .ci/run installs it with `python3 -m pip install pymavlink`"
-    );
-    eprintln!("SKIPPED {test}: {reason} (`python3 -m pip install pymavlink`)");
-    false
+    gecko_testkit::have_python(
+        test,
+        "import os; os.environ['MAVLINK20'] = '1'; import pymavlink.dialects.v20.common",
+        "pymavlink",
+    )
 }
 
 /// configs/hil-udp.toml on free ports, with one ground-station link to `gcs_port` and

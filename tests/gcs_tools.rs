@@ -24,33 +24,10 @@ use std::time::{Duration, Instant};
 use gecko_sim_autopilot::params::{COUNT, SPECS};
 use gecko_testkit::{exe, free_udp_port, scratch};
 
-fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
-}
-
-/// Whether python3 can import `module` (from pip package `package`); without it the test is
-/// skipped (with the reason printed), except under CI, where it fails.
+/// Whether python3 can import `module` (from pip package `package`)
+/// ([`gecko_testkit::have_python`]).
 fn have_python(test: &str, module: &str, package: &str) -> bool {
-    let probe = Command::new("python3")
-        .args(["-c", &format!("import {module}")])
-        .output();
-    let reason = match probe {
-        Err(e) => format!("python3 cannot be run: {e}"),
-        Ok(o) if !o.status.success() => format!(
-            "{module} cannot be imported: {}",
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Ok(_) => return true,
-    };
-    assert!(
-        !ci(),
-        "{test}: CI is set and {reason}; .ci/run installs it with `python3 -m pip install {package}`"
-    );
-    eprintln!("SKIPPED {test}: {reason} (`python3 -m pip install {package}`)");
-    false
+    gecko_testkit::have_python(test, &format!("import {module}"), package)
 }
 
 fn peer(name: &str) -> PathBuf {

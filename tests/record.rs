@@ -17,33 +17,9 @@ use std::time::{Duration, Instant};
 use gecko_testkit::{config_path, extending, gecko_exe, scratch, signal, Stack};
 use serde_json::Value;
 
-fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
-}
-
-/// Whether python3 with `mcap` is there; without it the check is skipped (with the reason
-/// printed), except under CI, where it fails.
+/// Whether python3 with `mcap` is there ([`gecko_testkit::have_python`]).
 fn have_python_mcap(test: &str) -> bool {
-    let probe = Command::new("python3")
-        .args(["-c", "import mcap.reader; print(mcap.__file__)"])
-        .output();
-    let reason = match probe {
-        Err(e) => format!("python3 cannot be run: {e}"),
-        Ok(o) if !o.status.success() => format!(
-            "mcap cannot be imported: {}",
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Ok(_) => return true,
-    };
-    assert!(
-        !ci(),
-        "{test}: CI is set and {reason}; .ci/run installs it with `python3 -m pip install mcap`"
-    );
-    eprintln!("SKIPPED {test}: {reason} (`python3 -m pip install mcap`; with CI=true this fails)");
-    false
+    gecko_testkit::have_python(test, "import mcap.reader; print(mcap.__file__)", "mcap")
 }
 
 /// tests/peers/mcap_check.py on `file`, decoding the /state messages at `indexes`.

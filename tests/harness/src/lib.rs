@@ -199,6 +199,37 @@ pub fn exits_within(mut cmd: Command, limit: Duration) -> (Option<i32>, String, 
     }
 }
 
+/// Whether the tests run under CI (`CI` set, not empty, "0" or "false"): then a missing test
+/// peer (python3 or a Python package) fails the test instead of skipping it.
+pub fn ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
+}
+
+/// Whether python3 runs `probe` (Python code that imports what a test needs, from pip
+/// package `package`); without it the test is skipped with the reason printed, except under
+/// [`ci`], where it fails.
+pub fn have_python(test: &str, probe: &str, package: &str) -> bool {
+    let reason = match Command::new("python3").args(["-c", probe]).output() {
+        Err(e) => format!("python3 cannot be run: {e}"),
+        Ok(o) if !o.status.success() => format!(
+            "{package} cannot be imported: {}",
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ),
+        Ok(_) => return true,
+    };
+    assert!(
+        !ci(),
+        "{test}: CI is set and {reason}; .ci/run installs it with `python3 -m pip install {package}`"
+    );
+    eprintln!(
+        "SKIPPED {test}: {reason} (`python3 -m pip install {package}`; with CI=true this fails)"
+    );
+    false
+}
+
 /// Whether this process runs as root.
 pub fn is_root() -> bool {
     nix::unistd::geteuid().is_root()
