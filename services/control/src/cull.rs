@@ -120,7 +120,8 @@ pub struct Bounds {
 /// D [m]: every obstacle whose centre is farther than D from the drone has an obstacle row
 /// that is > 0 over the whole of `b` (the derivation is in the module's doc). `alphas` =
 /// [alpha1, alpha2, alpha3], `radius_m` the largest (inflated) radius, `gravity` g. Infinite
-/// when alpha1 <= 0 or a bound is not finite.
+/// when alpha1 <= 0 or a bound is not finite. D can be smaller than `radius_m` (when S_ >
+/// alpha1 r^2): the row is then positive even for some centres nearer than r.
 pub fn radius(b: &Bounds, alphas: [f64; 3], radius_m: f64, gravity: f64) -> f64 {
     let [a1, a2, a3] = alphas;
     let (v, bd, gd, a) = (b.speed, b.beta_dot, b.gamma_dot, b.accel);
@@ -375,7 +376,9 @@ mod tests {
             };
             let alphas = [alpha1, alpha2, alpha3];
             let d = radius(&b, alphas, r, m.gravity_m_s2);
-            prop_assert!(d.is_finite() && d > r, "D {d} vs r {r}");
+            // D may be below r: when S_ > alpha1 r^2 (fast and speeding up) the row is positive
+            // even at some centres closer than r.
+            prop_assert!(d.is_finite() && d >= 0.0, "D {d}");
             let rho = far * d;
             let o = Obstacle {
                 centre: [y + rho * angle.cos(), z + rho * angle.sin()],
