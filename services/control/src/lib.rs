@@ -248,12 +248,12 @@ impl Controller {
         let pressing = t < p.startup_press_s;
         let hold = nominal::hold(&p.gains, x, if pressing { beta_hold } else { x.beta });
         let t_traj = t - p.startup_press_s;
-        let (target, reverse) = match &self.reference {
+        let (target, reverse, toward) = match &self.reference {
             Some(r) => {
                 let s = r.sample(t_traj);
-                (s.target, s.reverse)
+                (s.target, s.reverse, s.toward.map(nalgebra::Vector2::from))
             }
-            None => (p.trajectory.sample(t_traj), Some(false)),
+            None => (p.trajectory.sample(t_traj), Some(false), None),
         };
         match reverse {
             Some(rev) => self.reverse = rev,
@@ -271,7 +271,9 @@ impl Controller {
         let mut nom = if pressing {
             hold
         } else {
-            nominal::track_facing(&p.gains, x, &target, self.reverse)
+            // A planned reference asks for its speed at the drone's own pitch.
+            let planned = self.reference.is_some();
+            nominal::track_facing(&p.gains, x, &target, self.reverse, planned, toward)
         };
         if p.filter.mode == FilterMode::Joint {
             // The joint filter's nominal pitch: gamma_d, or more where the heading needs it to

@@ -138,18 +138,34 @@ pub fn failsafe_hold(
 
 /// The tracking controller: (9), (10), (11), (13)-(14) and the velocity feedback of 3.5.
 pub fn track(gains: &TrackingGains, x: &WallState, target: &TargetSample) -> Nominal {
-    track_facing(gains, x, target, false)
+    track_facing(gains, x, target, false, false, None)
 }
 
 /// [`track`], and with `reverse` the heading is that of -w (beta_d + pi): the nose stays up
 /// while w points down the wall, and (11) v3d = w . d is then negative, so the drone drives
 /// backwards (gecko's, not the paper's: downhill the joint filter keeps the nose up anyway,
 /// and a reference that says so turns the drone the short way). beta_d's rates are those of w.
+///
+/// With `own_pitch` (gecko's, for a planned reference) the speed is asked at the drone's own
+/// pitch instead of gamma_d: v3d = cos(gamma) w' . d with w' = -K_p X~ + X_d', so that the
+/// speed along the heading is V_d = w' . d. (10)-(11) scale by cos(gamma_d), which is the
+/// pitch only when the drone holds gamma_d; the joint filter pitches it to 45-60 deg to grip,
+/// and the drone then runs cos(gamma_d) / cos(gamma) (up to 1.9x) faster than the reference
+/// until its position error makes up the difference: it leads the reference by about 0.2 m
+/// at 0.3 m/s and overshoots every stop by as much. The heading (the direction of w) is the
+/// same either way.
+///
+/// With `toward` (a planned reference at rest between two legs: the next leg's direction)
+/// the heading is held on that direction (or its opposite, `reverse`) instead of following
+/// the position error, so that the drone turns in place and enters the next leg without the
+/// sideways error a turn on the move puts in.
 pub fn track_facing(
     gains: &TrackingGains,
     x: &WallState,
     target: &TargetSample,
     reverse: bool,
+    own_pitch: bool,
+    toward: Option<Vector2<f64>>,
 ) -> Nominal {
     let cg = x.gamma.cos();
     let cgd = gains.gamma_d.cos();
@@ -165,8 +181,17 @@ pub fn track_facing(
     let w_dot = cgd * (-kp.component_mul(&(p_dot - target.v)) + target.a);
 
     // (11) v3d = w . d(beta); d' = -beta' l.
-    let v3d = w.dot(&d);
-    let v3d_dot = w_dot.dot(&d) - x.beta_dot * w.dot(&l);
+    let (v3d, v3d_dot) = if own_pitch {
+        // v3d = cos(gamma) (w / cos(gamma_d)) . d, and its rate with cos(gamma)' = -sin g g'.
+        let sg = x.gamma.sin();
+        let (u, u_dot) = (
+            w.dot(&d) / cgd,
+            (w_dot.dot(&d) - x.beta_dot * w.dot(&l)) / cgd,
+        );
+        (cg * u, cg * u_dot - sg * x.gamma_dot * u)
+    } else {
+        (w.dot(&d), w_dot.dot(&d) - x.beta_dot * w.dot(&l))
+    };
 
     // 3.5: a3 = dv3/dt = -k3 (v3 - v3d) + v3d'; V' = (a3 + V sin g gamma') / cos g.
     let v3 = v * cg;
@@ -177,7 +202,14 @@ pub fn track_facing(
     let p_ddot = accel * d - v * x.beta_dot * l;
     let w_ddot = cgd * (-kp.component_mul(&(p_ddot - target.a)) + target.j);
 
-    let (beta_d, beta_d_dot, beta_d_ddot) = if w.norm() > MIN_W {
+    let (beta_d, beta_d_dot, beta_d_ddot) = if let Some(u) = toward {
+        let u = if reverse { -u } else { u };
+        (
+            heading_of(u, Vector2::zeros(), Vector2::zeros()).0,
+            0.0,
+            0.0,
+        )
+    } else if w.norm() > MIN_W {
         if reverse {
             heading_of(-w, -w_dot, -w_ddot)
         } else {
@@ -315,5 +347,69 @@ mod tests {
         let tau = roll(&g, &x, d0, dd0, ddd);
         let r0 = r_at(0.0);
         assert!((tau + g.k_beta * (bd0 - r0) - r_dot_fd).abs() < 1e-6);
+    }
+
+    /// The own-pitch speed law: v3d' is the time derivative of v3d along any motion (position,
+    /// heading and pitch all moving, the target moving too), and at zero error the speed it
+    /// asks along the heading is the target's, whatever the pitch.
+    #[test]
+    fn own_pitch_v3d_rate_matches_finite_differences_and_asks_the_targets_speed() {
+        let g = TrackingGains::PAPER;
+        let state = |t: f64| {
+            let (y, z) = (0.3 * t + 0.1 * t * t, 0.2 - 0.4 * t + 0.05 * t * t * t);
+            WallState {
+                y,
+                z,
+                y_dot: 0.3 + 0.2 * t,
+                z_dot: -0.4 + 0.15 * t * t,
+                beta: 0.4 + 0.7 * t,
+                beta_dot: 0.7,
+                gamma: 0.9 - 0.3 * t * t,
+                gamma_dot: -0.6 * t,
+            }
+        };
+        let target = |t: f64| TargetSample {
+            p: Vector2::new(0.5 * t.sin(), 1.0 + 0.2 * t),
+            v: Vector2::new(0.5 * t.cos(), 0.2),
+            a: Vector2::new(-0.5 * t.sin(), 0.0),
+            j: Vector2::new(-0.5 * t.cos(), 0.0),
+        };
+        let v3d = |t: f64| {
+            let x = state(t);
+            // a3 = -k3 (v3 - v3d) + v3d': the accel carries v3d'; v3d itself is returned.
+            track_facing(&g, &x, &target(t), false, true, None).v3d
+        };
+        let h = 1e-6;
+        for &t in &[0.0, 0.4, 1.1] {
+            let x = state(t);
+            let n = track_facing(&g, &x, &target(t), false, true, None);
+            let (sg, cg) = x.gamma.sin_cos();
+            // Recover v3d' from the accel: V' = (a3 + V sin g g') / cos g.
+            let a3 = n.accel * cg - x.speed() * sg * x.gamma_dot;
+            let v3d_dot = a3 + g.k3 * (x.speed() * cg - n.v3d);
+            let fd = (v3d(t + h) - v3d(t - h)) / (2.0 * h);
+            assert!((v3d_dot - fd).abs() < 1e-5, "t {t}: {v3d_dot} vs {fd}");
+        }
+        // On the target, moving along the heading at the target's speed: V_d = |X_d'|.
+        let tv: Vector2<f64> = Vector2::new(0.1, 0.28);
+        let beta = (-tv.x).atan2(tv.y);
+        for gamma in [0.26, 0.8, 1.0] {
+            let x = WallState {
+                beta,
+                gamma,
+                ..Default::default()
+            };
+            let t = TargetSample {
+                p: Vector2::zeros(),
+                v: tv,
+                a: Vector2::zeros(),
+                j: Vector2::zeros(),
+            };
+            let n = track_facing(&g, &x, &t, false, true, None);
+            assert!(
+                (n.v3d / gamma.cos() - tv.norm()).abs() < 1e-12,
+                "gamma {gamma}"
+            );
+        }
     }
 }

@@ -216,6 +216,9 @@ pub struct ReferenceSample {
     pub target: TargetSample,
     /// Drive backwards (nose up, moving down the wall); `None`: keep the last choice.
     pub reverse: Option<bool>,
+    /// At rest between two legs: the direction [y, z] of the next one, to turn to in place
+    /// before it starts (`None`: the heading follows the position error as usual).
+    pub toward: Option<[f64; 2]>,
 }
 
 /// A planned reference: pieces in time order; before the first it is the first, after the
@@ -302,7 +305,11 @@ impl Reference {
             Piece::Follow { .. } => {
                 let target = self.target(t);
                 let reverse = (target.v.norm() > AT_REST_M_S).then_some(target.v.y < 0.0);
-                ReferenceSample { target, reverse }
+                ReferenceSample {
+                    target,
+                    reverse,
+                    toward: None,
+                }
             }
             Piece::Hold { at, .. } => ReferenceSample {
                 target: TargetSample {
@@ -312,6 +319,7 @@ impl Reference {
                     j: zero,
                 },
                 reverse: None,
+                toward: None,
             },
             Piece::Leg {
                 t0,
@@ -327,14 +335,31 @@ impl Reference {
                     zero
                 };
                 let [s, v, a, j] = profile.at(t - t0);
-                ReferenceSample {
-                    target: TargetSample {
-                        p: from + u * s,
-                        v: u * v,
-                        a: u * a,
-                        j: u * j,
+                let target = TargetSample {
+                    p: from + u * s,
+                    v: u * v,
+                    a: u * a,
+                    j: u * j,
+                };
+                // Done, and another leg follows after a dwell: face that one.
+                let next = match self.pieces.get(i + 1) {
+                    Some(&Piece::Leg { from, to, .. }) if t - t0 >= profile.duration_s() => {
+                        let d = Vector2::from(to) - Vector2::from(from);
+                        (d.norm() > 0.0).then(|| d / d.norm())
+                    }
+                    _ => None,
+                };
+                match next {
+                    Some(n) => ReferenceSample {
+                        target,
+                        reverse: Some(n.y < 0.0),
+                        toward: Some([n.x, n.y]),
                     },
-                    reverse: (d.norm() > 0.0).then_some(d.y < 0.0),
+                    None => ReferenceSample {
+                        target,
+                        reverse: (d.norm() > 0.0).then_some(d.y < 0.0),
+                        toward: None,
+                    },
                 }
             }
         }
@@ -447,5 +472,53 @@ mod tests {
         let end = r.sample(40.0);
         assert!((end.target.p - Vector2::new(0.0, 3.0)).norm() < 1e-12);
         assert_eq!(end.target.v, Vector2::zeros());
+        // No leg follows the first: nothing to turn to.
+        assert_eq!(r.sample(profile.duration_s() + 0.1).toward, None);
+    }
+
+    /// Between a leg's end and the next leg's start the reference is at rest and says which
+    /// way the next leg goes (and whether it is driven backwards); on a leg it says nothing.
+    #[test]
+    fn a_dwell_between_legs_faces_the_next_leg() {
+        let tr = Trajectory::Line {
+            start: [0.0, 0.0],
+            velocity: [0.0, 0.1],
+        };
+        let profile = LegProfile::new(1.0, 0.3, 0.4);
+        let end = profile.duration_s();
+        let r = Reference::new(
+            vec![
+                Piece::Leg {
+                    t0: 0.0,
+                    from: [0.0, 0.0],
+                    to: [0.6, 0.8],
+                    profile,
+                },
+                Piece::Leg {
+                    t0: end + 0.5,
+                    from: [0.6, 0.8],
+                    to: [0.0, 0.0],
+                    profile,
+                },
+                Piece::Hold {
+                    t0: 2.0 * end + 0.5,
+                    at: [0.0, 0.0],
+                },
+            ],
+            tr,
+            30.0,
+        );
+        let on_leg = r.sample(end / 2.0);
+        assert_eq!((on_leg.toward, on_leg.reverse), (None, Some(false)));
+        let dwell = r.sample(end + 0.25);
+        assert_eq!(dwell.target.v, Vector2::zeros());
+        assert!((dwell.target.p - Vector2::new(0.6, 0.8)).norm() < 1e-12);
+        let u = dwell.toward.unwrap_or_default();
+        assert!(
+            (u[0] + 0.6).abs() < 1e-12 && (u[1] + 0.8).abs() < 1e-12,
+            "{u:?}"
+        );
+        assert_eq!(dwell.reverse, Some(true));
+        assert_eq!(r.sample(end + 0.6).toward, None);
     }
 }

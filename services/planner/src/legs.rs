@@ -9,6 +9,9 @@ pub(super) struct Leg {
     pub(super) from: [f64; 2],
     pub(super) to: [f64; 2],
     pub(super) sense: Sense,
+    /// Driven from rest after a dwell (the approach into a goal: the drone turns to the leg
+    /// in place, so that it enters it without the sideways overshoot of a corner).
+    pub(super) from_rest: bool,
 }
 
 impl Leg {
@@ -25,10 +28,11 @@ impl Leg {
     }
 }
 
-/// The rest after leg `i`: a reversal's dwell, so that the heading can turn.
+/// The rest after leg `i`: a reversal's dwell (or one before a leg driven from rest), so
+/// that the heading can turn.
 pub(super) fn leg_dwell(g: &Geometry<'_>, legs: &[Leg], i: usize) -> f64 {
     match legs.get(i + 1) {
-        Some(next) if next.sense != legs[i].sense => g.planner.cusp_dwell_s,
+        Some(next) if next.sense != legs[i].sense || next.from_rest => g.planner.cusp_dwell_s,
         _ => 0.0,
     }
 }
@@ -46,7 +50,7 @@ pub(super) fn profiles(g: &Geometry<'_>, legs: &[Leg]) -> Vec<LegProfile> {
     let mut v = vec![0.0; n + 1];
     for i in 1..n {
         let (a, b) = (&legs[i - 1], &legs[i]);
-        if a.sense != b.sense {
+        if a.sense != b.sense || b.from_rest {
             continue;
         }
         let (da, db) = (a.direction(), b.direction());
@@ -163,11 +167,66 @@ pub(super) fn legs_to(
                 from: pts[i],
                 to: pts[best],
                 sense,
+                from_rest: false,
             });
             i = best;
         }
     }
-    Some(merge(legs))
+    Some(widen_reversals(g, merge(legs)))
+}
+
+/// Moves each reversal to where both of its legs run along the edge of the cone, when that
+/// is shorter and both new legs keep the clearance the old ones had (never less than the
+/// margin). The lattice's moves only approximate the cone's edge (their steepest sideways
+/// slope is a ratio of small integers), so a switchback found on it climbs higher than it
+/// needs; from the corner before the reversal A to the one after it C, the legs at the
+/// edge meet at the point B' with |B'y - Ay| = t |B'z - Az| and |Cy - B'y| = t |Cz - B'z|.
+pub(super) fn widen_reversals(g: &Geometry<'_>, mut legs: Vec<Leg>) -> Vec<Leg> {
+    // Slightly inside the cone, so that rounding never puts a leg outside it.
+    let t = g.tan_cone * (1.0 - 1e-6);
+    for i in 1..legs.len() {
+        let (first, second) = (legs[i - 1], legs[i]);
+        if first.sense == second.sense {
+            continue;
+        }
+        let (a, b, c) = (first.from, first.to, second.to);
+        let side = c[0] - a[0];
+        // Both legs must move sideways the same way (or not at all) for the edge to help.
+        if (b[0] - a[0]) * side < 0.0 || (c[0] - b[0]) * side < 0.0 {
+            continue;
+        }
+        // Up then down (the reversal on top, s = 1) or down then up (at the bottom, s = -1):
+        // the two drops from the reversal to a and to c add to |side| / t, their difference is
+        // the rise from c to a.
+        let s = if first.sense == Sense::Up { 1.0 } else { -1.0 };
+        let total = side.abs() / t.max(1e-9);
+        let d_a = (total + s * (c[1] - a[1])) / 2.0;
+        let d_c = (total - s * (c[1] - a[1])) / 2.0;
+        if d_a <= 0.0 || d_c <= 0.0 {
+            continue;
+        }
+        let w = [a[0] + side.signum() * t * d_a, a[1] + s * d_a];
+        let old = first.length() + second.length();
+        let new = (w[0] - a[0]).hypot(w[1] - a[1]) + (c[0] - w[0]).hypot(c[1] - w[1]);
+        if new >= old - 1e-6 {
+            continue;
+        }
+        let need = g
+            .soft
+            .min(g.index.segment_clearance(a, b))
+            .min(g.index.segment_clearance(b, c))
+            .max(g.margin)
+            - 1e-6;
+        if g.in_cone(a, w)
+            && g.in_cone(w, c)
+            && g.index.segment_keeps(a, w, need)
+            && g.index.segment_keeps(w, c, need)
+        {
+            legs[i - 1].to = w;
+            legs[i].from = w;
+        }
+    }
+    legs
 }
 
 /// Consecutive legs of one sense in one direction are one leg; legs of no length go.
@@ -184,7 +243,7 @@ pub(super) fn merge(legs: Vec<Leg>) -> Vec<Leg> {
             );
             let cross = a[0] * b[1] - a[1] * b[0];
             let dot = a[0] * b[0] + a[1] * b[1];
-            if last.sense == leg.sense && cross.abs() < 1e-9 && dot > 0.0 {
+            if last.sense == leg.sense && !leg.from_rest && cross.abs() < 1e-9 && dot > 0.0 {
                 last.to = leg.to;
                 continue;
             }

@@ -355,6 +355,16 @@ fn lattice_for(ctx: &Context<'_>, departures: &[(f64, [f64; 2])]) -> Lattice {
     }
     let pad = PAD_M + g.soft;
     let (mut lo, mut hi) = ([lo[0] - pad, lo[1] - pad], [hi[0] + pad, hi[1] + pad]);
+    // Room for one reversal: moving |dy| sideways inside the cone takes |dy| / tan(cone) of
+    // rise and fall, so a path with a single reversal climbs (or drops) half of what the
+    // straight rise |dz| does not cover beyond the higher (lower) end. Without it the box
+    // would force extra reversals, each a stop, a dwell and a turn.
+    for &(_, p) in departures {
+        let (dy, dz) = ((goal[0] - p[0]).abs(), (goal[1] - p[1]).abs());
+        let extra = ((dy / g.tan_cone.max(1e-3) - dz) / 2.0).max(0.0);
+        hi[1] = hi[1].max(p[1].max(goal[1]) + extra + pad);
+        lo[1] = lo[1].min(p[1].min(goal[1]) - extra - pad);
+    }
     // Obstacles that reach into the box grow it (once), so that a path around them fits.
     let (box_lo, box_hi) = (lo, hi);
     for o in g.params.obstacles.iter() {
@@ -494,6 +504,7 @@ fn approach(
             from,
             to: end,
             sense,
+            from_rest: true,
         });
         return Some(merge(legs));
     }

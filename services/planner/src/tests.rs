@@ -105,6 +105,31 @@ fn switchbacks_reach_goals_beside_and_below_the_start() {
     }
 }
 
+/// A goal far beside the start on an open wall takes one reversal, both legs along the
+/// cone's edge: the length is the least a path inside the cone can have, |dy| / sin(cone)
+/// (to the approach leg's few centimetres), however coarse the lattice's directions are,
+/// and the lattice box leaves the room for the climb.
+#[test]
+fn a_goal_far_beside_the_start_takes_one_reversal_along_the_cone_edge() {
+    let goal = [-4.4, 2.4];
+    let mut p = params(vec![ob(3.0, -3.0, 0.2)], to(&[[0.0, 0.0], goal]));
+    // tan(cone) 0.48: between the lattice's steepest slopes 2/5 and 1/2.
+    p.filter.mu = 0.45;
+    // The target reaches the goal at about 37 s (waypoints at a peak of 0.2 m/s).
+    let plan = plan(&p, ORIGIN, 60.0);
+    assert!(plan.reachable(), "{:?}", plan.unreachable);
+    check(&p, &plan, 60.0);
+    let cone = max_heading(&p.filter) * p.planner.cone_fraction;
+    let least = goal[0].abs() / cone.sin();
+    assert_eq!(plan.cusps, 1, "{:?}", plan.path);
+    assert!(
+        plan.length_m >= least - 0.1 && plan.length_m <= least + 0.5,
+        "length {} vs the least {least}: {:?}",
+        plan.length_m,
+        plan.path
+    );
+}
+
 #[test]
 fn random_scenes_give_clear_plans_inside_the_cone() {
     let mut x = 0x9e3779b97f4a7c15u64;
