@@ -134,6 +134,43 @@ impl ObstacleIndex {
         ok
     }
 
+    /// The clearance of every point of the grid `origin + (c h, r h)`, c < cols, r < rows,
+    /// row by row: the same values as [`ObstacleIndex::clearance`] at each point, found by
+    /// visiting each obstacle's cells within its reach instead of each cell's obstacles.
+    pub fn grid_clearance(&self, origin: [f64; 2], h: f64, cols: usize, rows: usize) -> Vec<f64> {
+        let mut clear = vec![self.reach; cols * rows];
+        if cols == 0 || rows == 0 || h <= 0.0 {
+            return clear;
+        }
+        let span = |lo: f64, hi: f64, o: f64, n: usize| -> Option<(usize, usize)> {
+            let (a, b) = (((lo - o) / h).ceil(), ((hi - o) / h).floor());
+            if b < 0.0 || a > (n - 1) as f64 || a > b {
+                return None;
+            }
+            Some((a.max(0.0) as usize, (b as usize).min(n - 1)))
+        };
+        for o in &self.obstacles {
+            // Points farther than radius + reach from the centre keep `reach`.
+            let r = o.radius_m + self.reach;
+            let (Some((c0, c1)), Some((r0, r1))) = (
+                span(o.centre[0] - r, o.centre[0] + r, origin[0], cols),
+                span(o.centre[1] - r, o.centre[1] + r, origin[1], rows),
+            ) else {
+                continue;
+            };
+            for row in r0..=r1 {
+                let z = origin[1] + row as f64 * h;
+                for col in c0..=c1 {
+                    let p = [origin[0] + col as f64 * h, z];
+                    let d = point_segment_distance(o.centre, p, p) - o.radius_m;
+                    let k = row * cols + col;
+                    clear[k] = clear[k].min(d);
+                }
+            }
+        }
+        clear
+    }
+
     /// Least distance from the segment a-b to an obstacle's edge \[m\], exact up to the reach.
     pub fn segment_clearance(&self, a: [f64; 2], b: [f64; 2]) -> f64 {
         let lo = [a[0].min(b[0]), a[1].min(b[1])];
@@ -194,6 +231,17 @@ mod tests {
             for need in [0.0, 0.1, 0.5] {
                 assert_eq!(index.segment_keeps(a, b, need), scan >= need);
             }
+        }
+        // The grid's clearances are the point queries', to the bit, over a grid that reaches
+        // past the obstacles on every side.
+        let (origin, h, cols, rows) = ([-13.0, -3.5], 0.07, 380, 540);
+        let grid = index.grid_clearance(origin, h, cols, rows);
+        for (k, &g) in grid.iter().enumerate() {
+            let p = [
+                origin[0] + (k % cols) as f64 * h,
+                origin[1] + (k / cols) as f64 * h,
+            ];
+            assert_eq!(g, index.clearance(p), "point {p:?}");
         }
     }
 }

@@ -12,7 +12,7 @@ use crate::index::ObstacleIndex;
 const COST_UNIT_M: f64 = 1e-4;
 /// Moves through the clearance band (closer than the wanted clearance, outside the margin)
 /// cost this many times their length.
-const SOFT_FACTOR: f64 = 3.0;
+pub const SOFT_FACTOR: f64 = 3.0;
 /// The longest primitive, in cells along each axis.
 const MAX_STEP: i32 = 5;
 
@@ -67,11 +67,26 @@ pub struct Lattice {
     sin_cone: f64,
 }
 
-/// Costs from the start, and the tree that gives the paths.
+/// Costs from the start, and the tree that gives the paths: the state of one A* search,
+/// which [`Field::extend`] can take further.
 #[derive(Debug, Clone)]
 pub struct Field {
     dist: Vec<u32>,
     parent: Vec<u32>,
+    settled: Vec<bool>,
+    /// Keys (f, node) packed into one u64, f in the high word: the same order as the pair,
+    /// one comparison instead of two.
+    heap: BinaryHeap<Reverse<u64>>,
+    /// The heuristic per cell.
+    to_goal: Vec<u32>,
+    start: usize,
+    /// The key at which the goal was settled (`None` while the first run goes on).
+    goal_key: Option<u32>,
+    masks: bool,
+    /// The key of the last node settled.
+    last_key: u32,
+    /// The last node settled by a run that stopped there, not yet expanded.
+    pending: Option<usize>,
 }
 
 const NONE: u32 = u32::MAX;
@@ -110,13 +125,11 @@ impl Lattice {
     ) -> Self {
         let cols = (((hi[0] - lo[0]) / h).ceil() as usize).max(1) + 1;
         let rows = (((hi[1] - lo[1]) / h).ceil() as usize).max(1) + 1;
-        let mut clear = Vec::with_capacity(cols * rows);
-        for r in 0..rows {
-            for c in 0..cols {
-                let p = [lo[0] + c as f64 * h, lo[1] + r as f64 * h];
-                clear.push(index.clearance(p) as f32);
-            }
-        }
+        let clear: Vec<f32> = index
+            .grid_clearance(lo, h, cols, rows)
+            .into_iter()
+            .map(|d| d as f32)
+            .collect();
         let mut up = Vec::new();
         for dj in 1..=MAX_STEP {
             for di in -MAX_STEP..=MAX_STEP {
@@ -264,7 +277,8 @@ impl Lattice {
     /// A* from `start` over (cell, sense), both senses free at the start, towards `goal`
     /// (the straight distance is the heuristic: no move costs less than its length, so it is
     /// consistent, and every cell settled before the goal has its exact cost). The search
-    /// stops when the goal is settled; cells not settled by then have no cost.
+    /// stops when the goal is settled; cells not settled by then have no cost, until
+    /// [`Field::extend`] takes the same search further.
     pub fn search(&self, start: usize, goal: usize) -> Field {
         self.search_with(start, goal, true)
     }
@@ -273,13 +287,6 @@ impl Lattice {
     /// reference the masks are tested against).
     fn search_with(&self, start: usize, goal: usize, masks: bool) -> Field {
         let n = self.cells() * 2;
-        let mut dist = vec![NONE; n];
-        let mut parent = vec![NONE; n];
-        let mut settled = vec![false; n];
-        // Keys (f, node) packed into one u64, f in the high word: the same order as the pair,
-        // one comparison instead of two.
-        let mut heap: BinaryHeap<Reverse<u64>> = BinaryHeap::new();
-        let key = |f: u32, node: usize| Reverse((u64::from(f) << 32) | node as u64);
         let g = self.centre(goal);
         // The cone's own distance: a path that moves dy sideways inside a cone of half-angle
         // theta is at least |dy| / sin(theta) long, and at least as long as the straight line.
@@ -294,77 +301,29 @@ impl Lattice {
                 (d / COST_UNIT_M) as u32
             })
             .collect();
-        let heuristic = |cell: usize| to_goal[cell];
+        let mut field = Field {
+            dist: vec![NONE; n],
+            parent: vec![NONE; n],
+            settled: vec![false; n],
+            heap: BinaryHeap::new(),
+            to_goal,
+            start,
+            goal_key: None,
+            masks,
+            last_key: 0,
+            pending: None,
+        };
         for s in 0..2 {
-            dist[start * 2 + s] = 0;
-            heap.push(key(heuristic(start), start * 2 + s));
+            field.dist[start * 2 + s] = 0;
+            field.push(field.to_goal[start], start * 2 + s);
         }
-        let (cols, rows) = (self.cols as i32, self.rows as i32);
-        while let Some(Reverse(k)) = heap.pop() {
-            let node = (k & 0xffff_ffff) as usize;
-            if settled[node] {
-                continue;
-            }
-            settled[node] = true;
-            let d = dist[node];
-            if node / 2 == goal {
-                break;
-            }
-            let (cell, sense) = (node / 2, node % 2);
-            // A reversal: same cell, the other sense.
-            let other = cell * 2 + (1 - sense);
-            let nd = d.saturating_add(self.cusp_cost);
-            if nd < dist[other] {
-                dist[other] = nd;
-                parent[other] = node as u32;
-                heap.push(key(nd.saturating_add(heuristic(cell)), other));
-            }
-            let (c, r) = ((cell % self.cols) as i32, (cell / self.cols) as i32);
-            let flip = if sense == Sense::Up as usize { 1 } else { -1 };
-            // A move to `to_cell` in this sense at `step`: keep it if it is shorter.
-            let mut relax = |to_cell: usize, step: u32| {
-                let to = to_cell * 2 + sense;
-                let nd = d.saturating_add(step);
-                if nd < dist[to] {
-                    dist[to] = nd;
-                    parent[to] = node as u32;
-                    heap.push(key(nd.saturating_add(heuristic(to_cell)), to));
-                }
-            };
-            if masks && !self.near(cell, start) {
-                // Away from the start the precomputed masks say which moves are free.
-                let (free, soft) = self.move_mask(node);
-                for (i, m) in self.up.iter().enumerate() {
-                    if free & (1 << i) != 0 {
-                        let to_cell = ((r + flip * m.dj) * cols + c + m.di) as usize;
-                        relax(to_cell, m.step_cost(soft & (1 << i) != 0));
-                    }
-                }
-                continue;
-            }
-            'moves: for m in &self.up {
-                let (tc, tr) = (c + m.di, r + flip * m.dj);
-                if tc < 0 || tr < 0 || tc >= cols || tr >= rows {
-                    continue;
-                }
-                let mut soft = false;
-                for &(oc, or) in &m.cells {
-                    let k = ((r + flip * or) * cols + (c + oc)) as usize;
-                    match self.flags[k] {
-                        BLOCKED if self.blocked(k, start) => continue 'moves,
-                        SOFT => soft = true,
-                        _ => {}
-                    }
-                }
-                relax((tr * cols + tc) as usize, m.step_cost(soft));
-            }
-        }
-        for (d, s) in dist.iter_mut().zip(&settled) {
-            if !s {
-                *d = NONE;
-            }
-        }
-        Field { dist, parent }
+        field.run(
+            self,
+            |f| f.settled[goal * 2] || f.settled[goal * 2 + 1],
+            None,
+        );
+        field.goal_key = Some(field.last_key);
+        field
     }
 
     /// Whether `to` can be reached from `from` at all, moving between free cells in any of the
@@ -405,17 +364,141 @@ impl Lattice {
 }
 
 impl Field {
-    /// The cost [m-equivalent] to reach `cell` in its better sense, if reachable.
+    /// Settled cost of `node`, if settled.
+    fn settled_dist(&self, node: usize) -> u32 {
+        if self.settled[node] {
+            self.dist[node]
+        } else {
+            NONE
+        }
+    }
+
+    /// The cost [m-equivalent] to reach `cell` in its better sense, if settled.
     pub fn cost_m(&self, cell: usize) -> Option<f64> {
-        let d = self.dist[cell * 2].min(self.dist[cell * 2 + 1]);
+        let d = self
+            .settled_dist(cell * 2)
+            .min(self.settled_dist(cell * 2 + 1));
         (d != NONE).then(|| f64::from(d) * COST_UNIT_M)
     }
 
-    /// The path from the start to `cell` in its better sense: (cell, sense) per node.
+    /// Goes on with the search after the goal until `cell` has a settled sense, or the keys
+    /// pass the goal's by `slack_m`: a cell near the goal that a later question needs (the
+    /// approach's staging point) gets its exact cost from the same search. Whether it has.
+    pub fn extend(&mut self, lattice: &Lattice, cell: usize, slack_m: f64) -> bool {
+        let limit = self
+            .goal_key
+            .map(|k| k.saturating_add((slack_m.max(0.0) / COST_UNIT_M) as u32));
+        self.run(
+            lattice,
+            |f| f.settled[cell * 2] || f.settled[cell * 2 + 1],
+            limit,
+        );
+        self.cost_m(cell).is_some()
+    }
+
+    fn push(&mut self, f: u32, node: usize) {
+        self.heap.push(Reverse((u64::from(f) << 32) | node as u64));
+    }
+
+    /// Pops and expands until `done` (checked after each node is settled, before it is
+    /// expanded; that node is expanded by a later run) or a key beyond `limit`, which stays
+    /// on the heap.
+    fn run(&mut self, lat: &Lattice, done: impl Fn(&Field) -> bool, limit: Option<u32>) {
+        if done(self) {
+            return;
+        }
+        // A node settled by an earlier run's last step was not expanded then.
+        if let Some(k) = self.pending.take() {
+            self.expand(lat, k);
+        }
+        while let Some(&Reverse(k)) = self.heap.peek() {
+            if limit.is_some_and(|l| (k >> 32) as u32 > l) {
+                return;
+            }
+            self.heap.pop();
+            let node = (k & 0xffff_ffff) as usize;
+            if self.settled[node] {
+                continue;
+            }
+            self.settled[node] = true;
+            self.last_key = (k >> 32) as u32;
+            if done(self) {
+                self.pending = Some(node);
+                return;
+            }
+            self.expand(lat, node);
+        }
+    }
+
+    /// Relaxes the moves out of the settled `node`.
+    fn expand(&mut self, lat: &Lattice, node: usize) {
+        let d = self.dist[node];
+        let (cell, sense) = (node / 2, node % 2);
+        // A reversal: same cell, the other sense.
+        let other = cell * 2 + (1 - sense);
+        let nd = d.saturating_add(lat.cusp_cost);
+        if nd < self.dist[other] {
+            self.dist[other] = nd;
+            self.parent[other] = node as u32;
+            self.push(nd.saturating_add(self.to_goal[cell]), other);
+        }
+        let (c, r) = ((cell % lat.cols) as i32, (cell / lat.cols) as i32);
+        let (cols, rows) = (lat.cols as i32, lat.rows as i32);
+        let flip = if sense == Sense::Up as usize { 1 } else { -1 };
+        if self.masks && !lat.near(cell, self.start) {
+            // Away from the start the precomputed masks say which moves are free.
+            let (free, soft) = lat.move_mask(node);
+            for (i, m) in lat.up.iter().enumerate() {
+                if free & (1 << i) != 0 {
+                    let to_cell = ((r + flip * m.dj) * cols + c + m.di) as usize;
+                    self.relax(
+                        node,
+                        d,
+                        to_cell * 2 + sense,
+                        m.step_cost(soft & (1 << i) != 0),
+                    );
+                }
+            }
+            return;
+        }
+        'moves: for m in &lat.up {
+            let (tc, tr) = (c + m.di, r + flip * m.dj);
+            if tc < 0 || tr < 0 || tc >= cols || tr >= rows {
+                continue;
+            }
+            let mut soft = false;
+            for &(oc, or) in &m.cells {
+                let k = ((r + flip * or) * cols + (c + oc)) as usize;
+                match lat.flags[k] {
+                    BLOCKED if lat.blocked(k, self.start) => continue 'moves,
+                    SOFT => soft = true,
+                    _ => {}
+                }
+            }
+            let to_cell = (tr * cols + tc) as usize;
+            self.relax(node, d, to_cell * 2 + sense, m.step_cost(soft));
+        }
+    }
+
+    /// A move from `node` (at cost `d`) to `to` at `step`: kept if it is shorter.
+    fn relax(&mut self, node: usize, d: u32, to: usize, step: u32) {
+        let nd = d.saturating_add(step);
+        if nd < self.dist[to] {
+            self.dist[to] = nd;
+            self.parent[to] = node as u32;
+            self.push(nd.saturating_add(self.to_goal[to / 2]), to);
+        }
+    }
+
+    /// The path from the start to `cell` in its better settled sense: (cell, sense) per node.
     pub fn path(&self, cell: usize) -> Option<Vec<(usize, Sense)>> {
         let (a, b) = (cell * 2, cell * 2 + 1);
-        let mut node = if self.dist[a] <= self.dist[b] { a } else { b };
-        if self.dist[node] == NONE {
+        let mut node = if self.settled_dist(a) <= self.settled_dist(b) {
+            a
+        } else {
+            b
+        };
+        if self.settled_dist(node) == NONE {
             return None;
         }
         let mut out = Vec::new();
@@ -486,8 +569,46 @@ mod tests {
             let slow = lattice.search_with(a, b, false);
             assert_eq!(fast.dist, slow.dist);
             assert_eq!(fast.parent, slow.parent);
+            assert_eq!(fast.settled, slow.settled);
             compared += 1;
         }
         assert!(compared >= 8);
+    }
+
+    /// A search taken on past its goal to a cell near it gives that cell the cost a search of
+    /// its own to it finds, and the goal keeps its cost.
+    #[test]
+    fn a_search_extended_past_its_goal_gives_a_nearby_cell_its_own_search_cost() {
+        let obstacles = vec![
+            Obstacle {
+                centre: [0.3, 2.0],
+                radius_m: 0.4,
+            },
+            Obstacle {
+                centre: [-0.8, 3.5],
+                radius_m: 0.3,
+            },
+        ];
+        let index = ObstacleIndex::new(&obstacles, 0.5);
+        let lattice = Lattice::new(&index, [-3.0, -1.0], [3.0, 7.0], 0.05, 0.5, 0.02, 0.1, 0.5);
+        let cell = |p: [f64; 2]| lattice.cell_of(p).unwrap_or_else(|| panic!("{p:?}"));
+        let (start, goal) = (cell([0.0, 0.0]), cell([0.4, 4.0]));
+        let mut extended = 0;
+        for near in [[0.4, 3.6], [0.4, 4.4], [0.1, 4.0], [0.9, 4.3]] {
+            let near = cell(near);
+            let mut field = lattice.search(start, goal);
+            let goal_cost = field.cost_m(goal);
+            assert!(goal_cost.is_some());
+            if field.extend(&lattice, near, 2.1) {
+                extended += 1;
+                let own = lattice.search(start, near);
+                assert_eq!(field.cost_m(near), own.cost_m(near), "cell {near}");
+            }
+            assert_eq!(field.cost_m(goal), goal_cost);
+        }
+        assert!(extended >= 3, "{extended}");
+        // A slack of nothing takes it no further than the goal's own key.
+        let mut field = lattice.search(start, goal);
+        assert!(!field.extend(&lattice, cell([0.4, 4.4]), 0.0));
     }
 }

@@ -408,7 +408,7 @@ fn candidate(
     let (Some(dep_cell), Some(goal_cell)) = (lattice.cell_of(dep), lattice.cell_of(goal)) else {
         return Err(Unreachable::Enclosed);
     };
-    let field = lattice.search(dep_cell, goal_cell);
+    let mut field = lattice.search(dep_cell, goal_cell);
     // The goal's cell, or a reachable neighbour when the grid cell sits in the margin.
     let Some(goal_node) = reachable_near(lattice, &field, goal) else {
         return Err(if lattice.connected(dep_cell, goal_cell) {
@@ -452,7 +452,7 @@ fn candidate(
             k += 5;
         }
     }
-    let legs = approach(g, lattice, dep_cell, dep, goal)
+    let legs = approach(g, lattice, &mut field, dep_cell, dep, goal)
         .or_else(|| legs_to(g, lattice, &field, goal_node))
         .ok_or(Unreachable::NoGripPath)?;
     let arrival = t_dep + legs_duration(g, &legs);
@@ -465,6 +465,9 @@ fn candidate(
     })
 }
 
+/// No lattice move costs more than this many times its length (the clearance band's factor).
+const SOFT_FACTOR_BOUND: f64 = lattice::SOFT_FACTOR;
+
 /// Length of the straight, vertical last leg into a goal the legs drive to \[m\]: the drone's
 /// sideways error settles along it (a goal beside the drone cannot be driven to directly).
 const APPROACH_M: f64 = 0.4;
@@ -472,9 +475,14 @@ const APPROACH_M: f64 = 0.4;
 /// Legs to the goal that end with a straight vertical leg of [`APPROACH_M`] into it, from
 /// below (forwards) or from above (backwards), the side the drone is on first; `None` if
 /// neither staging point is reachable or its last leg would not keep the clearance.
+/// `to_goal` is the search from `dep_cell` to the goal: it goes on a little past the goal to
+/// the staging point (which is near it), whose cost and path are then exact, instead of a
+/// search of its own (A* settles in order of cost plus the heuristic, which is the same for
+/// both senses of a cell, so a settled sense costs no more than the other).
 fn approach(
     g: &Geometry<'_>,
     lattice: &Lattice,
+    to_goal: &mut lattice::Field,
     dep_cell: usize,
     dep: [f64; 2],
     goal: [f64; 2],
@@ -495,8 +503,17 @@ fn approach(
         {
             continue;
         }
-        let field = lattice.search(dep_cell, stage);
-        let Some(mut legs) = legs_to(g, lattice, &field, stage) else {
+        // The staging point costs at most the goal's, a clearance-band leg of APPROACH_M and
+        // a reversal more, and its heuristic at most APPROACH_M more.
+        let slack = (SOFT_FACTOR_BOUND + 1.0) * APPROACH_M + g.planner.cusp_cost_m;
+        let own;
+        let field = if to_goal.extend(lattice, stage, slack) {
+            &*to_goal
+        } else {
+            own = lattice.search(dep_cell, stage);
+            &own
+        };
+        let Some(mut legs) = legs_to(g, lattice, field, stage) else {
             continue;
         };
         let sense = if side < 0.0 { Sense::Up } else { Sense::Down };
