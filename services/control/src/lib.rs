@@ -271,8 +271,9 @@ impl Controller {
         let mut nom = if pressing {
             hold
         } else {
-            // A planned reference asks for its speed at the drone's own pitch.
-            let planned = self.reference.is_some();
+            // A planner's reference asks for its speed at the drone's own pitch; the paper's
+            // target alone keeps (10)-(11) as printed.
+            let planned = self.reference.as_ref().is_some_and(Reference::is_planned);
             nominal::track_facing(&p.gains, x, &target, self.reverse, planned, toward)
         };
         if p.filter.mode == FilterMode::Joint {
@@ -414,6 +415,35 @@ mod tests {
             beta_dot: -0.07,
             gamma_dot: 0.0,
         }
+    }
+
+    /// Without the planner the controller keeps the paper's law: the pilot's forward-only
+    /// reference over the target gives the commands of no reference at all, while a planner's
+    /// reference over the same target (speed at the drone's own pitch) does not.
+    #[test]
+    fn the_paper_target_alone_keeps_the_printed_speed_law() {
+        let p = ControllerParams::paper_corrected();
+        let goal = 19.0;
+        let mut bare = Controller::new(p.clone()).unwrap();
+        let mut paper = Controller::new(p.clone()).unwrap();
+        paper.set_reference(Some(Reference::follow(p.trajectory, goal).forward_only()));
+        let mut planned = Controller::new(p.clone()).unwrap();
+        planned.set_reference(Some(Reference::follow(p.trajectory, goal)));
+        let mut x = hang_state();
+        let mut differs = false;
+        for k in 0..200 {
+            // Past the press, pitched well above gamma_d (15 deg), moving.
+            let t = 2.0 + f64::from(k) * 1e-3;
+            x.gamma = 0.8 + 0.1 * (t * 3.0).sin();
+            let (a, b, c) = (bare.step(t, &x), paper.step(t, &x), planned.step(t, &x));
+            assert_eq!(
+                (a.thrust_n, a.torque_nm),
+                (b.thrust_n, b.torque_nm),
+                "t {t}"
+            );
+            differs |= (c.thrust_n - a.thrust_n).abs() > 1e-6;
+        }
+        assert!(differs, "the own-pitch law changed nothing");
     }
 
     #[test]

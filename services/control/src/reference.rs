@@ -258,6 +258,12 @@ impl Reference {
         self
     }
 
+    /// Whether this is a planner's reference, not the paper's target alone
+    /// ([`Reference::forward_only`], what the controller follows without a planner).
+    pub fn is_planned(&self) -> bool {
+        !self.forward_only
+    }
+
     /// The target as it is: one `Follow`.
     pub fn follow(trajectory: Trajectory, goal_time_s: f64) -> Self {
         Reference::new(vec![Piece::Follow { t0: 0.0 }], trajectory, goal_time_s)
