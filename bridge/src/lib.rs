@@ -187,6 +187,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<BridgeReport, BridgeErro
         period_ns: POLL_NS,
         poll_ns: POLL_NS,
         spin_ns: rt.spin_ns,
+        spin_late_ns: rt.spin_late_ns,
         idle_ns: 0,
     };
     let mut inputs = BridgeInputs::default();

@@ -295,8 +295,9 @@ pub struct BridgeNode {
     state_published_ns: u64,
     /// The publish time of the controller command the last slot sent (0: none).
     sent_publish_ns: u64,
-    /// The command rate's budget: time earned for sending, at most two slots \[ns\].
-    credit_ns: u64,
+    /// The command rate's budget: time earned for sending, at most one and a half slots; a
+    /// new command may take it half a slot below zero \[ns\].
+    credit_ns: i64,
     credit_at_ns: u64,
     /// The autopilot time of the newest state pair \[ms\] and when it came \[ns\].
     last_boot: Option<(u64, u64)>,
@@ -699,15 +700,25 @@ impl BridgeNode {
     /// the serial budget was checked for, plus one).
     fn link_jobs(&mut self, now: u64, due: &mut Due, out: &mut BridgeOutputs) {
         let period = self.command_period_ns;
-        self.credit_ns = (self.credit_ns + now.saturating_sub(self.credit_at_ns)).min(2 * period);
+        let p = i64::try_from(period).unwrap_or(i64::MAX);
+        let elapsed = i64::try_from(now.saturating_sub(self.credit_at_ns)).unwrap_or(i64::MAX);
+        self.credit_ns = self.credit_ns.saturating_add(elapsed).min(p + p / 2);
         self.credit_at_ns = now;
         let new_command = self
             .newest_cmd
             .is_some_and(|c| c.publish_ns != self.sent_publish_ns);
-        if (now >= due.command || new_command) && self.credit_ns >= period {
+        // Every frame costs a period of credit, which comes back at one period per period:
+        // over time no more than command_rate_hz; at most one and a half periods are saved
+        // up, so a burst is two frames. A new command may borrow half a period:
+        // the controller answers each state, so its commands come at the link's own rate,
+        // early or late by the jitter of the states, and with no borrowing a command a few
+        // microseconds early would wait for the credit (at a mean rate exactly the limit's,
+        // that wait is the rule, not the exception: it held commands back 250 us at p50).
+        let needed = if new_command { p / 2 } else { p };
+        if (now >= due.command || new_command) && self.credit_ns >= needed {
             out.command = self.command_slot(now);
             self.sent_publish_ns = self.newest_cmd.map_or(0, |c| c.publish_ns);
-            self.credit_ns -= period;
+            self.credit_ns -= p;
             // After a new command the next one is due about a period later: a repeat slot
             // at exactly a period would race it and spend its budget, so it waits two. A
             // repeat or a hold is followed by the next slot a period later.

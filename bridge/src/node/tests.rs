@@ -643,11 +643,13 @@ fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_tw
     for w in sent.windows(2).skip(2) {
         assert_eq!(w[1] - w[0], MS);
     }
-    // At the rate, each command leaves in the update it arrives in.
+    // At the rate, each command leaves in the update it arrives in, also when the states'
+    // jitter brings one in a few hundred microseconds early after a late one.
     let mut m = node();
     link_up(&mut m);
     for k in 1..=100u64 {
-        let now = T0 + k * MS + (k % 3) * 20 * US;
+        let jitter = [0, 20, 40, 300, 0, 150, 2][(k % 7) as usize];
+        let now = T0 + k * MS + jitter * US;
         let c = step(&mut m, now, &[command(now, 1)], &[]).command;
         assert!(c.is_some_and(|c| !c.hold), "the command of {k} ms waited");
     }

@@ -306,5 +306,6 @@ fn realtime(r: &Section<'_>) -> Result<RealtimeParams, ConfigError> {
         mlockall: r.bool("mlockall")?,
         state_triggered: r.str("trigger")? == "state",
         spin_ns: ns("spin_us", 1e3)?,
+        spin_late_ns: ns("spin_late_us", 1e3)?,
     })
 }

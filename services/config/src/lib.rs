@@ -66,6 +66,9 @@ pub struct RealtimeParams {
     /// Poll without sleeping from this long before an expected input until this long after
     /// it \[ns\] (0: never).
     pub spin_ns: u64,
+    /// When the expected input is late, go on polling without sleeping until this long after
+    /// it was expected \[ns\] (at least `spin_ns`; with `spin_ns` 0, never).
+    pub spin_late_ns: u64,
 }
 
 /// Why a config was refused.

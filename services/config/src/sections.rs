@@ -240,6 +240,10 @@ pub const REALTIME: SectionSpec = table("realtime", false, "The processes' watch
     k("spin_us", F, "us", D::Float(100.0), R::NonNegative,
       "Poll without sleeping from this long before an expected input (the controller's next \
        state, the plant's command) until this long after it; 0: sleep between polls."),
+    k("spin_late_us", F, "us", D::Float(400.0), R::NonNegative,
+      "When the expected input is late, go on polling without sleeping until this long after \
+       it was expected (at least spin_us; with spin_us 0, never): the CPU of a late input, \
+       spent only while it is late, instead of a poll and a sleep that ends late."),
 ]);
 
 const P: PlannerParams = PlannerParams::DEFAULT;

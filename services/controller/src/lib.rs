@@ -164,6 +164,7 @@ pub fn run_with_faults(
             0
         },
         spin_ns: rt.spin_ns,
+        spin_late_ns: rt.spin_late_ns,
         idle_ns: 10_000,
     };
     let loop_faults = LoopFaults {

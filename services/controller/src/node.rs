@@ -4,7 +4,7 @@ use gecko_config::{RealtimeParams, Scenario};
 use gecko_control::{Command, ControllerParams, FilterStatus, WallState};
 use gecko_msgs::{command_flags, node_kind, run_state, CommandSample, HealthSample, StateSample};
 use gecko_planner::pilot::{Pilot, PlanWait};
-use gecko_runtime::executor::{Clocking, Inbox, Node, Step, Tick};
+use gecko_runtime::executor::{Cadence, Clocking, Inbox, Node, Step, Tick};
 use gecko_runtime::ratelimit::RateLimit;
 use gecko_runtime::Received;
 
@@ -94,6 +94,8 @@ pub struct ControllerNode {
     limits: StateLimits,
     c: Counters,
     latest: Option<Latest>,
+    /// When the next state is due (state-triggered: the spin window's centre).
+    cadence: Cadence<16>,
     last_answered: Option<u64>,
     seq: u64,
     stale: bool,
@@ -115,6 +117,7 @@ impl ControllerNode {
         };
         let params = scenario.controller.clone();
         let goal_time_s = scenario.goal_time_s();
+        let period_ns = (params.dt_s * 1e9).round() as u64;
         Ok(ControllerNode {
             pilot: Pilot::new(params.clone(), goal_time_s, wait)?,
             params,
@@ -131,6 +134,7 @@ impl ControllerNode {
             },
             c: Counters::default(),
             latest: None,
+            cadence: Cadence::new(period_ns),
             last_answered: None,
             seq: 0,
             stale: false,
@@ -165,6 +169,7 @@ impl ControllerNode {
                         origin: r.origin,
                         received_ns: r.received_ns,
                     });
+                    self.cadence.arrived(r.received_ns);
                 }
                 Err(why) => {
                     self.c.rejected += 1;
@@ -320,12 +325,11 @@ impl Node for ControllerNode {
         !inputs.is_empty()
     }
 
-    /// The next state is expected a period after the newest one arrived.
+    /// The next state is expected on the plant's schedule: a period after the newest on-time
+    /// arrival ([`Cadence`]).
     fn expected_ns(&self, _inputs: &ControllerInputs) -> Option<u64> {
         match self.clocking {
-            Clocking::Triggered => self
-                .latest
-                .map(|l| l.received_ns + (self.params.dt_s * 1e9) as u64),
+            Clocking::Triggered => self.cadence.expected_ns(),
             Clocking::RealTime | Clocking::Lockstep => None,
         }
     }

@@ -529,6 +529,7 @@ pub fn run_with(
         period_ns,
         poll_ns: POLL_NS,
         spin_ns: rt.spin_ns,
+        spin_late_ns: rt.spin_late_ns,
         idle_ns: 10_000,
     };
     let mut inputs = LoopbackInputs::default();

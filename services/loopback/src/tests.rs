@@ -24,6 +24,7 @@ fn params(duration_s: f64) -> LoopbackParams {
             mlockall: false,
             state_triggered: true,
             spin_ns: 100_000,
+            spin_late_ns: 400_000,
         },
     }
 }

@@ -58,6 +58,10 @@ pub struct Schedule {
     /// Real time: read the inputs without sleeping from this long before the node's expected
     /// input until this long after it \[ns\] (0: never spin).
     pub spin_ns: u64,
+    /// Real time: when the expected input is late, go on spinning until this long after the
+    /// time it was expected \[ns\] (at least `spin_ns`): a late input costs CPU only while it
+    /// is late, and is not left to the next poll and a sleep that ends late.
+    pub spin_late_ns: u64,
     /// Lockstep: sleep this long when the node waits \[ns\].
     pub idle_ns: u64,
 }
@@ -326,9 +330,13 @@ fn pause(
         wake = wake.min(now.saturating_add(s.poll_ns));
     }
     if let Some(e) = expected.filter(|_| s.spin_ns > 0) {
-        let (from, to) = (e.saturating_sub(s.spin_ns), e.saturating_add(s.spin_ns));
+        let late = s.spin_ns.max(s.spin_late_ns);
+        let (from, to) = (e.saturating_sub(s.spin_ns), e.saturating_add(late));
         if (from..to).contains(&now) {
-            std::hint::spin_loop();
+            // Give the CPU to a peer that is runnable on it (the process whose input this
+            // waits for, on a machine with fewer cores than spinning processes); the
+            // scheduler returns at once when none is.
+            std::thread::yield_now();
             return Pause::Spin;
         }
         if from > now {
@@ -339,6 +347,61 @@ fn pause(
         Pause::Woken
     } else {
         Pause::Slept { woke_at: wake }
+    }
+}
+
+/// When a periodic input is next due, for [`Node::expected_ns`]: each of the last `N`
+/// arrivals projected forward by whole periods, the earliest projection wins. The sender runs
+/// on absolute deadlines, so its on-time arrivals set the schedule and a late one does not
+/// shift it (the next input after a late one comes on time, and an expectation of "a period
+/// after the last arrival" would open the spin window after it had come).
+#[derive(Debug, Clone)]
+pub struct Cadence<const N: usize> {
+    period_ns: u64,
+    arrivals: [u64; N],
+    len: usize,
+    next: usize,
+}
+
+impl<const N: usize> Cadence<N> {
+    /// No arrival yet, inputs every `period_ns`.
+    pub fn new(period_ns: u64) -> Self {
+        Cadence {
+            period_ns: period_ns.max(1),
+            arrivals: [0; N],
+            len: 0,
+            next: 0,
+        }
+    }
+
+    /// An input arrived at `at_ns`.
+    pub fn arrived(&mut self, at_ns: u64) {
+        if N == 0 {
+            return;
+        }
+        self.arrivals[self.next] = at_ns;
+        self.next = (self.next + 1) % N;
+        self.len = (self.len + 1).min(N);
+    }
+
+    /// When the next input is due, after the newest arrival (`None` before the first).
+    pub fn expected_ns(&self) -> Option<u64> {
+        if self.len == 0 {
+            return None;
+        }
+        let p = self.period_ns;
+        let newest = self.arrivals[(self.next + N - 1) % N];
+        let start = (self.next + N - self.len) % N;
+        (0..self.len)
+            .map(|i| self.arrivals[(start + i) % N])
+            .filter(|&a| a <= newest)
+            .map(|a| {
+                // Whole periods from a to the newest arrival (rounded: the newest may be late
+                // or early by less than half a period), then one more.
+                let k = (newest - a + p / 2) / p + 1;
+                a.saturating_add(k * p)
+            })
+            .min()
     }
 }
 
@@ -529,6 +592,7 @@ mod tests {
             period_ns: 1,
             poll_ns: 0,
             spin_ns: 0,
+            spin_late_ns: 0,
             idle_ns: 0,
         };
         let Ok(ended) = run(
@@ -559,6 +623,7 @@ mod tests {
             period_ns: 1_000_000,
             poll_ns: 0,
             spin_ns: 0,
+            spin_late_ns: 0,
             idle_ns: 0,
         };
         let ended = run(
@@ -642,6 +707,7 @@ mod tests {
             period_ns: 1000,
             poll_ns: 0,
             spin_ns: 0,
+            spin_late_ns: 0,
             idle_ns: 0,
         };
         let Ok(ended) = run(
@@ -664,6 +730,31 @@ mod tests {
         }
     }
 
+    /// After a late input the next is expected on the sender's schedule, not a period after
+    /// the late one; on time throughout, a period after the newest; a lost input (a gap of
+    /// two periods) keeps the schedule.
+    #[test]
+    fn the_cadence_keeps_the_senders_schedule_through_late_and_lost_inputs() {
+        const P: u64 = 1_000_000;
+        let mut c = Cadence::<8>::new(P);
+        assert_eq!(c.expected_ns(), None);
+        for k in 0..5 {
+            c.arrived(10 * P + k * P + 3_000);
+        }
+        assert_eq!(c.expected_ns(), Some(15 * P + 3_000));
+        // The sixth comes 180 us late: the seventh is still due on time.
+        c.arrived(15 * P + 183_000);
+        assert_eq!(c.expected_ns(), Some(16 * P + 3_000));
+        // The seventh is lost; the eighth comes on time.
+        c.arrived(17 * P + 3_000);
+        assert_eq!(c.expected_ns(), Some(18 * P + 3_000));
+        // Once every on-time arrival has left the window, the late ones set it.
+        for k in 0..8 {
+            c.arrived(18 * P + k * P + 150_000);
+        }
+        assert_eq!(c.expected_ns(), Some(26 * P + 150_000));
+    }
+
     #[test]
     fn the_loop_spins_only_inside_the_window_around_the_expected_input() {
         let s = Schedule {
@@ -671,6 +762,7 @@ mod tests {
             period_ns: 1_000_000,
             poll_ns: 50_000,
             spin_ns: 100,
+            spin_late_ns: 0,
             idle_ns: 0,
         };
         // The wait is the ports': here it records until when it was asked to wait.
@@ -695,7 +787,18 @@ mod tests {
             pause(1_000, 90_000, None, &s),
             Pause::Slept { woke_at: 51_000 }
         );
-        let no_spin = Schedule { spin_ns: 0, ..s };
+        // A late input: spinning goes on to spin_late_ns after the expected time.
+        let late = Schedule {
+            spin_late_ns: 400,
+            ..s
+        };
+        assert_eq!(pause(1_000, 10_000, Some(700), &late), Pause::Spin);
+        assert_eq!(
+            pause(1_000, 10_000, Some(500), &late),
+            Pause::Slept { woke_at: 10_000 }
+        );
+        assert_eq!(pause(1_000, 10_000, Some(1_099), &late), Pause::Spin);
+        let no_spin = Schedule { spin_ns: 0, ..late };
         assert_eq!(
             pause(1_000, 10_000, Some(1_050), &no_spin),
             Pause::Slept { woke_at: 10_000 }

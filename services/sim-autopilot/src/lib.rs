@@ -202,7 +202,11 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
         clocking: Clocking::RealTime,
         period_ns: settings.period_ns,
         poll_ns: POLL_NS,
-        spin_ns: scenario.realtime.spin_ns,
+        // Its only inputs are datagrams, which wake it from ppoll() as soon as they come
+        // (`Ports::wait_until`): spinning would only take a core from the bridge and the
+        // controller, which share the machine with it in HIL (a real autopilot has its own).
+        spin_ns: 0,
+        spin_late_ns: 0,
         idle_ns: 0,
     };
     let mut inputs = AutopilotInputs::default();
