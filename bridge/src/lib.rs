@@ -11,8 +11,9 @@
 //! `gecko-sim-autopilot`, the far end of the link in HIL); this crate is the process.
 //!
 //! The bridge is event-driven, not periodic: the executor's state-triggered loop reads the
-//! ports every 50 us ([`POLL_NS`]), and without sleeping for `[realtime] spin_us` after a
-//! state went out until its command came; an update runs as soon as anything arrived
+//! ports every 50 us ([`POLL_NS`]) (a datagram wakes it sooner: it waits in ppoll() on the
+//! link), and without sleeping for `[realtime] spin_late_us` after a state went out until
+//! its command came; an update runs as soon as anything arrived
 //! (frames, commands), or 50 us after the last. A new command is sent at once (within the
 //! command rate), and the node keeps its own clocks (the command slot without a new
 //! command, the heartbeat, TIMESYNC, health). The

@@ -4,8 +4,8 @@
 //! Inputs: `<prefix>/command` (newest sample). Outputs: `<prefix>/state` after every step,
 //! `<prefix>/truth` for every step, `<prefix>/health` at 10 Hz. Real time: one step per
 //! period on absolute deadlines with the newest command; after a step the command port is
-//! read without sleeping for `[realtime] spin_us` or until the command that answers the
-//! step's state has come, then every 50 us, so that the arrival of a command is measured. Lockstep: it steps only once
+//! read without sleeping for `[realtime] spin_us` (`spin_late_us` while the command is late)
+//! or until the command that answers the step's state has come, then every 50 us, so that the arrival of a command is measured. Lockstep: it steps only once
 //! the command that answers its last state has arrived (deterministic).
 //!
 //! The decisions are [`LoopbackNode`]'s `update`, with time injected:

@@ -20,11 +20,12 @@
 //!   state it answers, the command for its last state), so a run is deterministic.
 //!
 //! How a real-time loop waits: it sleeps until the next deadline, waking every `poll_ns` to
-//! read the ports; around the time the node expects its next input ([`Node::expected_ns`]),
-//! from `spin_ns` before it until `spin_ns` after it, it reads them without sleeping. A sleep
-//! on this kind of machine ends tens of microseconds late, a read of an iceoryx2 port takes
-//! a fraction of one: the spin buys the latency with the CPU of that window, and only while
-//! an input is awaited.
+//! read the ports; around the time the node expects its next input ([`Node::expected_ns`],
+//! for a periodic input a [`Cadence`]), from `spin_ns` before it until `spin_ns` after it, or
+//! `spin_late_ns` after it while it has not come, it reads them without sleeping, yielding
+//! the CPU between reads to a peer that is runnable on it. A sleep on this kind of machine
+//! ends tens of microseconds late, a read of an iceoryx2 port takes a fraction of one: the
+//! spin buys the latency with the CPU of that window, and only while an input is awaited.
 //!
 //! Before the first update the node's [`Node::start`] outputs are written (a plant's initial
 //! state). The loop ends on SIGTERM/SIGINT ([`Ports::interrupted`]), on the node's [`Step::Last`], or
