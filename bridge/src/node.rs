@@ -712,8 +712,9 @@ impl BridgeNode {
         // up, so a burst is two frames. A new command may borrow half a period:
         // the controller answers each state, so its commands come at the link's own rate,
         // early or late by the jitter of the states, and with no borrowing a command a few
-        // microseconds early would wait for the credit (at a mean rate exactly the limit's,
-        // that wait is the rule, not the exception: it held commands back 250 us at p50).
+        // microseconds early would wait for the credit; at a mean rate exactly the limit's,
+        // a wait then carries over to every later command (each finds a period less the
+        // wait), and it held commands back 250 us at p50.
         let needed = if new_command { p / 2 } else { p };
         if (now >= due.command || new_command) && self.credit_ns >= needed {
             out.command = self.command_slot(now);
