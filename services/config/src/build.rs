@@ -190,7 +190,7 @@ pub(crate) fn scenario(merged: &Merged, file: &Path) -> Result<Scenario, ConfigE
             trajectory,
             startup_press_s,
             dt_s,
-            planner: planner(&open(&c, root, &s::PLANNER, &[])?)?,
+            planner: planner(&open(&c, root, &s::PLANNER, &[])?, wall_area_m)?,
         },
         plant: PlantParams {
             model,
@@ -276,7 +276,7 @@ fn trajectory(c: &Checker<'_>, root: &Table) -> Result<Trajectory, ConfigError> 
     })
 }
 
-fn planner(p: &Section<'_>) -> Result<PlannerParams, ConfigError> {
+fn planner(p: &Section<'_>, area_m: [f64; 4]) -> Result<PlannerParams, ConfigError> {
     Ok(PlannerParams {
         enabled: p.bool("enabled")?,
         resolution_m: p.f64("resolution_m")?,
@@ -289,6 +289,7 @@ fn planner(p: &Section<'_>) -> Result<PlannerParams, ConfigError> {
         stall_s: p.f64("stall_s")?,
         off_reference_m: p.f64("off_reference_m")?,
         adopt_after_ticks: p.int("adopt_after_ticks")?,
+        area_m,
     })
 }
 

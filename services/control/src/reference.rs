@@ -36,6 +36,9 @@ pub struct PlannerParams {
     /// Ticks from a re-plan request to its adoption (a fixed delay keeps lockstep runs
     /// deterministic; a plan that is not ready then is adopted when it is).
     pub adopt_after_ticks: u32,
+    /// The wall's working area [y_min, y_max, z_min, z_max] \[m\] (`wall.area_m`): plans stay
+    /// inside it by the filter's margin, since the controller refuses a state outside it.
+    pub area_m: [f64; 4],
 }
 
 impl PlannerParams {
@@ -52,6 +55,7 @@ impl PlannerParams {
         stall_s: 1.0,
         off_reference_m: 0.3,
         adopt_after_ticks: 20,
+        area_m: [-100.0, 100.0, -100.0, 100.0],
     };
 }
 

@@ -217,7 +217,8 @@ pub(super) fn widen_reversals(g: &Geometry<'_>, mut legs: Vec<Leg>) -> Vec<Leg> 
             .min(g.index.segment_clearance(b, c))
             .max(g.margin)
             - 1e-6;
-        if g.in_cone(a, w)
+        if g.in_area(w)
+            && g.in_cone(a, w)
             && g.in_cone(w, c)
             && g.index.segment_keeps(a, w, need)
             && g.index.segment_keeps(w, c, need)

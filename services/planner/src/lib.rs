@@ -56,6 +56,8 @@ pub enum Unreachable {
     Enclosed,
     /// Paths exist, but none whose every direction is inside the grip cone at this mu.
     NoGripPath,
+    /// The goal lies outside the wall's working area (`wall.area_m`) less the margin.
+    OutsideArea,
 }
 
 impl Unreachable {
@@ -65,6 +67,7 @@ impl Unreachable {
             Unreachable::GoalInMargin => "goal inside an obstacle's margin",
             Unreachable::Enclosed => "goal enclosed by obstacles",
             Unreachable::NoGripPath => "no grip-feasible heading at this mu",
+            Unreachable::OutsideArea => "goal outside the wall's working area",
         }
     }
 }
@@ -148,12 +151,19 @@ impl<'a> Geometry<'a> {
         }
     }
 
-    /// Whether the target can be followed at trajectory time `t`: (clear of the obstacles,
-    /// inside the cone and the speed limit).
+    /// Whether `p` is inside the wall's working area by at least the margin.
+    fn in_area(&self, p: [f64; 2]) -> bool {
+        let [y0, y1, z0, z1] = self.planner.area_m;
+        let m = self.margin;
+        (y0 + m..=y1 - m).contains(&p[0]) && (z0 + m..=z1 - m).contains(&p[1])
+    }
+
+    /// Whether the target can be followed at trajectory time `t`: (clear of the obstacles
+    /// and inside the working area, inside the cone and the speed limit).
     fn followable(&self, reference: &Reference, t: f64) -> (bool, bool) {
         let s = reference.target(t);
         let p = [s.p.x, s.p.y];
-        let clear = self.index.clearance(p) >= self.soft;
+        let clear = self.index.clearance(p) >= self.soft && self.in_area(p);
         let speed = s.v.norm();
         let drivable = speed <= SPEED_FRACTION * self.params.filter.max_speed_m_s
             && (speed < 1e-3 || s.v.x.abs() <= self.tan_cone * s.v.y.abs());
@@ -183,6 +193,9 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
         length_m: 0.0,
         path: Vec::new(),
     };
+    if !g.in_area(goal) {
+        return target_only(Some(Unreachable::OutsideArea), false);
+    }
     if g.index.clearance(goal) < g.margin {
         return target_only(Some(Unreachable::GoalInMargin), false);
     }
@@ -380,10 +393,19 @@ fn lattice_for(ctx: &Context<'_>, departures: &[(f64, [f64; 2])]) -> Lattice {
             }
         }
     }
+    // Never beyond the working area (less the margin): no path leaves it.
+    let [y0, y1, z0, z1] = g.planner.area_m;
+    let m = g.margin;
+    let (lo, hi) = (
+        [lo[0].max(y0 + m), lo[1].max(z0 + m)],
+        [hi[0].min(y1 - m), hi[1].min(z1 - m)],
+    );
     let mut h = g.planner.resolution_m;
     while ((hi[0] - lo[0]) / h) * ((hi[1] - lo[1]) / h) > MAX_CELLS as f64 {
         h *= 1.5;
     }
+    // The last row and column of cells may lie up to a cell beyond `hi`.
+    let hi = [hi[0].min(y1 - m - h), hi[1].min(z1 - m - h)];
     Lattice::new(
         &g.index,
         lo,

@@ -44,6 +44,16 @@ fn check(p: &ControllerParams, plan: &Plan, goal_time: f64) {
             let d = (q.x - o.centre[0]).hypot(q.y - o.centre[1]) - o.radius_m;
             assert!(d >= margin - 1e-9, "t {t}: {d} m from an edge at {q:?}");
         }
+        // Inside the working area, by the margin.
+        let [y0, y1, z0, z1] = p.planner.area_m;
+        assert!(
+            q.x >= y0 + margin - 1e-9
+                && q.x <= y1 - margin + 1e-9
+                && q.y >= z0 + margin - 1e-9
+                && q.y <= z1 - margin + 1e-9,
+            "t {t}: {q:?} outside the area {:?}",
+            p.planner.area_m
+        );
         let i = pieces.partition_point(|x| x.t0() <= t).max(1) - 1;
         let v = s.target.v;
         if matches!(pieces[i], Piece::Leg { .. }) && v.norm() > 1e-6 {
@@ -189,5 +199,34 @@ fn each_unreachable_reason_is_found() {
     assert_eq!(
         plan(&p, start, 15.0).unreachable,
         Some(Unreachable::NoGripPath)
+    );
+    // The goal beyond the wall's working area.
+    let mut p = params(vec![], to(&[[0.0, 0.0], [0.0, 2.0]]));
+    p.planner.area_m = [-5.0, 5.0, -1.0, 1.5];
+    assert_eq!(
+        plan(&p, start, 15.0).unreachable,
+        Some(Unreachable::OutsideArea)
+    );
+}
+
+/// A goal beside the start on a wall whose working area is a strip 1.6 m high: the plan
+/// stays inside it (the independent sampler checks every point), with the more reversals
+/// that the strip asks for than the open wall's one.
+#[test]
+fn a_plan_stays_inside_the_walls_working_area() {
+    let goal = [-2.5, 0.3];
+    let mut open = params(vec![], to(&[[0.0, 0.0], goal]));
+    open.filter.mu = 0.45;
+    let wide = plan(&open, ORIGIN, 60.0);
+    let mut strip = open.clone();
+    strip.planner.area_m = [-4.0, 1.0, -0.6, 1.0];
+    let narrow = plan(&strip, ORIGIN, 60.0);
+    assert!(narrow.reachable(), "{:?}", narrow.unreachable);
+    check(&strip, &narrow, 60.0);
+    assert!(
+        narrow.cusps > wide.cusps,
+        "strip {} reversals, open wall {}",
+        narrow.cusps,
+        wide.cusps
     );
 }
