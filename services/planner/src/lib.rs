@@ -487,9 +487,6 @@ fn candidate(
     })
 }
 
-/// No lattice move costs more than this many times its length (the clearance band's factor).
-const SOFT_FACTOR_BOUND: f64 = lattice::SOFT_FACTOR;
-
 /// Length of the straight, vertical last leg into a goal the legs drive to \[m\]: the drone's
 /// sideways error settles along it (a goal beside the drone cannot be driven to directly).
 const APPROACH_M: f64 = 0.4;
@@ -527,7 +524,8 @@ fn approach(
         }
         // The staging point costs at most the goal's, a clearance-band leg of APPROACH_M and
         // a reversal more, and its heuristic at most APPROACH_M more.
-        let slack = (SOFT_FACTOR_BOUND + 1.0) * APPROACH_M + g.planner.cusp_cost_m;
+        // (No lattice move costs more than SOFT_FACTOR times its length.)
+        let slack = (lattice::SOFT_FACTOR + 1.0) * APPROACH_M + g.planner.cusp_cost_m;
         let own;
         let field = if to_goal.extend(lattice, stage, slack) {
             &*to_goal
