@@ -104,9 +104,10 @@ impl StateRejection {
 /// against `prev` (the last accepted sample of the same publisher), a state that could
 /// follow it: seq increasing, sample time going forward no faster than its seqs allow,
 /// position and heading within what the speed and rate limits allow in that time. A sample
-/// time back at exactly 0 is a new pass through the scenario (a looping plant) and is
-/// accepted; the caller restarts the law. (A stamp far in the past is caught by the
-/// staleness watchdog.)
+/// time back to a new pass through the scenario (a looping plant) is accepted, and the caller
+/// restarts the law: back at exactly 0, or as far past 0 as the samples missed since `prev`
+/// could have taken it (a receiver descheduled at the pass's start sees its first sample
+/// only later). (A stamp far in the past is caught by the staleness watchdog.)
 pub fn check(
     s: &StateSample,
     prev: Option<&StateSample>,
@@ -147,14 +148,16 @@ pub fn check(
         return Err(StateRejection::SeqNotIncreasing);
     }
     let dt = s.sim_time_s - p.sim_time_s;
+    let stamped_s = s.stamp_ns.saturating_sub(p.stamp_ns) as f64 * 1e-9;
     if dt < 0.0 {
-        return if s.sim_time_s == 0.0 {
+        // The new pass started at 0 with one of the samples from p.seq + 1 on.
+        let missed = (s.seq - p.seq - 1) as f64 * limits.max_step_s;
+        return if s.sim_time_s >= 0.0 && s.sim_time_s <= missed.max(stamped_s) {
             Ok(())
         } else {
             Err(StateRejection::TimeWentBack)
         };
     }
-    let stamped_s = s.stamp_ns.saturating_sub(p.stamp_ns) as f64 * 1e-9;
     if dt > (s.seq - p.seq) as f64 * limits.max_step_s && dt > stamped_s + limits.max_step_s {
         return Err(StateRejection::TimeJumped);
     }

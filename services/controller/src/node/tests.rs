@@ -251,6 +251,13 @@ fn a_state_that_could_not_follow_the_last_one_is_rejected() {
     // Time: back (not to 0), or further ahead than one seq allows (5 ms).
     assert_eq!(next(-0.001, &|_| {}), Err(StateRejection::TimeWentBack));
     assert!(next(-2.0, &|_| {}).is_ok(), "back to 0: a new pass");
+    // A new pass whose first samples were missed (three seqs later, 2 ms into it); one that
+    // could not have started since the last sample seen is refused.
+    assert!(
+        next(-1.998, &|s| s.seq += 2).is_ok(),
+        "a new pass, seen late"
+    );
+    assert_eq!(next(-1.999, &|_| {}), Err(StateRejection::TimeWentBack));
     assert!(next(0.005, &|_| {}).is_ok());
     assert_eq!(next(0.0051, &|_| {}), Err(StateRejection::TimeJumped));
     assert_eq!(next(60.0, &|_| {}), Err(StateRejection::TimeJumped));
