@@ -30,7 +30,8 @@ pub mod cli;
 mod node;
 
 pub use node::{
-    validate_state, ControllerInputs, ControllerNode, ControllerOutputs, Counters, StateLimits,
+    command_sample, validate_state, ControllerInputs, ControllerNode, ControllerOutputs, Counters,
+    StateLimits,
 };
 
 use gecko_config::Scenario;

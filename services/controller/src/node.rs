@@ -296,7 +296,13 @@ impl Node for ControllerNode {
         self.c.solver_fallbacks += u64::from(cmd.status == FilterStatus::SolverFallback);
         self.seq += 1;
         let mut out = ControllerOutputs {
-            command: Some(command_sample(self.seq, &s, &cmd, lateness_ns, failsafe)),
+            command: Some(command_sample(
+                self.seq,
+                (s.seq, s.stamp_ns),
+                &cmd,
+                lateness_ns,
+                failsafe,
+            )),
             health: None,
         };
         self.last_answered = Some(s.seq);
@@ -347,9 +353,12 @@ impl Node for ControllerNode {
     }
 }
 
-fn command_sample(
+/// The command message `seq` for the controller's answer `cmd` to the state (seq, stamp)
+/// `answers`: what the controller node publishes (and `gecko sim`'s recording writes).
+/// `publish_ns` is left 0 for the ports to stamp.
+pub fn command_sample(
     seq: u64,
-    s: &StateSample,
+    answers: (u64, u64),
     cmd: &Command,
     lateness_ns: u64,
     failsafe: bool,
@@ -366,8 +375,8 @@ fn command_sample(
     }
     CommandSample {
         seq,
-        state_seq: s.seq,
-        state_stamp_ns: s.stamp_ns,
+        state_seq: answers.0,
+        state_stamp_ns: answers.1,
         publish_ns: 0,
         tick_lateness_ns: lateness_ns,
         thrust_n: cmd.thrust_n,

@@ -4,42 +4,16 @@
 use std::path::Path;
 
 use gecko_control::Command;
-use gecko_msgs::{command_flags, CommandSample, TruthSample};
+use gecko_msgs::{CommandSample, TruthSample};
 use gecko_sim::TraceRow;
 
 use crate::writer::{topics, McapWriter};
 use crate::RecordError;
 
 /// The command message of tick `k` (seq k + 1, answering state k), as the controller node
-/// builds it.
+/// builds it (no lateness, no failsafe in a simulation).
 pub fn command_sample(k: u64, stamp_ns: u64, c: &Command) -> CommandSample {
-    let mut flags = 0;
-    if c.pressing {
-        flags |= command_flags::PRESSING;
-    }
-    if c.saturated {
-        flags |= command_flags::SATURATED;
-    }
-    CommandSample {
-        seq: k + 1,
-        state_seq: k,
-        state_stamp_ns: stamp_ns,
-        publish_ns: 0,
-        tick_lateness_ns: 0,
-        thrust_n: c.thrust_n,
-        torque_nm: c.torque_nm,
-        tau_beta: c.tau_beta,
-        tau_gamma: c.tau_gamma,
-        accel: c.accel,
-        nominal: [c.nominal.0, c.nominal.1, c.nominal.2],
-        h_obst: c.h_obst,
-        h_slip: c.h_slip,
-        slack: c.slack,
-        reference_m: c.reference,
-        filter_status: c.status as u8,
-        flags,
-        _pad: [0; 6],
-    }
+    gecko_controller::command_sample(k + 1, (k, stamp_ns), c, 0, false)
 }
 
 /// Writes `path` from a simulated run's trace: per row one `/state`, one `/command` and one
