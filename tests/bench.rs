@@ -101,6 +101,26 @@ fn every_benchmark_runs_with_a_tiny_n() {
         assert_eq!(extra("reachable"), r["n"].as_f64().unwrap_or(-1.0), "{r}");
         assert!(extra("legs") >= 1.0, "{r}");
     }
+    // The stack in each of its modes, its state -> command row beside the IPC leg's.
+    let e2e = std::fs::read_to_string(out.join("e2e.json")).unwrap_or_default();
+    let e2e: serde_json::Value = serde_json::from_str(&e2e).unwrap_or_else(|e| panic!("{e}"));
+    let names: Vec<&str> = e2e["rows"]
+        .as_array()
+        .map(|rows| rows.iter().filter_map(|r| r["name"].as_str()).collect())
+        .unwrap_or_default();
+    for mode in ["clocked", "state-triggered", "state-triggered, pinned"] {
+        for row in [
+            mode.to_string(),
+            format!("{mode}: command publish -> at the plant"),
+        ] {
+            assert!(
+                names
+                    .iter()
+                    .any(|n| n.strip_suffix(" (disturbed)").unwrap_or(n) == row),
+                "e2e.json has no row {row:?}: {names:?}"
+            );
+        }
+    }
     let report = std::fs::read_to_string(out.join("report.md")).unwrap_or_default();
     assert!(report.contains("gecko bench loop"), "{report}");
     assert!(report.contains("gecko bench plan"), "{report}");

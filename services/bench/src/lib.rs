@@ -154,6 +154,33 @@ pub fn load_average() -> Option<f64> {
     text.split_whitespace().next()?.parse().ok()
 }
 
+/// The CPU time the hypervisor gave to other guests while this machine's CPUs had work (the
+/// `steal` column of /proc/stat, all CPUs together) \[s\]; 0 on bare metal.
+pub fn steal_seconds() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/stat").ok()?;
+    steal_seconds_of(&text, clock_ticks_per_second())
+}
+
+/// The steal column of the aggregate `cpu` line of a /proc/stat text \[s\].
+fn steal_seconds_of(stat: &str, ticks_per_s: f64) -> Option<f64> {
+    let line = stat.lines().find(|l| l.starts_with("cpu "))?;
+    // cpu user nice system idle iowait irq softirq steal ...
+    let steal: f64 = line.split_whitespace().nth(8)?.parse().ok()?;
+    Some(steal / ticks_per_s)
+}
+
+/// The kernel's clock ticks per second (USER_HZ), in which /proc reports CPU times.
+#[allow(unsafe_code)]
+pub fn clock_ticks_per_second() -> f64 {
+    // SAFETY: sysconf only reads a system constant.
+    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if t > 0 {
+        t as f64
+    } else {
+        100.0
+    }
+}
+
 /// Whether the machine was busy with other work while a benchmark ran: its load average
 /// when the report was begun and when it was closed, against its cores.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -380,6 +407,16 @@ pub struct Context {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn steal_is_the_eighth_column_of_the_aggregate_cpu_line() {
+        let stat = "cpu  6435670 0 528571 2889746 12202 0 8895 20607 0 0\n\
+                    cpu0 3192388 0 257884 1475877 3902 0 3175 10318 0 0\n";
+        assert_eq!(steal_seconds_of(stat, 100.0), Some(206.07));
+        assert_eq!(steal_seconds_of("cpu0 1 2 3 4 5 6 7 8\n", 100.0), None);
+        assert_eq!(steal_seconds_of("cpu  1 2 3\n", 100.0), None);
+        assert!(steal_seconds().is_some_and(|s| s >= 0.0));
+    }
 
     #[test]
     fn a_run_on_a_loaded_machine_keeps_its_rows_marks_them_and_says_why() {
