@@ -28,6 +28,15 @@ use crate::BridgeError;
 pub mod offboard;
 use offboard::{OffboardCounters, OffboardStart, Requests};
 
+/// The command budget refills this much faster than `command_rate_hz` (1/50 = 2 %). The
+/// controller's commands come at the link's own rate, so a budget of exactly that rate has
+/// no slack: each repeat slot sent in a gap of theirs (a late controller) or a clock a few
+/// ppm fast on the autopilot's side spends credit that never comes back, and from then on
+/// every command waits as long as the deficit (in HIL up to a period, for seconds). The 2 %
+/// pays a repeat back within 50 periods; the serial budget (`check_serial_budget`) keeps 10 %
+/// of the link free, of which heartbeats and TIMESYNC use far less than the other 8 %.
+pub const RATE_TOLERANCE_INV: i64 = 50;
+
 /// The most frames one update takes. The ports stop reading the link when the inbox is full
 /// (the rest waits in the socket or the tty), so this bounds the update's outputs.
 pub const FRAMES_PER_UPDATE: usize = 64;
@@ -696,26 +705,29 @@ impl BridgeNode {
     /// A new controller command is sent the moment it arrives; without one, a slot comes two
     /// command periods after a new command and one after a repeat (the newest command again,
     /// or the hold). The rate
-    /// stays within `command_rate_hz` on average, in bursts of at most two frames (what
-    /// the serial budget was checked for, plus one).
+    /// stays within `command_rate_hz` (and its tolerance, [`RATE_TOLERANCE_INV`]) on
+    /// average, in bursts of at most three frames.
     fn link_jobs(&mut self, now: u64, due: &mut Due, out: &mut BridgeOutputs) {
         let period = self.command_period_ns;
         let p = i64::try_from(period).unwrap_or(i64::MAX);
         let elapsed = i64::try_from(now.saturating_sub(self.credit_at_ns)).unwrap_or(i64::MAX);
-        self.credit_ns = self.credit_ns.saturating_add(elapsed).min(p + p / 2);
+        let refill = elapsed.saturating_add(elapsed / RATE_TOLERANCE_INV);
+        self.credit_ns = self.credit_ns.saturating_add(refill).min(2 * p + p / 2);
         self.credit_at_ns = now;
         let new_command = self
             .newest_cmd
             .is_some_and(|c| c.publish_ns != self.sent_publish_ns);
-        // Every frame costs a period of credit, which comes back at one period per period:
-        // over time no more than command_rate_hz; at most one and a half periods are saved
-        // up, so a burst is two frames. A new command may borrow half a period:
-        // the controller answers each state, so its commands come at the link's own rate,
-        // early or late by the jitter of the states, and with no borrowing a command a few
-        // microseconds early would wait for the credit; at a mean rate exactly the limit's,
-        // a wait then carries over to every later command (each finds a period less the
-        // wait), and it held commands back 250 us at p50.
-        let needed = if new_command { p / 2 } else { p };
+        // Every frame costs a period of credit, which comes back at one period per period
+        // and 1/RATE_TOLERANCE_INV more: over time no more than command_rate_hz plus that.
+        // Two and a half periods are saved up at most, and a new command may borrow half a
+        // period, so a burst is three frames. The controller answers each state, so its
+        // commands come at the link's own rate, early or late by the jitter of the states;
+        // a controller descheduled for a while answers two states at once at the end of it.
+        // The saved-up credit lets both go at once, and the borrowing lets a command a few
+        // microseconds early go. A repeat or a hold goes out only from a full budget: it
+        // fills a gap in the controller's stream, and with less it would leave the late
+        // commands that end the gap (and every one after them) waiting for the credit.
+        let needed = if new_command { p / 2 } else { 2 * p + p / 2 };
         if (now >= due.command || new_command) && self.credit_ns >= needed {
             out.command = self.command_slot(now);
             self.sent_publish_ns = self.newest_cmd.map_or(0, |c| c.publish_ns);

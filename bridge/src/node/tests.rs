@@ -621,7 +621,7 @@ fn the_frame_inbox_keeps_its_room_and_counts_what_it_drops() {
 }
 
 #[test]
-fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_two() {
+fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_three() {
     let mut n = node();
     link_up(&mut n);
     // A controller that publishes every 250 us, four times the 1 kHz command rate, for 100 ms.
@@ -633,15 +633,19 @@ fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_tw
             sent.push(now);
         }
     }
-    // Two at once (the burst), then one per millisecond: the rate, on average.
-    assert_eq!(sent[..3], [T0 + 250 * US, T0 + 500 * US, T0 + 1_250 * US]);
+    // Three at once (the burst), then one per millisecond: the rate (and its 2 %
+    // tolerance), on average.
+    assert_eq!(
+        sent[..4],
+        [T0 + 250 * US, T0 + 500 * US, T0 + 750 * US, T0 + 1_250 * US]
+    );
     assert!(
-        (100..=102).contains(&sent.len()),
+        (100..=105).contains(&sent.len()),
         "{} frames in 100 ms",
         sent.len()
     );
-    for w in sent.windows(2).skip(2) {
-        assert_eq!(w[1] - w[0], MS);
+    for w in sent.windows(2).skip(3) {
+        assert!(w[1] - w[0] >= 750 * US, "{} us apart", (w[1] - w[0]) / US);
     }
     // At the rate, each command leaves in the update it arrives in, also when the states'
     // jitter brings one in a few hundred microseconds early after a late one.
@@ -653,6 +657,67 @@ fn a_new_command_goes_out_as_it_arrives_within_the_command_rate_and_bursts_of_tw
         let c = step(&mut m, now, &[command(now, 1)], &[]).command;
         assert!(c.is_some_and(|c| !c.hold), "the command of {k} ms waited");
     }
+}
+
+/// A controller at exactly the command rate, descheduled now and then (every 97th state
+/// answered 1.6 ms late and the next right after it; the repeat slot goes out in the gap),
+/// through the executor's 50 us polls: how long each new command waited (none for one that
+/// a newer replaced before it went out), and how many were replaced.
+fn waits_at_the_rate(n: &mut BridgeNode, commands: u64) -> (Vec<u64>, usize) {
+    let mut arrivals: Vec<u64> = (1..=commands)
+        .map(|k| T0 + k * MS + [0, 20, 40, 5, 0, 30, 2][(k % 7) as usize] * US)
+        .collect();
+    for k in (97..commands).step_by(97) {
+        let i = k as usize - 1;
+        arrivals[i] = T0 + k * MS + 1_600 * US;
+        arrivals[i + 1] = arrivals[i] + 10 * US;
+    }
+    let end = T0 + (commands + 3) * MS;
+    let polls = (1..).map(|i| T0 + i * POLL).take_while(|&t| t < end);
+    let mut times: Vec<(u64, Option<u64>)> = polls.map(|t| (t, None)).collect();
+    times.extend(
+        arrivals
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| (t, Some(i as u64 + 1))),
+    );
+    times.sort_unstable();
+    let (mut waits, mut replaced, mut pending) = (Vec::new(), 0, None);
+    for (now, k) in times {
+        let arrived: Vec<_> = k.iter().map(|&k| command(now, k)).collect();
+        if k.is_some() {
+            replaced += usize::from(pending.is_some());
+            pending = Some(now);
+        }
+        if step(n, now, &arrived, &[]).command.is_some_and(|c| !c.hold) {
+            if let Some(t) = pending.take() {
+                waits.push(now - t);
+            }
+        }
+    }
+    (waits, replaced)
+}
+
+#[test]
+fn a_stream_at_the_command_rate_is_not_held_back_by_the_repeats_in_its_gaps() {
+    let mut n = node();
+    link_up(&mut n);
+    let (mut waits, replaced) = waits_at_the_rate(&mut n, 5_000);
+    assert_eq!(
+        waits.len() + replaced,
+        5_000,
+        "every command went out or was replaced"
+    );
+    waits.sort_unstable();
+    let q = |p: f64| waits[((waits.len() - 1) as f64 * p) as usize] / US;
+    // Each goes out in the update it arrives in, but for one now and then that waits a
+    // poll, and none is replaced unsent.
+    assert!(
+        q(0.99) == 0 && q(1.0) <= POLL / US && replaced == 0,
+        "replaced {replaced}; waits p99 {} max {} us",
+        q(0.99),
+        q(1.0)
+    );
 }
 
 #[test]

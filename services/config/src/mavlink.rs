@@ -242,7 +242,9 @@ pub const MAVLINK: SectionSpec = SectionSpec {
         k("autopilot_component_id", Kind::Int, "", D::Int(1), R::Ints(1, 255),
           "The autopilot's component id (1: MAV_COMP_ID_AUTOPILOT1); not 191, the bridge's own."),
         k("command_rate_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
-          "Rate of SET_ACTUATOR_CONTROL_TARGET (#139) frames; at most controller.rate_hz."),
+          "Rate of SET_ACTUATOR_CONTROL_TARGET (#139) frames; at most controller.rate_hz. \
+           The bridge's budget allows 2 % more over time (a late controller's repeat slots, a \
+           fast clock) and bursts of three frames."),
         k("state_rate_hz", Kind::Float, "Hz", D::Float(1000.0), R::Closed(2.0, 100_000.0),
           "Rate of the (sim-)autopilot's state, ATTITUDE_QUATERNION (#31) + LOCAL_POSITION_NED \
            (#32); at most controller.rate_hz."),
