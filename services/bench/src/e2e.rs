@@ -59,6 +59,15 @@ impl Role {
             Role::Plant => "plant",
         }
     }
+
+    /// The process's CPU and SCHED_FIFO priority as deployed (configs/deploy/*.toml and the
+    /// systemd units; both with mlockall).
+    fn deployed(self) -> (usize, u8) {
+        match self {
+            Role::Controller => (1, 80),
+            Role::Plant => (0, 70),
+        }
+    }
 }
 
 impl Mode {
@@ -72,16 +81,15 @@ impl Mode {
     }
 
     /// The `[realtime]` keys this mode sets over the scenario's config for one process.
-    fn realtime_toml(self, role: Role) -> &'static str {
-        match (self, role) {
-            (Mode::Clocked, _) => "trigger = \"clock\"\nspin_us = 0.0\n",
-            (Mode::StateTriggered, _) => "trigger = \"state\"\n",
-            // As in systemd/gecko-controller.service and systemd/gecko-plant.service.
-            (Mode::Pinned, Role::Controller) => {
-                "trigger = \"state\"\ncpu = 1\nsched_fifo_priority = 80\nmlockall = true\n"
-            }
-            (Mode::Pinned, Role::Plant) => {
-                "trigger = \"state\"\ncpu = 0\nsched_fifo_priority = 70\nmlockall = true\n"
+    fn realtime_toml(self, role: Role) -> String {
+        match self {
+            Mode::Clocked => "trigger = \"clock\"\nspin_us = 0.0\n".into(),
+            Mode::StateTriggered => "trigger = \"state\"\n".into(),
+            Mode::Pinned => {
+                let (cpu, priority) = role.deployed();
+                format!(
+                    "trigger = \"state\"\ncpu = {cpu}\nsched_fifo_priority = {priority}\nmlockall = true\n"
+                )
             }
         }
     }
@@ -415,5 +423,25 @@ mod tests {
         assert_eq!(cpu_seconds_of(stat, 100.0), Some(3.0));
         assert_eq!(cpu_seconds_of("1234 (x) S 1", 100.0), None);
         assert!(cpu_seconds(std::process::id()).is_some_and(|s| s >= 0.0));
+    }
+
+    #[test]
+    fn the_pinned_mode_schedules_each_process_as_its_deployment_config_does() {
+        let deploy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/deploy");
+        for role in [Role::Controller, Role::Plant] {
+            let file = deploy.join(format!("{}.toml", role.name()));
+            let s = gecko_config::Scenario::from_file(&file).unwrap_or_else(|e| panic!("{e}"));
+            let (cpu, priority) = role.deployed();
+            assert_eq!(
+                (
+                    s.realtime.cpu,
+                    s.realtime.sched_fifo_priority,
+                    s.realtime.mlockall
+                ),
+                (Some(cpu), priority, true),
+                "{}",
+                file.display()
+            );
+        }
     }
 }
