@@ -132,6 +132,25 @@ fn check_hop(s: &serde_json::Value) {
         lat["max"].as_f64().unwrap(),
     );
     assert!(p50 > 0.0 && p50 <= p99 && p99 <= max, "{lat}");
+    // The hop in two legs, from the recording: the bridge's state out -> the autopilot has
+    // the command that answers it, and the controller's publish -> the same; the second is
+    // part of the first. No plant-side keys: the sim-autopilot's are under `autopilot`.
+    let l = &s["latency"];
+    let p50_of = |k: &str| {
+        assert!(l[k]["n"].as_u64().unwrap_or(0) > 1000, "latency.{k}: {l}");
+        l[k]["p50"].as_f64().unwrap_or(-1.0)
+    };
+    let (whole, part) = (
+        p50_of("bridge_state_to_autopilot_us"),
+        p50_of("controller_publish_to_autopilot_us"),
+    );
+    assert!(0.0 < part && part <= whole, "{l}");
+    for gone in ["state_to_command_us", "command_ipc_us", "plant_hold_steps"] {
+        assert!(
+            l.get(gone).is_none(),
+            "latency.{gone} in a HIL summary: {l}"
+        );
+    }
     // Clean links: nothing corrupted, nothing refused. Signed, as shipped.
     assert_eq!(s["transport"]["signed"], true, "{s}");
     for end in ["bridge", "autopilot"] {

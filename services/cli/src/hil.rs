@@ -480,7 +480,7 @@ fn write(
         },
     });
     let extra = vec![
-        ("latency".to_string(), run::latency(&rec.rig)?),
+        ("latency".to_string(), run::hil_latency(&rec.rig)?),
         (
             "mavlink_state_to_command_us".to_string(),
             report["mavlink_state_to_command_us"].clone(),

@@ -341,46 +341,82 @@ pub fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
     })
 }
 
-/// The `latency` object of summary.json.
-pub fn latency(rec: &Recording) -> Result<serde_json::Value> {
+/// Each command's two hops to where it was applied, from its state's stamp and from its
+/// publish: a truth's receipt of the command paired with the command by seq.
+fn hops(rec: &Recording) -> Result<(Histogram<u64>, Histogram<u64>)> {
     let new_hist = || Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3);
-    let (mut s2c, mut ipc, mut late) = (new_hist()?, new_hist()?, new_hist()?);
+    let (mut from_state, mut from_publish) = (new_hist()?, new_hist()?);
     let by_seq: std::collections::HashMap<u64, &CommandSample> =
         rec.commands.iter().map(|c| (c.seq, c)).collect();
     for t in rec.truths.iter().filter(|t| t.command_received_ns > 0) {
         if let Some(c) = by_seq.get(&t.command_seq) {
-            s2c.saturating_record(
-                t.command_received_ns
-                    .saturating_sub(c.state_stamp_ns)
-                    .max(1),
-            );
-            ipc.saturating_record(t.command_received_ns.saturating_sub(c.publish_ns).max(1));
+            let at = t.command_received_ns;
+            from_state.saturating_record(at.saturating_sub(c.state_stamp_ns).max(1));
+            from_publish.saturating_record(at.saturating_sub(c.publish_ns).max(1));
         }
     }
+    Ok((from_state, from_publish))
+}
+
+/// The controller's part of the `latency` object: its ticks' lateness and its watchdogs.
+fn controller_latency(rec: &Recording) -> Result<serde_json::Map<String, serde_json::Value>> {
+    let mut late = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
     for c in &rec.commands {
         late.saturating_record(c.tick_lateness_ns.max(1));
     }
-    let last = |kind: u8| {
-        rec.health
-            .iter()
-            .rev()
-            .find(|h| h.node == kind)
-            .copied()
-            .unwrap_or_default()
-    };
-    let (ctl, plant) = (last(node_kind::CONTROLLER), last(node_kind::PLANT));
-    Ok(json!({
-        "state_to_command_us": percentiles(&s2c),
-        "command_ipc_us": percentiles(&ipc),
+    let ctl = last_health(rec, node_kind::CONTROLLER);
+    let v = json!({
         "tick_lateness_us": percentiles(&late),
         "deadline_misses": ctl.deadline_misses,
         "stale_state_events": ctl.stale_events,
-        "stale_command_events": plant.stale_events,
         "failsafe_ticks": ctl.failsafe_ticks,
-        "plant_hold_steps": plant.failsafe_ticks,
         "rejected_states": ctl.rejected,
-        "rejected_commands": plant.rejected,
-    }))
+    });
+    Ok(v.as_object().cloned().unwrap_or_default())
+}
+
+/// The newest health sample of a node kind (zeros if it sent none).
+fn last_health(rec: &Recording, kind: u8) -> HealthSample {
+    rec.health
+        .iter()
+        .rev()
+        .find(|h| h.node == kind)
+        .copied()
+        .unwrap_or_default()
+}
+
+/// The `latency` object of summary.json: the plant's receipt of each command, from its
+/// state's sample time and from its publish over iceoryx2; the controller's and the plant's
+/// watchdogs.
+pub fn latency(rec: &Recording) -> Result<serde_json::Value> {
+    let (s2c, ipc) = hops(rec)?;
+    let plant = last_health(rec, node_kind::PLANT);
+    let mut m = controller_latency(rec)?;
+    m.insert("state_to_command_us".into(), percentiles(&s2c));
+    m.insert("command_ipc_us".into(), percentiles(&ipc));
+    m.insert("stale_command_events".into(), json!(plant.stale_events));
+    m.insert("plant_hold_steps".into(), json!(plant.failsafe_ticks));
+    m.insert("rejected_commands".into(), json!(plant.rejected));
+    Ok(serde_json::Value::Object(m))
+}
+
+/// The `latency` object of a HIL run's summary.json (`rec` the rig's recording, its truths
+/// joined to the controller's commands): the sim-autopilot's receipt of each command, from
+/// the bridge's publish of the state it answers and from the controller's publish (both
+/// include the MAVLink hop back); the controller's watchdogs. The autopilot's own counts
+/// are in the summary's `autopilot` object.
+pub fn hil_latency(rec: &Recording) -> Result<serde_json::Value> {
+    let (from_state, from_publish) = hops(rec)?;
+    let mut m = controller_latency(rec)?;
+    m.insert(
+        "bridge_state_to_autopilot_us".into(),
+        percentiles(&from_state),
+    );
+    m.insert(
+        "controller_publish_to_autopilot_us".into(),
+        percentiles(&from_publish),
+    );
+    Ok(serde_json::Value::Object(m))
 }
 
 /// Writes trace.csv, summary.json (with latency) and plots; returns the summary.
