@@ -32,26 +32,8 @@ fn have_pymavlink(test: &str) -> bool {
 /// configs/hil-udp.toml on free ports, with one ground-station link to `gcs_port` and
 /// `extra` in its `[mavlink]` table; signed with `dir/hil.key` unless `extra` says otherwise.
 fn config(dir: &Path, gcs_port: u16, duration_s: f64, extra: &str) -> PathBuf {
-    let port = free_udp_port();
-    let signing = if extra.contains("insecure_unsigned") {
-        String::new()
-    } else {
-        format!(
-            "signing_key_file = {:?}\n",
-            dir.join("hil.key").display().to_string()
-        )
-    };
-    gecko_testkit::extending(
-        dir,
-        "gcs.toml",
-        &gecko_testkit::config_path("hil-udp.toml"),
-        &format!(
-            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\n\
-             bridge_link = \"udpin:127.0.0.1:{port}\"\n\
-             autopilot_link = \"udpout:127.0.0.1:{port}\"\n\
-             gcs_links = [\"udpout:127.0.0.1:{gcs_port}\"]\n{signing}{extra}"
-        ),
-    )
+    let gcs = format!("gcs_links = [\"udpout:127.0.0.1:{gcs_port}\"]\n{extra}");
+    gecko_testkit::hil_udp_config(dir, "hil-udp.toml", duration_s, &gcs).0
 }
 
 fn start_gcs(dir: &Path, port: u16, key: Option<&[u8; 32]>) -> (Child, PathBuf) {

@@ -36,27 +36,16 @@ fn peer(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// configs/hil-udp.toml on free ports, signed with `dir/hil.key` on the offboard link, with
-/// its ground-station stream sent to `gcs_port`; `extra` TOML in [mavlink].
+/// configs/hil-udp.toml on free ports, signed with `dir/hil.key` (made here: the
+/// sim-autopilot may run without `gecko hil`) on the offboard link, with its ground-station
+/// stream sent to `gcs_port`; `extra` TOML in [mavlink].
 fn config(dir: &Path, gcs_port: u16, duration_s: f64, extra: &str) -> PathBuf {
     let key = dir.join("hil.key");
     if !key.exists() {
         gecko_mavlink::keygen(&key).unwrap();
     }
-    let port = free_udp_port();
-    gecko_testkit::extending(
-        dir,
-        "hil-udp.toml",
-        &gecko_testkit::config_path("hil-udp.toml"),
-        &format!(
-            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\n\
-             bridge_link = \"udpin:127.0.0.1:{port}\"\n\
-             autopilot_link = \"udpout:127.0.0.1:{port}\"\n\
-             autopilot_gcs_link = \"udpout:127.0.0.1:{gcs_port}\"\n\
-             signing_key_file = {:?}\n{extra}",
-            key.display().to_string()
-        ),
-    )
+    let gcs = format!("autopilot_gcs_link = \"udpout:127.0.0.1:{gcs_port}\"\n{extra}");
+    gecko_testkit::hil_udp_config(dir, "hil-udp.toml", duration_s, &gcs).0
 }
 
 /// The sim-autopilot alone (no bridge: it waits, disarmed in HOLD, for up to 30 s), with

@@ -18,37 +18,7 @@ use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::messages;
 use gecko_msgs::LinkSample;
 use gecko_runtime::{make_node, subscriber, topic};
-use gecko_testkit::{exe, free_udp_port, scratch};
-
-/// A shipped HIL config with its `[mavlink]` links, its duration and `extra` (TOML) set:
-/// a config in `dir` that extends it. Unless `extra` says how it signs, it signs with
-/// `dir/hil.key` (made by `gecko hil` on first use, or by [`with_key`]), so that each test
-/// has its own key and signing state files.
-fn hil_config(
-    dir: &Path,
-    base: &str,
-    links: (&str, &str),
-    duration_s: f64,
-    extra: &str,
-) -> PathBuf {
-    let signing = if extra.contains("signing_key_file") || extra.contains("insecure_unsigned") {
-        String::new()
-    } else {
-        format!(
-            "signing_key_file = {:?}\n",
-            dir.join("hil.key").display().to_string()
-        )
-    };
-    gecko_testkit::extending(
-        dir,
-        base,
-        &gecko_testkit::config_path(base),
-        &format!(
-            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\nbridge_link = {:?}\nautopilot_link = {:?}\n{signing}{extra}",
-            links.0, links.1
-        ),
-    )
-}
+use gecko_testkit::{exe, free_udp_port, hil_config, hil_udp_config, scratch};
 
 /// `text` without its terminal colour codes (ESC [ ... m).
 fn strip_ansi(text: &str) -> String {
@@ -79,17 +49,7 @@ fn with_key(dir: &Path) -> [u8; 32] {
 }
 
 fn udp_config(dir: &Path, duration_s: f64) -> PathBuf {
-    let port = free_udp_port();
-    hil_config(
-        dir,
-        "hil-udp.toml",
-        (
-            &format!("udpin:127.0.0.1:{port}"),
-            &format!("udpout:127.0.0.1:{port}"),
-        ),
-        duration_s,
-        "",
-    )
+    hil_udp_config(dir, "hil-udp.toml", duration_s, "").0
 }
 
 fn hil(config: &Path, out: &Path, extra: &[&str]) -> (serde_json::Value, std::process::Output) {
@@ -215,17 +175,7 @@ fn hil_with_body_rate_set_points_keeps_both_barriers_through_the_autopilots_rate
     // ignored) and the sim-autopilot's own rate loop makes the torque; the barriers are the
     // plant's truth.
     let dir = scratch("rates");
-    let port = free_udp_port();
-    let config = hil_config(
-        &dir,
-        "hil-udp-rates.toml",
-        (
-            &format!("udpin:127.0.0.1:{port}"),
-            &format!("udpout:127.0.0.1:{port}"),
-        ),
-        20.0,
-        "",
-    );
+    let (config, _) = hil_udp_config(&dir, "hil-udp-rates.toml", 20.0, "");
     let (s, o) = hil(&config, &dir.join("out"), &[]);
     assert_safe(&s, &o);
     check_hop(&s);
@@ -654,17 +604,7 @@ fn a_hung_controller_makes_the_bridge_hold_and_it_is_followed_again_after() {
 #[test]
 fn a_hung_bridge_fires_the_offboard_loss_failsafe_until_it_continues() {
     let dir = scratch("stop-bridge");
-    let port = free_udp_port();
-    let config = hil_config(
-        &dir,
-        "hil-udp.toml",
-        (
-            &format!("udpin:127.0.0.1:{port}"),
-            &format!("udpout:127.0.0.1:{port}"),
-        ),
-        7.0,
-        "reengage_offboard = true\n",
-    );
+    let (config, _) = hil_udp_config(&dir, "hil-udp.toml", 7.0, "reengage_offboard = true\n");
     let (s, _) = hil(&config, &dir.join("out"), &["--stop-bridge-at-s", "3"]);
     let a = &s["link"]["autopilot"];
     assert!(a["offboard_loss_events"].as_u64().unwrap() >= 1, "{a}");

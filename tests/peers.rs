@@ -19,16 +19,15 @@ use std::os::unix::fs::PermissionsExt;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use gecko_control::WallState;
 use gecko_mavlink::codec::{Decoder, Encoder};
 use gecko_mavlink::frames::WallFrame;
 use gecko_mavlink::messages;
-use gecko_testkit::{free_udp_port, scratch};
+use gecko_testkit::{free_udp_port, hil_config, hil_udp_config, scratch};
 use mavlink::dialects::common::{MavMessage, SET_ACTUATOR_CONTROL_TARGET_DATA, TIMESYNC_DATA};
 
 /// How a test's link signs.
@@ -64,108 +63,83 @@ fn config_with(
     duration_s: f64,
     signing: Signing,
 ) -> PathBuf {
-    gecko_testkit::extending(
-        dir,
-        base,
-        &gecko_testkit::config_path(base),
-        &format!(
-            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\n{}bridge_link = {:?}\nautopilot_link = {:?}\n",
-            signing_lines(dir, signing),
-            links.0,
-            links.1
-        ),
-    )
+    hil_config(dir, base, links, duration_s, &signing_lines(dir, signing))
 }
 
-/// A shipped HIL config over UDP on a free port, for `duration_s`: (config, bridge port).
+/// configs/hil-udp.toml over UDP on a free port, for `duration_s`: (config, bridge port).
 fn udp_config(dir: &Path, duration_s: f64, signing: Signing) -> (PathBuf, u16) {
-    let port = free_udp_port();
-    let config = config_with(
+    hil_udp_config(
         dir,
         "hil-udp.toml",
-        (
-            &format!("udpin:127.0.0.1:{port}"),
-            &format!("udpout:127.0.0.1:{port}"),
-        ),
         duration_s,
-        signing,
-    );
-    (config, port)
-}
-
-/// What an attacker socket did.
-struct Attack {
-    thread: JoinHandle<()>,
-    /// Frames it sent.
-    sent: Arc<AtomicU64>,
-    /// Frames that reached it: a stream diverted to it (it answers TIMESYNC requests among
-    /// them with a clock 1e15 us away, as the peer that took the link over did).
-    received: Arc<AtomicU64>,
+        &signing_lines(dir, signing),
+    )
 }
 
 /// Sends frames to 127.0.0.1:`port` from a socket of its own, from `after` until `stop`,
-/// one burst per millisecond; counts the frames sent and the frames it receives.
-fn attacker(
+/// one burst per millisecond; returns the frames it sent and the frames that reached it (a
+/// stream diverted to it: it answers TIMESYNC requests among them with a clock 1e15 us
+/// away, as the peer that took the link over did).
+fn attack(
     port: u16,
     after: Duration,
-    stop: Arc<AtomicBool>,
-    burst: impl Fn(&mut Encoder, &mut Encoder, u32) -> Vec<Vec<u8>> + Send + 'static,
-) -> Attack {
-    let sent = Arc::new(AtomicU64::new(0));
-    let received = Arc::new(AtomicU64::new(0));
-    let (count, got) = (sent.clone(), received.clone());
-    let thread = std::thread::spawn(move || {
-        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-        socket.set_nonblocking(true).unwrap();
-        // It claims the autopilot's identity, and the bridge's.
-        let mut as_autopilot = Encoder::new(1, 1, None, 0);
-        let mut as_bridge = Encoder::new(1, gecko_mavlink::BRIDGE_COMPONENT_ID, None, 0);
-        let mut decoder = Decoder::new(None);
-        let mut buf = [0u8; 2048];
-        std::thread::sleep(after);
-        let t0 = Instant::now();
-        while !stop.load(Ordering::Relaxed) {
-            let ms = t0.elapsed().as_millis() as u32;
-            let mut out = burst(&mut as_autopilot, &mut as_bridge, ms);
-            while let Ok(n) = socket.recv(&mut buf) {
-                decoder.push_datagram(&buf[..n], &mut |f| {
-                    got.fetch_add(1, Ordering::Relaxed);
-                    if let MavMessage::TIMESYNC(t) = f.message {
-                        if t.tc1 == 0 {
-                            let skew = MavMessage::TIMESYNC(TIMESYNC_DATA {
-                                tc1: 1_000_000_000_000_000_000,
-                                ts1: t.ts1,
-                                target_system: 0,
-                                target_component: 0,
-                            });
-                            out.push(as_autopilot.encode(&skew).to_vec());
-                        }
+    stop: &AtomicBool,
+    burst: impl Fn(&mut Encoder, &mut Encoder, u32) -> Vec<Vec<u8>>,
+) -> (u64, u64) {
+    let (mut sent, mut received) = (0, 0);
+    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+    socket.set_nonblocking(true).unwrap();
+    // It claims the autopilot's identity, and the bridge's.
+    let mut as_autopilot = Encoder::new(1, 1, None, 0);
+    let mut as_bridge = Encoder::new(1, gecko_mavlink::BRIDGE_COMPONENT_ID, None, 0);
+    let mut decoder = Decoder::new(None);
+    let mut buf = [0u8; 2048];
+    std::thread::sleep(after);
+    let t0 = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        let ms = t0.elapsed().as_millis() as u32;
+        let mut out = burst(&mut as_autopilot, &mut as_bridge, ms);
+        while let Ok(n) = socket.recv(&mut buf) {
+            decoder.push_datagram(&buf[..n], &mut |f| {
+                received += 1;
+                if let MavMessage::TIMESYNC(t) = f.message {
+                    if t.tc1 == 0 {
+                        let skew = MavMessage::TIMESYNC(TIMESYNC_DATA {
+                            tc1: 1_000_000_000_000_000_000,
+                            ts1: t.ts1,
+                            target_system: 0,
+                            target_component: 0,
+                        });
+                        out.push(as_autopilot.encode(&skew).to_vec());
                     }
-                });
-            }
-            for f in out {
-                if socket.send_to(&f, ("127.0.0.1", port)).is_ok() {
-                    count.fetch_add(1, Ordering::Relaxed);
                 }
-            }
-            std::thread::sleep(Duration::from_millis(1));
+            });
         }
-    });
-    Attack {
-        thread,
-        sent,
-        received,
+        for f in out {
+            if socket.send_to(&f, ("127.0.0.1", port)).is_ok() {
+                sent += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
     }
+    (sent, received)
 }
 
-/// Stops `attack`: (frames it sent, frames it received).
-fn end(attack: Attack, stop: &AtomicBool) -> (u64, u64) {
+/// Runs `gecko hil` with `config` while `peer` runs on a thread of its own until the run has
+/// ended (the flag it is given is then set); returns the summary, the run's output and what
+/// the peer returned.
+fn hil_beside<T: Send + 'static>(
+    config: &Path,
+    out: &Path,
+    peer: impl FnOnce(&AtomicBool) -> T + Send + 'static,
+) -> (serde_json::Value, std::process::Output, T) {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let h = std::thread::spawn(move || peer(&flag));
+    let (s, o) = hil(config, out);
     stop.store(true, Ordering::Relaxed);
-    attack.thread.join().unwrap();
-    (
-        attack.sent.load(Ordering::Relaxed),
-        attack.received.load(Ordering::Relaxed),
-    )
+    let t = h.join().unwrap();
+    (s, o, t)
 }
 
 fn hil(config: &Path, out: &Path) -> (serde_json::Value, std::process::Output) {
@@ -224,37 +198,32 @@ fn refused_by(end: &serde_json::Value) -> u64 {
 fn spoof_from_a_third_address(signing: Signing) {
     let dir = scratch(&format!("peers-spoof-{signing:?}"));
     let (config, port) = udp_config(&dir, 6.0, signing);
-    let stop = Arc::new(AtomicBool::new(false));
     let frame = WallFrame::new(90f64.to_radians());
     // The drone at rest 0.5 m along the wall from its start, and a state at 1e6 m: had the
     // bridge believed either, the controller would have acted on it.
-    let attack = attacker(
-        port,
-        Duration::from_secs(1),
-        stop.clone(),
-        move |ap, _, ms| {
-            let near = WallState {
-                y: 0.5,
-                ..WallState::default()
-            };
-            let far = WallState {
-                y: 1e6,
-                ..WallState::default()
-            };
-            let x = if ms % 2 == 0 { near } else { far };
-            let (att, pos) = messages::state_messages(&frame, &x, ms + 60_000);
-            // And TIMESYNC requests, which only the peer is answered.
-            vec![
-                ap.encode(&messages::autopilot_heartbeat(false)).to_vec(),
-                ap.encode(&att).to_vec(),
-                ap.encode(&pos).to_vec(),
-                ap.encode(&messages::timesync_request(i64::from(ms), 1, 191))
-                    .to_vec(),
-            ]
-        },
-    );
-    let (s, o) = hil(&config, &dir.join("out"));
-    let (sent, received) = end(attack, &stop);
+    let burst = move |ap: &mut Encoder, _: &mut Encoder, ms: u32| {
+        let near = WallState {
+            y: 0.5,
+            ..WallState::default()
+        };
+        let far = WallState {
+            y: 1e6,
+            ..WallState::default()
+        };
+        let x = if ms.is_multiple_of(2) { near } else { far };
+        let (att, pos) = messages::state_messages(&frame, &x, ms + 60_000);
+        // And TIMESYNC requests, which only the peer is answered.
+        vec![
+            ap.encode(&messages::autopilot_heartbeat(false)).to_vec(),
+            ap.encode(&att).to_vec(),
+            ap.encode(&pos).to_vec(),
+            ap.encode(&messages::timesync_request(i64::from(ms), 1, 191))
+                .to_vec(),
+        ]
+    };
+    let (s, o, (sent, received)) = hil_beside(&config, &dir.join("out"), move |stop| {
+        attack(port, Duration::from_secs(1), stop, burst)
+    });
     assert_safe_and_not_diverted(&s, &o);
     assert_eq!(
         received, 0,
@@ -298,25 +267,19 @@ fn reflection(signing: Signing) {
     let (config, port) = udp_config(&dir, 6.0, signing);
     let key = (signing == Signing::Signed)
         .then(|| gecko_mavlink::load_key(&dir.join("hil.key")).unwrap());
-    let stop = Arc::new(AtomicBool::new(false));
-    let attack = attacker(
-        port,
-        Duration::from_secs(1),
-        stop.clone(),
-        move |_, me, _| {
-            match key {
-                // The bridge's identity, its key, fresh timestamps: only the peer rules stop it.
-                Some(k) => {
-                    let mut signed_me =
-                        Encoder::new(1, gecko_mavlink::BRIDGE_COMPONENT_ID, Some(k), 0);
-                    vec![signed_me.encode(&messages::bridge_heartbeat()).to_vec()]
-                }
-                None => vec![me.encode(&messages::bridge_heartbeat()).to_vec()],
+    let burst = move |_: &mut Encoder, me: &mut Encoder, _: u32| {
+        match key {
+            // The bridge's identity, its key, fresh timestamps: only the peer rules stop it.
+            Some(k) => {
+                let mut signed_me = Encoder::new(1, gecko_mavlink::BRIDGE_COMPONENT_ID, Some(k), 0);
+                vec![signed_me.encode(&messages::bridge_heartbeat()).to_vec()]
             }
-        },
-    );
-    let (s, o) = hil(&config, &dir.join("out"));
-    let (sent, received) = end(attack, &stop);
+            None => vec![me.encode(&messages::bridge_heartbeat()).to_vec()],
+        }
+    };
+    let (s, o, (sent, received)) = hil_beside(&config, &dir.join("out"), move |stop| {
+        attack(port, Duration::from_secs(1), stop, burst)
+    });
     assert_safe_and_not_diverted(&s, &o);
     assert_eq!(
         received, 0,
@@ -396,16 +359,14 @@ impl RawSocket {
 fn forged_source_flood(signing: Signing) {
     let dir = scratch(&format!("peers-forged-{signing:?}"));
     let (config, port) = udp_config(&dir, 6.0, signing);
-    let stop = Arc::new(AtomicBool::new(false));
-    let sent = Arc::new(AtomicU64::new(0));
-    let (flag, count) = (stop.clone(), sent.clone());
-    let h = std::thread::spawn(move || {
+    let (s, o, sent) = hil_beside(&config, &dir.join("out"), move |stop| {
+        let mut sent = 0u64;
         let raw = RawSocket::open();
         let mut as_autopilot = Encoder::new(1, 1, None, 0);
         let to = SocketAddrV4::new(Ipv4Addr::LOCALHOST, port);
         std::thread::sleep(Duration::from_secs(1));
         let mut k: u32 = 0;
-        while !flag.load(Ordering::Relaxed) {
+        while !stop.load(Ordering::Relaxed) {
             for _ in 0..20 {
                 k = k.wrapping_add(1);
                 let from = SocketAddrV4::new(
@@ -416,17 +377,14 @@ fn forged_source_flood(signing: Signing) {
                     .encode(&messages::autopilot_heartbeat(false))
                     .to_vec();
                 if raw.send(&forged_datagram(from, to, &hb), to) {
-                    count.fetch_add(1, Ordering::Relaxed);
+                    sent += 1;
                 }
             }
             std::thread::sleep(Duration::from_millis(1));
         }
+        sent
     });
-    let (s, o) = hil(&config, &dir.join("out"));
-    stop.store(true, Ordering::Relaxed);
-    h.join().unwrap();
     assert_safe_and_not_diverted(&s, &o);
-    let sent = sent.load(Ordering::Relaxed);
     let bridge = &s["link"]["bridge"];
     let refused = refused_by(bridge);
     assert!(sent > 10_000, "the attacker sent only {sent} frames");
@@ -453,8 +411,8 @@ fn a_heartbeat_flood_from_forged_source_addresses_takes_nothing_over_signed() {
 /// A router between the ends that delays every datagram by `delay` each way (MAVProxy that
 /// cannot keep up): the sim-autopilot sends to `front`, the router forwards to the bridge at
 /// `bridge` from a socket of its own and the answers back.
-fn slow_router(front: u16, bridge: u16, delay: Duration, stop: Arc<AtomicBool>) -> JoinHandle<()> {
-    std::thread::spawn(move || {
+fn slow_router(front: u16, bridge: u16, delay: Duration, stop: &AtomicBool) {
+    {
         let outer = UdpSocket::bind(("127.0.0.1", front)).unwrap();
         let inner = UdpSocket::bind("127.0.0.1:0").unwrap();
         outer.set_nonblocking(true).unwrap();
@@ -484,7 +442,7 @@ fn slow_router(front: u16, bridge: u16, delay: Duration, stop: Arc<AtomicBool>) 
             }
             std::thread::sleep(Duration::from_micros(200));
         }
-    })
+    }
 }
 
 /// Commands that arrive 300 ms after the states they answer (150 ms each way) are not
@@ -502,11 +460,10 @@ fn through_a_slow_router(signing: Signing) {
         6.0,
         signing,
     );
-    let stop = Arc::new(AtomicBool::new(false));
-    let h = slow_router(front, bridge, Duration::from_millis(150), stop.clone());
-    let (s, o) = hil(&config, &dir.join("out"));
-    stop.store(true, Ordering::Relaxed);
-    h.join().unwrap();
+    let delay = Duration::from_millis(150);
+    let (s, o, ()) = hil_beside(&config, &dir.join("out"), move |stop| {
+        slow_router(front, bridge, delay, stop)
+    });
     assert_safe(&s, &o);
     let autopilot = &s["link"]["autopilot"];
     let commands = autopilot["commands"].as_u64().unwrap();
@@ -571,17 +528,15 @@ fn wait_for(path: &Path) -> bool {
 #[test]
 fn commands_written_to_the_serial_pty_by_a_third_process_are_refused_signed() {
     let dir = scratch("peers-pty-signed");
-    let (config, pty) = serial_config(&dir, 6.0, Signing::Signed);
-    let stop = Arc::new(AtomicBool::new(false));
-    let sent = Arc::new(AtomicU64::new(0));
-    let (flag, count, path) = (stop.clone(), sent.clone(), pty.clone());
-    let h = std::thread::spawn(move || {
+    let (config, path) = serial_config(&dir, 6.0, Signing::Signed);
+    let (s, o, sent) = hil_beside(&config, &dir.join("out"), move |stop| {
+        let mut sent = 0u64;
         assert!(wait_for(&path), "no pty at {}", path.display());
         std::thread::sleep(Duration::from_secs(1));
         let mut port = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
         let mut as_bridge = Encoder::new(1, gecko_mavlink::BRIDGE_COMPONENT_ID, None, 0);
         let t0 = Instant::now();
-        while !flag.load(Ordering::Relaxed) && path.exists() {
+        while !stop.load(Ordering::Relaxed) && path.exists() {
             let spoof = MavMessage::SET_ACTUATOR_CONTROL_TARGET(SET_ACTUATOR_CONTROL_TARGET_DATA {
                 time_usec: t0.elapsed().as_micros() as u64,
                 controls: [1.0, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -590,16 +545,13 @@ fn commands_written_to_the_serial_pty_by_a_third_process_are_refused_signed() {
                 target_component: 1,
             });
             if port.write_all(as_bridge.encode(&spoof)).is_ok() {
-                count.fetch_add(1, Ordering::Relaxed);
+                sent += 1;
             }
             std::thread::sleep(Duration::from_millis(1));
         }
+        sent
     });
-    let (s, o) = hil(&config, &dir.join("out"));
-    stop.store(true, Ordering::Relaxed);
-    h.join().unwrap();
     assert_safe(&s, &o);
-    let sent = sent.load(Ordering::Relaxed);
     let autopilot = &s["link"]["autopilot"];
     let bridge_sent = s["link"]["bridge"]["commands_sent"].as_u64().unwrap();
     let received = autopilot["commands"].as_u64().unwrap();
@@ -629,9 +581,8 @@ fn another_user_cannot_open_the_serial_pty_unsigned() {
     // The scratch directory itself must be reachable by nobody, or the test would only show
     // that.
     std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
-    let (config, pty) = serial_config(&dir, 4.0, Signing::Unsigned);
-    let path = pty.clone();
-    let h = std::thread::spawn(move || {
+    let (config, path) = serial_config(&dir, 4.0, Signing::Unsigned);
+    let (s, o, (mode, attacker)) = hil_beside(&config, &dir.join("out"), move |_| {
         assert!(wait_for(&path), "no pty at {}", path.display());
         let parent = path.parent().unwrap().to_path_buf();
         let mode = std::fs::metadata(&parent).unwrap().permissions().mode() & 0o777;
@@ -644,8 +595,6 @@ fn another_user_cannot_open_the_serial_pty_unsigned() {
             .unwrap();
         (mode, o)
     });
-    let (s, o) = hil(&config, &dir.join("out"));
-    let (mode, attacker) = h.join().unwrap();
     assert_eq!(mode, 0o700, "the pty's directory is not private");
     let said = String::from_utf8_lossy(&attacker.stderr);
     assert!(

@@ -471,6 +471,48 @@ pub fn extending(dir: &Path, name: &str, base: &Path, overrides: &str) -> PathBu
     path
 }
 
+/// A shipped HIL config (`configs/base`) with its `[mavlink]` links (bridge, autopilot), its
+/// duration and `extra` (TOML lines of `[mavlink]`) set: a config in `dir` that extends it.
+/// Unless `extra` says how it signs, it signs with `dir/hil.key` (made by `gecko hil` on
+/// first use), so that each test has its own key and signing state files.
+pub fn hil_config(
+    dir: &Path,
+    base: &str,
+    links: (&str, &str),
+    duration_s: f64,
+    extra: &str,
+) -> PathBuf {
+    let signing = if extra.contains("signing_key_file") || extra.contains("insecure_unsigned") {
+        String::new()
+    } else {
+        format!(
+            "signing_key_file = {:?}\n",
+            dir.join("hil.key").display().to_string()
+        )
+    };
+    extending(
+        dir,
+        base,
+        &config_path(base),
+        &format!(
+            "[sim]\nduration_s = {duration_s:.1}\n\n[mavlink]\nbridge_link = {:?}\nautopilot_link = {:?}\n{signing}{extra}",
+            links.0, links.1
+        ),
+    )
+}
+
+/// [`hil_config`] over UDP, both ends on one free port of 127.0.0.1 (the bridge binds it,
+/// the sim-autopilot sends to it): (config, port).
+pub fn hil_udp_config(dir: &Path, base: &str, duration_s: f64, extra: &str) -> (PathBuf, u16) {
+    let port = free_udp_port();
+    let links = (
+        format!("udpin:127.0.0.1:{port}"),
+        format!("udpout:127.0.0.1:{port}"),
+    );
+    let config = hil_config(dir, base, (&links.0, &links.1), duration_s, extra);
+    (config, port)
+}
+
 /// A child process that is killed when the guard drops, also when a test's assertion fails
 /// before it could stop it (a hung process must not outlive its test).
 pub struct KillOnDrop(pub Child);
