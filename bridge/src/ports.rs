@@ -3,10 +3,10 @@
 //! reopened every second, and the node is told.
 
 use gecko_config::{LinkAddress, MavlinkParams};
-use gecko_mavlink::codec::{signing_now, Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::codec::{signing_now, Frame, RxCounters, MAX_FRAME};
+use gecko_mavlink::endpoint::Endpoint;
 use gecko_mavlink::messages;
-use gecko_mavlink::peer::{PeerCounters, PeerGate, PeerIdentity, Verdict};
-use gecko_mavlink::signing_state::Store;
+use gecko_mavlink::peer::{PeerCounters, PeerIdentity};
 use gecko_mavlink::transport::{Link, Sent};
 use gecko_mavlink::{SigningSetup, BRIDGE_COMPONENT_ID};
 use gecko_msgs::LinkSample;
@@ -42,11 +42,8 @@ pub struct BridgePorts {
     link: Option<Link>,
     reopen_at_ns: u64,
     failed: bool,
-    gate: PeerGate,
-    decoder: Decoder,
-    encoder: Encoder,
-    /// The signing timestamps' file (signed links only).
-    signing_store: Option<Store>,
+    /// The link end's codec, peer gate and signing state.
+    end: Endpoint,
     buf: Box<[u8]>,
     commands_sent: u64,
     send_dropped: u64,
@@ -80,18 +77,16 @@ impl BridgePorts {
             link: Some(link),
             reopen_at_ns: 0,
             failed: false,
-            gate: PeerGate::new(PeerIdentity {
-                peer: (m.system_id, m.autopilot_component_id),
-                own: (m.system_id, BRIDGE_COMPONENT_ID),
-                signed: signing.is_some(),
-                silence_ns: m.heartbeat_timeout_ns,
-            }),
-            decoder: signing.map_or_else(|| Decoder::new(None), |s| s.decoder(start)),
-            encoder: signing.map_or_else(
-                || Encoder::new(m.system_id, BRIDGE_COMPONENT_ID, None, 0),
-                |s| s.encoder(m.system_id, BRIDGE_COMPONENT_ID),
+            end: Endpoint::new(
+                PeerIdentity {
+                    peer: (m.system_id, m.autopilot_component_id),
+                    own: (m.system_id, BRIDGE_COMPONENT_ID),
+                    signed: signing.is_some(),
+                    silence_ns: m.heartbeat_timeout_ns,
+                },
+                signing,
+                start,
             ),
-            signing_store: signing.map(SigningSetup::store),
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             commands_sent: 0,
             send_dropped: 0,
@@ -102,21 +97,17 @@ impl BridgePorts {
 
     /// What the receive path counted.
     pub fn rx_counters(&self) -> RxCounters {
-        self.decoder.counters
+        *self.end.rx_counters()
     }
 
     /// What the peer gate refused, by reason.
     pub fn peer_counters(&self) -> PeerCounters {
-        self.gate.counters
+        self.end.peer_counters()
     }
 
     /// Saves the signing timestamps now (at exit); a failure is logged.
     pub fn save_signing_state(&mut self) {
-        if let Some(store) = &mut self.signing_store {
-            if let Err(e) = store.save_now(&self.decoder, &self.encoder) {
-                tracing::error!("{e}: the next start will not know the newest timestamps");
-            }
-        }
+        self.end.save_signing_state();
     }
 
     /// The ground-station links' counters and their decoders' refusals.
@@ -131,14 +122,15 @@ impl BridgePorts {
 
     /// `ls` with the link's own counters filled in.
     pub fn with_link_counters(&self, mut ls: LinkSample) -> LinkSample {
-        let c = self.decoder.counters;
+        let c = *self.end.rx_counters();
+        let peer = self.end.peer_counters();
         ls.frames_ok = c.frames_ok;
         ls.crc_errors = c.crc_errors + c.truncated + c.bad_flags + c.decode_errors;
         ls.unknown_ids = c.unknown_ids;
         ls.seq_lost = c.seq_lost;
         ls.signature_failures = c.signature_failures;
-        ls.peer_refused = self.gate.counters.refused();
-        ls.peer_address_changes = self.gate.counters.address_changes;
+        ls.peer_refused = peer.refused();
+        ls.peer_address_changes = peer.address_changes;
         ls.replays = c.replays;
         ls.commands_sent = self.commands_sent;
         self.gcs.fill(&mut ls);
@@ -184,39 +176,21 @@ impl BridgePorts {
             (STREAM_CHUNK, FRAMES_PER_STREAM_READ)
         };
         while frames.room() >= room {
-            let Some(n) = link.recv(&mut self.buf[..len])? else {
-                break;
-            };
-            let from = link.last_sender();
-            let gate = &mut self.gate;
             let gcs = &mut self.gcs;
-            let mut follow = None;
-            let mut handle = |f: Frame| {
-                // Only the autopilot's frames (signed, with signing on), from its address,
-                // reach the node; only they may move the peer.
-                match gate.judge(&f.header, f.signed, from, now) {
-                    Verdict::Take => {
-                        gcs.offer(&f, now);
-                        frames.push(f, now);
-                    }
-                    Verdict::TakeFromNewAddress(a) => {
-                        follow = Some(a);
-                        gcs.offer(&f, now);
-                        frames.push(f, now);
-                    }
-                    Verdict::Refuse(_) => {}
-                }
-            };
-            if datagram {
-                self.decoder.push_datagram(&self.buf[..n], &mut handle);
-            } else {
-                self.decoder.push_stream(&self.buf[..n], &mut handle);
+            // Only the autopilot's frames (signed, with signing on), from its address, reach
+            // the node and the ground stations.
+            let read = self.end.receive(
+                link,
+                &mut self.buf[..len],
+                || now,
+                |f, at| {
+                    gcs.offer(&f, at);
+                    frames.push(f, at);
+                },
+            )?;
+            if read.is_none() {
+                break;
             }
-            if let Some(a) = follow {
-                link.follow(a);
-            }
-            // Signing: stamp above the newest timestamp accepted (a peer ahead of our clock).
-            self.encoder.follow(self.decoder.newest_accepted());
         }
         Ok(())
     }
@@ -227,7 +201,7 @@ impl BridgePorts {
         let Some(link) = self.link.as_mut() else {
             return;
         };
-        match link.send(self.encoder.encode_as(f.header, &f.message)) {
+        match link.send(self.end.encoder().encode_as(f.header, &f.message)) {
             Ok(Sent::Ok) => {}
             Ok(Sent::Dropped) => self.send_dropped += 1,
             Err(e) => self.fail(now, &e),
@@ -237,7 +211,7 @@ impl BridgePorts {
     /// Sends one message if the link is open; `None` if it is closed or just failed.
     fn send(&mut self, now: u64, msg: &MavMessage) -> Option<Sent> {
         let link = self.link.as_mut()?;
-        match link.send(self.encoder.encode(msg)) {
+        match link.send(self.end.encoder().encode(msg)) {
             Ok(sent) => {
                 if sent == Sent::Dropped {
                     self.send_dropped += 1;
@@ -306,9 +280,7 @@ impl Ports<BridgeNode> for BridgePorts {
         if let Some(h) = out.health {
             self.health.publish(h)?;
         }
-        if let Some(store) = &mut self.signing_store {
-            store.tick(now_ns, &self.decoder, &self.encoder);
-        }
+        self.end.tick_signing(now_ns);
         Ok(())
     }
 

@@ -6,12 +6,14 @@
 //! * [`frames`]: the wall frame and body axes against NED and FRD;
 //! * [`messages`]: gecko's values as MAVLink messages and back;
 //! * [`peer`]: whose frames a link end believes (the configured peer, at its address);
+//! * [`endpoint`]: one end's codec, peer gate and signing state, read through one path;
 //! * [`px4`]: PX4's flight modes in HEARTBEAT and MAV_CMD_DO_SET_MODE.
 //!
 //! Both ends of gecko's link use it: the bridge (gecko-bridge) and the simulated autopilot
 //! of HIL runs (gecko-sim-autopilot). It has no iceoryx2 and no process loop.
 
 pub mod codec;
+pub mod endpoint;
 pub mod frames;
 pub mod messages;
 pub mod peer;

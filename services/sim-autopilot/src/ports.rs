@@ -11,8 +11,8 @@
 //! end the run.
 
 use gecko_mavlink::codec::{signing_now, Decoder, Encoder, Frame, RxCounters, MAX_FRAME};
-use gecko_mavlink::peer::{PeerCounters, PeerGate, PeerIdentity, Verdict};
-use gecko_mavlink::signing_state::Store;
+use gecko_mavlink::endpoint::Endpoint;
+use gecko_mavlink::peer::{PeerCounters, PeerIdentity};
 use gecko_mavlink::transport::{Link, Sent};
 use gecko_mavlink::BRIDGE_COMPONENT_ID;
 use gecko_runtime::executor::Ports;
@@ -83,11 +83,8 @@ const MAX_FRAMES_PER_READ: usize = (RECV_BYTES + MAX_FRAME) / MIN_FRAME;
 pub struct AutopilotPorts {
     node: IpcNode,
     link: Link,
-    gate: PeerGate,
-    decoder: Decoder,
-    encoder: Encoder,
-    /// The signing timestamps' file (signed links only).
-    signing_store: Option<Store>,
+    /// The link end's codec, peer gate and signing state.
+    end: Endpoint,
     buf: Box<[u8]>,
     rig_state: Publisher<topic::State>,
     truth: Publisher<topic::Truth>,
@@ -124,21 +121,16 @@ impl AutopilotPorts {
             health: publisher::<topic::Health>(&node, prefix)?,
             node,
             link,
-            gate: PeerGate::new(PeerIdentity {
-                peer: (m.system_id, BRIDGE_COMPONENT_ID),
-                own: (m.system_id, m.autopilot_component_id),
-                signed: settings.signing.is_some(),
-                silence_ns: m.offboard_loss_timeout_ns,
-            }),
-            decoder: settings
-                .signing
-                .as_ref()
-                .map_or_else(|| Decoder::new(None), |s| s.decoder(start)),
-            encoder: settings.signing.as_ref().map_or_else(
-                || Encoder::new(m.system_id, m.autopilot_component_id, None, 0),
-                |s| s.encoder(m.system_id, m.autopilot_component_id),
+            end: Endpoint::new(
+                PeerIdentity {
+                    peer: (m.system_id, BRIDGE_COMPONENT_ID),
+                    own: (m.system_id, m.autopilot_component_id),
+                    signed: settings.signing.is_some(),
+                    silence_ns: m.offboard_loss_timeout_ns,
+                },
+                settings.signing.as_ref(),
+                start,
             ),
-            signing_store: settings.signing.as_ref().map(|s| s.store()),
             buf: vec![0u8; RECV_BYTES].into_boxed_slice(),
             state_sent: None,
             send_dropped: 0,
@@ -201,21 +193,17 @@ impl AutopilotPorts {
 
     /// The receive path's counters.
     pub fn rx_counters(&self) -> &RxCounters {
-        &self.decoder.counters
+        self.end.rx_counters()
     }
 
     /// What the peer gate refused, by reason.
     pub fn peer_counters(&self) -> PeerCounters {
-        self.gate.counters
+        self.end.peer_counters()
     }
 
     /// Saves the signing timestamps now (at exit); a failure is logged.
     pub fn save_signing_state(&mut self) {
-        if let Some(store) = &mut self.signing_store {
-            if let Err(e) = store.save_now(&self.decoder, &self.encoder) {
-                tracing::error!("{e}: the next start will not know the newest timestamps");
-            }
-        }
+        self.end.save_signing_state();
     }
 
     /// Frames that could not be sent (the link's buffer was full).
@@ -224,7 +212,7 @@ impl AutopilotPorts {
     }
 
     fn send(&mut self, msg: &MavMessage) -> Result<(), AutopilotError> {
-        if self.link.send(self.encoder.encode(msg))? == Sent::Dropped {
+        if self.link.send(self.end.encoder().encode(msg))? == Sent::Dropped {
             self.send_dropped += 1;
         }
         Ok(())
@@ -241,36 +229,22 @@ impl Ports<AutopilotNode> for AutopilotPorts {
             inputs.state_sent = Some(s);
         }
         while inputs.room() >= MAX_FRAMES_PER_READ {
-            let Some(n) = self.link.recv(&mut self.buf)? else {
-                break;
-            };
-            let now = now_ns();
-            let from = self.link.last_sender();
-            let gate = &mut self.gate;
-            let mut follow = None;
             let mut reply = None;
-            let mut take = |f: Frame| {
-                // Only the bridge's frames (signed, with signing on), from its address.
-                match gate.judge(&f.header, f.signed, from, now) {
-                    Verdict::Take => {}
-                    Verdict::TakeFromNewAddress(a) => follow = Some(a),
-                    Verdict::Refuse(_) => return,
-                }
-                match timesync_reply(&f, now) {
-                    Some(r) => reply = Some(r),
-                    None => inputs.push(f, now),
-                }
-            };
-            if self.link.is_datagram() {
-                self.decoder.push_datagram(&self.buf[..n], &mut take);
-            } else {
-                self.decoder.push_stream(&self.buf[..n], &mut take);
+            // Only the bridge's frames (signed, with signing on), from its address.
+            let read = self
+                .end
+                .receive(
+                    &mut self.link,
+                    &mut self.buf,
+                    now_ns,
+                    |f, now| match timesync_reply(&f, now) {
+                        Some(r) => reply = Some(r),
+                        None => inputs.push(f, now),
+                    },
+                )?;
+            if read.is_none() {
+                break;
             }
-            if let Some(a) = follow {
-                self.link.follow(a);
-            }
-            // Signing: stamp above the newest timestamp accepted (a peer ahead of our clock).
-            self.encoder.follow(self.decoder.newest_accepted());
             if let Some(r) = reply {
                 self.send(&r)?;
             }
@@ -280,9 +254,7 @@ impl Ports<AutopilotNode> for AutopilotPorts {
     }
 
     fn write(&mut self, tick_ns: u64, out: &AutopilotOutputs) -> Result<(), AutopilotError> {
-        if let Some(store) = &mut self.signing_store {
-            store.tick(tick_ns, &self.decoder, &self.encoder);
-        }
+        self.end.tick_signing(tick_ns);
         if let Some(s) = &out.state {
             self.send(&s.attitude)?;
             self.send(&s.position)?;
