@@ -194,37 +194,35 @@ impl Measured {
     }
 }
 
+/// What the runs start and where their configs go: the gecko executable, the scenario's
+/// config and a directory of the run's own.
+#[derive(Clone, Copy)]
+struct Setup<'a> {
+    exe: &'a Path,
+    config: &'a Path,
+    dir: &'a Path,
+}
+
 /// Runs one mode for `seconds` in all (clocked: in up to [`CLOCKED_STARTS`] starts of at
 /// least [`MIN_START_S`]) and measures every command that reaches the plant.
-fn measure(
-    exe: &Path,
-    config: &Path,
-    mode: Mode,
-    seconds: f64,
-    dir: &Path,
-) -> Result<Measured, BenchError> {
+fn measure(setup: Setup, mode: Mode, seconds: f64) -> Result<Measured, BenchError> {
     let starts = if mode == Mode::Clocked {
         ((seconds / MIN_START_S) as usize).clamp(1, CLOCKED_STARTS)
     } else {
         1
     };
     let each = seconds / starts as f64;
-    let mut pooled = measure_once(exe, config, mode, each, dir)?;
+    let mut pooled = measure_once(setup, mode, each)?;
     for k in 1..starts {
-        let next = measure_once(exe, config, mode, each, dir)?;
+        let next = measure_once(setup, mode, each)?;
         pooled.pool(next, (k as f64, 1.0));
     }
     Ok(pooled)
 }
 
 /// Runs one mode once for `seconds` and measures every command that reaches the plant.
-fn measure_once(
-    exe: &Path,
-    config: &Path,
-    mode: Mode,
-    seconds: f64,
-    dir: &Path,
-) -> Result<Measured, BenchError> {
+fn measure_once(setup: Setup, mode: Mode, seconds: f64) -> Result<Measured, BenchError> {
+    let Setup { exe, config, dir } = setup;
     let derive = |role: Role| -> Result<PathBuf, BenchError> {
         let path = dir.join(format!("{}-{}.toml", mode.slug(), role.name()));
         let text = format!(
@@ -346,7 +344,12 @@ pub fn run(exe: &Path, config: &Path, seconds: f64) -> Result<Report, BenchError
         .settings
         .push(("config".into(), config.display().to_string()));
     for mode in [Mode::Clocked, Mode::StateTriggered, Mode::Pinned] {
-        let m = measure(exe, &config, mode, seconds, dir.path())?;
+        let setup = Setup {
+            exe,
+            config: &config,
+            dir: dir.path(),
+        };
+        let m = measure(setup, mode, seconds)?;
         if m.start_p50_us.len() > 1 {
             let lo = m.start_p50_us.iter().copied().fold(f64::INFINITY, f64::min);
             let hi = m.start_p50_us.iter().copied().fold(0.0, f64::max);
