@@ -211,7 +211,8 @@ enum Command {
             default_value = "64,1024,16384,65536,262144,1048576"
         )]
         sizes: Vec<usize>,
-        /// loop: seconds per variant; e2e: seconds of the stack's run.
+        /// loop: seconds per variant (default 60); e2e: seconds of the stack's run per mode
+        /// (default 20).
         #[arg(long)]
         seconds: Option<f64>,
         /// Scenario for tick and e2e.
@@ -262,7 +263,8 @@ enum BenchWhat {
     Tick,
     /// A 1 kHz loop: lateness under default and real-time scheduling, with and without load.
     Loop,
-    /// State-to-command latency through the running stack.
+    /// State-to-command latency through the running stack: clocked (pooled over up to 10
+    /// starts), state-triggered, and state-triggered pinned as deployed (SCHED_FIFO)
     E2e,
     /// One plan (gecko-planner) over the paper's obstacle, 100 and 1000 (a facade); N plans
     /// per row, at most 200, a row stopping after `--seconds` (default 30).
