@@ -151,11 +151,18 @@ impl<'a> Geometry<'a> {
         }
     }
 
-    /// Whether `p` is inside the wall's working area by at least the margin.
-    fn in_area(&self, p: [f64; 2]) -> bool {
+    /// The wall's working area less the margin, as its corners (lo, hi) [y, z] \[m\]: where
+    /// a plan may go.
+    fn area(&self) -> ([f64; 2], [f64; 2]) {
         let [y0, y1, z0, z1] = self.planner.area_m;
         let m = self.margin;
-        (y0 + m..=y1 - m).contains(&p[0]) && (z0 + m..=z1 - m).contains(&p[1])
+        ([y0 + m, z0 + m], [y1 - m, z1 - m])
+    }
+
+    /// Whether `p` is inside the wall's working area by at least the margin.
+    fn in_area(&self, p: [f64; 2]) -> bool {
+        let (lo, hi) = self.area();
+        (lo[0]..=hi[0]).contains(&p[0]) && (lo[1]..=hi[1]).contains(&p[1])
     }
 
     /// Whether the target can be followed at trajectory time `t`: (clear of the obstacles
@@ -394,18 +401,17 @@ fn lattice_for(ctx: &Context<'_>, departures: &[(f64, [f64; 2])]) -> Lattice {
         }
     }
     // Never beyond the working area (less the margin): no path leaves it.
-    let [y0, y1, z0, z1] = g.planner.area_m;
-    let m = g.margin;
+    let (area_lo, area_hi) = g.area();
     let (lo, hi) = (
-        [lo[0].max(y0 + m), lo[1].max(z0 + m)],
-        [hi[0].min(y1 - m), hi[1].min(z1 - m)],
+        [lo[0].max(area_lo[0]), lo[1].max(area_lo[1])],
+        [hi[0].min(area_hi[0]), hi[1].min(area_hi[1])],
     );
     let mut h = g.planner.resolution_m;
     while ((hi[0] - lo[0]) / h) * ((hi[1] - lo[1]) / h) > MAX_CELLS as f64 {
         h *= 1.5;
     }
     // The last row and column of cells may lie up to a cell beyond `hi`.
-    let hi = [hi[0].min(y1 - m - h), hi[1].min(z1 - m - h)];
+    let hi = [hi[0].min(area_hi[0] - h), hi[1].min(area_hi[1] - h)];
     Lattice::new(
         &g.index,
         lo,
