@@ -6,8 +6,8 @@
 //! run as the array's tasks and the merge they give the same; submit.sh queues the merge
 //! with --dependency=afterok on the array (against a stand-in sbatch).
 //!
-//! The manifest's test needs python3 with PyYAML (`.ci/run` installs it); without it that
-//! test prints why and passes, except under CI, where it fails.
+//! The manifest's test needs python3 with PyYAML (tests/install-peers installs it); without it that
+//! test prints why and passes, except under tests/run or CI, where it fails.
 
 #[path = "campaign/common.rs"]
 mod common;
@@ -167,7 +167,7 @@ fn the_containerfile_builds_gecko_from_paths_that_exist() {
 }
 
 /// The manifest's documents as JSON, through PyYAML (None, with the reason printed, if
-/// python3 or PyYAML is missing and CI is not set).
+/// python3 or PyYAML is missing and the peers are not required).
 fn manifest() -> Option<Vec<Value>> {
     let path = cluster("sweep-job.yaml");
     let probe = Command::new("python3")
@@ -195,10 +195,10 @@ fn manifest() -> Option<Vec<Value>> {
         }
     };
     assert!(
-        !gecko_testkit::ci(),
-        "CI is set and {reason}; .ci/run installs it with `python3 -m pip install pyyaml`"
+        !gecko_testkit::peers_required(),
+        "the test peers are required and {reason}; tests/install-peers installs it"
     );
-    eprintln!("SKIPPED the manifest's test: {reason} (`python3 -m pip install pyyaml`)");
+    eprintln!("SKIPPED the manifest's test: {reason} (tests/install-peers installs it)");
     None
 }
 

@@ -48,7 +48,9 @@ fn systemd_units_verify() {
         ])
         .current_dir(&dir)
         .output()
-        .unwrap_or_else(|e| panic!("systemd-analyze is missing (.ci/run installs it): {e}"));
+        .unwrap_or_else(|e| {
+            panic!("systemd-analyze is missing (tests/install-peers installs it): {e}")
+        });
     assert!(
         o.status.success(),
         "{}{}",

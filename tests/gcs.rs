@@ -4,8 +4,9 @@
 //! the autopilot's telemetry under the autopilot's ids at a bounded rate), and that what it
 //! sends does not reach the autopilot unless `gcs_forward_to_autopilot` says so.
 //!
-//! Needs python3 with pymavlink (`.ci/run` installs it). Without it the tests print why and
-//! pass, unless CI is set: then they fail, so CI cannot skip them silently.
+//! Needs python3 with pymavlink (tests/install-peers installs it). Without it the tests print why and
+//! pass, except under tests/run or CI (`gecko_testkit::peers_required`): there they fail, so
+//! the README's test command never skips them silently.
 
 // Tests may unwrap (clippy.toml allows it inside #[test] only; the helpers here too).
 #![allow(clippy::unwrap_used, clippy::expect_used)]

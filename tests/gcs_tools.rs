@@ -10,8 +10,9 @@
 //! * during a `gecko hil` run, MAVSDK on the ground-station stream sees what the bridge's
 //!   offboard start-up did: OFFBOARD and armed.
 //!
-//! Without the Python packages a test is skipped with the reason printed, except under CI
-//! (`CI=true`), where it fails; `.ci/run` installs them.
+//! Without the Python packages a test is skipped with the reason printed, except under
+//! tests/run or CI (`gecko_testkit::peers_required`), where it fails; tests/install-peers
+//! installs them.
 
 // Tests may unwrap (clippy.toml allows it inside #[test] only; the helpers here too).
 #![allow(clippy::unwrap_used, clippy::expect_used)]

@@ -8,8 +8,9 @@
 //! as ATTITUDE_QUATERNION + LOCAL_POSITION_NED; the test reads what the bridge republished on
 //! `<prefix>/state`. With signing, the bridge and the peer check each other's signatures.
 //!
-//! Needs python3 with pymavlink (`.ci/run` installs it). Without it the tests print why and
-//! pass, unless CI is set: then they fail, so CI cannot skip them silently.
+//! Needs python3 with pymavlink (tests/install-peers installs it). Without it the tests print why and
+//! pass, except under tests/run or CI (`gecko_testkit::peers_required`): there they fail, so
+//! the README's test command never skips them silently.
 //!
 //! Each test has its own UDP port, service prefix and scratch directory; the tests that run a
 //! link take turns (one lock), so that a loaded two-core machine still keeps the 1 kHz loop.

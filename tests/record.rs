@@ -4,8 +4,9 @@
 //! gain (differences found); `gecko record` of a live stack, stopped by SIGTERM and by
 //! `--duration-s`; bad files refused with a clear error.
 //!
-//! Needs python3 with `mcap` (`.ci/run` installs it). Without it the Python checks print why
-//! and pass, unless CI is set: then they fail, so CI cannot skip them silently.
+//! Needs python3 with `mcap` (tests/install-peers installs it). Without it the Python checks
+//! print why and pass, except under tests/run or CI (`gecko_testkit::peers_required`): there
+//! they fail, so the README's test command never skips them silently.
 
 // Tests may unwrap (clippy.toml allows it inside #[test] only; the helpers here too).
 #![allow(clippy::unwrap_used, clippy::expect_used)]

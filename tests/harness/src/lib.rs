@@ -1,6 +1,7 @@
 //! gecko's test harness, shared by every end-to-end test in tests/:
 //!
-//! * where things are: the repo, configs, fixtures and the built binaries;
+//! * where things are: the repo, configs, fixtures, and the workspace's binaries, built for
+//!   the test run ([`exe`]);
 //! * [`Scratch`]: a temporary directory (tempfile) that is kept, and named, when a test fails;
 //! * [`spawn`]: a gecko process with its log in a file; [`signal`], [`exits_within`];
 //! * [`Stack`]: a controller and a loopback plant on a prefix of their own, stopped on drop;
@@ -64,21 +65,86 @@ pub fn run(name: &str, mode: FilterMode) -> gecko_sim::SimRun {
     gecko_sim::simulate(&s).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// A workspace binary next to the test binaries (`cargo build --release --workspace` builds
-/// them all; `cargo test` builds only a package's own).
+/// A workspace binary, built for this test run: the first call in a test process runs
+/// [`build_binaries`], so that `cargo test` alone (which builds a package's binaries only for
+/// that package's own tests) runs the binaries of the code under test, never stale ones.
 pub fn exe(name: &str) -> PathBuf {
-    let mut dir = std::env::current_exe().unwrap_or_else(|e| panic!("{e}"));
+    let dir = match build_binaries() {
+        Ok(dir) => dir,
+        Err(e) => panic!("{e}"),
+    };
+    let exe = dir.join(name);
+    assert!(
+        exe.exists(),
+        "{} is not a binary of the workspace (built into {})",
+        name,
+        dir.display()
+    );
+    exe
+}
+
+/// Where a build of the running test's profile puts its binaries, and the cargo arguments
+/// that make it: `<target>/<profile>/deps/<test>` gives `<target>/<profile>`, with
+/// `--release` for `release`, nothing for `debug` and `--profile NAME` for a custom profile.
+fn build_layout(test_exe: &Path) -> Result<(PathBuf, PathBuf, Vec<String>), String> {
+    let mut dir = test_exe.to_path_buf();
     dir.pop();
     if dir.ends_with("deps") {
         dir.pop();
     }
-    let exe = dir.join(name);
-    assert!(
-        exe.exists(),
-        "{} not built: run `cargo build --release --workspace` first",
-        exe.display()
-    );
-    exe
+    let profile = dir
+        .file_name()
+        .and_then(|p| p.to_str())
+        .ok_or_else(|| format!("{}: no profile directory above it", test_exe.display()))?
+        .to_string();
+    let target = dir
+        .parent()
+        .ok_or_else(|| format!("{}: no target directory above it", dir.display()))?
+        .to_path_buf();
+    let args = match profile.as_str() {
+        "release" => vec!["--release".to_string()],
+        "debug" => vec![],
+        other => vec!["--profile".to_string(), other.to_string()],
+    };
+    Ok((dir, target, args))
+}
+
+/// Builds the workspace's binaries (`cargo build --workspace --bins`, the build a deployment
+/// makes) with the profile and target directory of the running test, once per test process;
+/// returns the directory they are in. Its features are resolved without dev-dependencies, so
+/// the first time it compiles the libraries again beside `cargo test`'s (about a minute and a
+/// half here); after that it rebuilds what changed. (`--tests` would share `cargo test
+/// --workspace`'s build, but under `cargo test -p ...` it would build every test of the
+/// workspace.) Cargo's own lock orders test processes that build at once; an up-to-date build
+/// takes under a second. Its output is shown if it fails.
+pub fn build_binaries() -> Result<PathBuf, String> {
+    static BUILT: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let test_exe = std::env::current_exe().map_err(|e| format!("current_exe: {e}"))?;
+            let (dir, target, args) = build_layout(&test_exe)?;
+            // `cargo test` gives its path as CARGO; a test binary run by hand falls back to PATH.
+            let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+            let mut cmd = Command::new(&cargo);
+            cmd.args(["build", "--workspace", "--bins", "--manifest-path"])
+                .arg(repo().join("Cargo.toml"))
+                .arg("--target-dir")
+                .arg(&target)
+                .args(&args)
+                .env("CARGO_TERM_COLOR", "never");
+            let out = cmd
+                .output()
+                .map_err(|e| format!("{cmd:?} cannot be run: {e}"))?;
+            if !out.status.success() {
+                return Err(format!(
+                    "{cmd:?} failed ({}):\n{}",
+                    out.status,
+                    String::from_utf8_lossy(&out.stderr)
+                ));
+            }
+            Ok(dir)
+        })
+        .clone()
 }
 
 /// The `gecko` tool.
@@ -199,15 +265,18 @@ pub fn exits_within(mut cmd: Command, limit: Duration) -> (Option<i32>, String, 
     }
 }
 
-/// Whether the tests run under CI (`CI` set, not empty, "0" or "false"): then a missing test
-/// peer (python3 or a Python package) fails the test instead of skipping it.
-pub fn ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false")
+/// Whether a missing test peer (systemd-analyze, python3 or a Python package) fails the test
+/// instead of skipping it: under tests/run, which installs the peers and sets
+/// `GECKO_TEST_PEERS=required`, and under CI (`CI` set, not empty, "0" or "false").
+pub fn peers_required() -> bool {
+    let set =
+        |name: &str| std::env::var(name).is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
+    std::env::var("GECKO_TEST_PEERS").is_ok_and(|v| v == "required") || set("CI")
 }
 
 /// Whether python3 runs `probe` (Python code that imports what a test needs, from pip
-/// package `package`); without it the test is skipped with the reason printed, except under
-/// [`ci`], where it fails.
+/// package `package`); without it the test is skipped with the reason printed, except where
+/// [`peers_required`], where it fails.
 pub fn have_python(test: &str, probe: &str, package: &str) -> bool {
     let reason = match Command::new("python3").args(["-c", probe]).output() {
         Err(e) => format!("python3 cannot be run: {e}"),
@@ -221,11 +290,11 @@ pub fn have_python(test: &str, probe: &str, package: &str) -> bool {
         Ok(_) => return true,
     };
     assert!(
-        !ci(),
-        "{test}: CI is set and {reason}; .ci/run installs it with `python3 -m pip install {package}`"
+        !peers_required(),
+        "{test}: the test peers are required and {reason}; tests/install-peers installs it"
     );
     eprintln!(
-        "SKIPPED {test}: {reason} (`python3 -m pip install {package}`; with CI=true this fails)"
+        "SKIPPED {test}: {reason} (tests/install-peers installs it; under tests/run this fails)"
     );
     false
 }
@@ -534,5 +603,32 @@ impl Drop for KillOnDrop {
     fn drop(&mut self) {
         let _ = self.0.kill();
         let _ = self.0.wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_test_binary_names_its_profile_and_target_directory() {
+        let (dir, target, args) =
+            build_layout(Path::new("/t/target/release/deps/hil-0123")).unwrap();
+        assert_eq!(dir, Path::new("/t/target/release"));
+        assert_eq!(target, Path::new("/t/target"));
+        assert_eq!(args, ["--release"]);
+        let (dir, _, args) = build_layout(Path::new("/t/target/debug/deps/hil-0123")).unwrap();
+        assert_eq!(dir, Path::new("/t/target/debug"));
+        assert!(args.is_empty());
+        let (_, _, args) = build_layout(Path::new("/t/target/small/deps/x")).unwrap();
+        assert_eq!(args, ["--profile", "small"]);
+        assert!(build_layout(Path::new("/x")).is_err());
+    }
+
+    #[test]
+    fn the_workspace_binaries_are_built_for_the_test_run() {
+        for name in ["gecko", "gecko-controller", "gecko-plant", "gecko-bridge"] {
+            assert!(exe(name).is_file(), "{name}");
+        }
     }
 }
