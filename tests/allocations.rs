@@ -180,9 +180,11 @@ fn culled_joint_ticks_on_maps_of_many_obstacles_allocate_only_clarabels_one_per_
 }
 
 #[test]
-fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
+fn pilot_ticks_with_the_planner_and_its_restarts_allocate_only_clarabels_one_per_solve() {
     // The planner plans on its own thread (and may allocate there); the ticks that ask for a
-    // plan, adopt it and follow it allocate nothing of ours. The counter is per thread.
+    // plan, adopt it and follow it allocate nothing of ours, and neither does a restart (a
+    // plant that started again), also one that comes while a plan is being made. The counter
+    // is per thread.
     let s = gecko_testkit::load("switchback.toml");
     assert!(s.controller.planner.enabled);
     let mut pilot = gecko_planner::Pilot::new(
@@ -191,26 +193,44 @@ fn pilot_ticks_with_the_planner_allocate_only_clarabels_one_per_solve() {
         gecko_planner::pilot::PlanWait::Deterministic,
     )
     .unwrap_or_else(|e| panic!("{e}"));
-    let mut plant = Plant::new(s.plant, s.initial);
     let dt = s.controller.dt_s;
     let (mut solves, mut fast_path) = (0, 0);
-    for k in 0..20_000u32 {
-        let x = plant.state().measure();
-        let (clarabel, fast) = solves_of(pilot.controller());
+    // Three passes of the scenario, as a looping plant gives them: the pilot restarts before
+    // the second, and again 5 ticks into the third (its first plan still in progress).
+    for (pass, ticks) in [(0, 12_000u32), (1, 12_000), (2, 5), (3, 12_000)] {
+        let mut plant = Plant::new(s.plant, s.initial);
         let before = allocations();
-        let cmd = pilot.step(f64::from(k) * dt, &x);
-        let after = solves_of(pilot.controller());
-        let solved = after.0 - clarabel;
-        fast_path += after.1 - fast;
+        if pass > 0 {
+            pilot.restart();
+        }
         assert_eq!(
             allocations() - before,
-            solved,
-            "tick {k}: allocations beyond Clarabel's own"
+            0,
+            "pass {pass}: the restart allocated"
         );
-        solves += solved;
-        assert!(!plant.step(cmd.thrust_n, cmd.torque_nm).detached);
+        for k in 0..ticks {
+            let x = plant.state().measure();
+            let (clarabel, fast) = solves_of(pilot.controller());
+            let before = allocations();
+            let cmd = pilot.step(f64::from(k) * dt, &x);
+            let after = solves_of(pilot.controller());
+            let solved = after.0 - clarabel;
+            fast_path += after.1 - fast;
+            assert_eq!(
+                allocations() - before,
+                solved,
+                "pass {pass} tick {k}: allocations beyond Clarabel's own"
+            );
+            solves += solved;
+            assert!(!plant.step(cmd.thrust_n, cmd.torque_nm).detached);
+        }
+        if ticks > 5 {
+            assert!(
+                pilot.report().adopted >= 1,
+                "pass {pass}: the plan was adopted"
+            );
+        }
     }
-    assert!(pilot.report().adopted >= 1, "the plan was adopted");
     assert!(solves + fast_path > 0, "no joint QP solved");
 }
 

@@ -91,3 +91,51 @@ fn the_simulation_is_deterministic() {
     let b = run("paper.toml", FilterMode::Joint);
     assert_eq!(a.trace, b.trace);
 }
+
+/// A scenario flown by a pilot that flew part of another pass and restarted in place
+/// ([`gecko_planner::Pilot::restart`]) gives the commands of a new pilot, tick for tick, with
+/// the planner off (paper.toml) and on (switchback.toml, its plans in lockstep).
+#[test]
+fn a_restarted_pilot_flies_the_scenario_as_a_new_one() {
+    use gecko_planner::{pilot::PlanWait, Pilot};
+    use gecko_plant::Plant;
+    for name in ["paper.toml", "switchback.toml"] {
+        let s = gecko_testkit::load(name);
+        let new_pilot = || {
+            Pilot::new(
+                s.controller.clone(),
+                s.goal_time_s(),
+                PlanWait::Deterministic,
+            )
+            .unwrap_or_else(|e| panic!("{e}"))
+        };
+        let fly = |pilot: &mut Pilot, ticks: u32| {
+            let mut plant = Plant::new(s.plant, s.initial);
+            (0..ticks)
+                .map(|k| {
+                    let cmd =
+                        pilot.step(f64::from(k) * s.controller.dt_s, &plant.state().measure());
+                    plant.step(cmd.thrust_n, cmd.torque_nm);
+                    (cmd.thrust_n, cmd.torque_nm)
+                })
+                .collect::<Vec<_>>()
+        };
+        let fresh = fly(&mut new_pilot(), 15_000);
+        let mut restarted = new_pilot();
+        fly(&mut restarted, 7_000);
+        restarted.restart();
+        let again = fly(&mut restarted, 15_000);
+        let first_difference = fresh.iter().zip(&again).position(|(a, b)| a != b);
+        assert_eq!(
+            first_difference, None,
+            "{name}: the restarted pilot differs from tick"
+        );
+        if s.controller.planner.enabled {
+            // The report starts again with the restart: this is the plan made after it.
+            assert!(
+                restarted.report().adopted >= 1,
+                "{name}: no plan after the restart"
+            );
+        }
+    }
+}

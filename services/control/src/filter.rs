@@ -456,6 +456,20 @@ impl SafetyFilter {
         })
     }
 
+    /// Forgets what the last tick left (the held thrust, the solvers' warm starts), so that
+    /// the next tick is filtered as by a new filter; allocates nothing.
+    pub fn restart(&mut self) {
+        self.last_thrust = None;
+        if let Some(qp) = &mut self.qp {
+            qp.forget_warm_start();
+        }
+        if let Some(c) = &mut self.culled {
+            for (_, qp) in &mut c.rungs {
+                qp.forget_warm_start();
+            }
+        }
+    }
+
     /// The nearest obstacle's h_obst at (y, z) [m^2] (true radii; +inf without obstacles): the
     /// least over every obstacle. With the grid (joint, `joint_cull`) it searches disks of
     /// doubling radius R until the least h found is at most R^2 - r_max^2, below which no

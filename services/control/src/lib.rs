@@ -236,6 +236,15 @@ impl Controller {
         std::mem::replace(&mut self.reference, reference)
     }
 
+    /// Starts the control law again, as [`Controller::new`] would, without rebuilding the
+    /// solver (no allocation): the start-up press, the held pitch, the direction and the
+    /// filter's memory of the last tick are forgotten; the reference and the counters are kept.
+    pub fn restart(&mut self) {
+        self.beta_hold = None;
+        self.reverse = false;
+        self.filter.restart();
+    }
+
     /// The reference in use, if any.
     pub fn reference(&self) -> Option<&Reference> {
         self.reference.as_ref()

@@ -391,6 +391,12 @@ impl JointQp {
         self.active.clear();
     }
 
+    /// Forgets the last tick's active rows (the fast path's first guess), as a new solver
+    /// would; the counts are kept.
+    pub fn forget_warm_start(&mut self) {
+        self.active.clear();
+    }
+
     /// Whether the fast path is on.
     pub fn fast_path(&self) -> bool {
         self.fast_path

@@ -18,10 +18,11 @@
 //!   node publishes the failsafe hold ([`gecko_control::Controller::hold_command`]) from the
 //!   newest valid state, says so on its health topic and in the log, and goes back to the
 //!   control law as soon as fresh state returns.
-//! * **Restart.** The control law starts again (the pilot is built again: trajectory clock,
-//!   held heading, the joint filter's last thrust, the plan) when the state's `sim_time_s`
-//!   goes back or a new publisher sends the state: a looping plant (`gecko soak`) or a
-//!   restarted one. That rebuild allocates (once per restart, not per tick) and is counted.
+//! * **Restart.** The control law starts again in place ([`gecko_planner::Pilot::restart`]:
+//!   trajectory clock, held pitch, the joint filter's last thrust, a new plan asked for) when
+//!   the state's `sim_time_s` goes back or a new publisher sends the state: a looping plant
+//!   (`gecko soak`) or a restarted one. The tick that restarts waits for nothing (a plan being
+//!   made is left to finish and discarded) and allocates nothing of ours; it is counted.
 //! * **Solver fallback.** A joint-QP answer that Clarabel did not solve is replaced by the
 //!   paper cascade, braking, within the same tick (`FilterStatus::SolverFallback`); the node
 //!   counts those ticks and logs the count at the health period.

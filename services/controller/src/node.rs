@@ -1,7 +1,7 @@
 //! The controller's decisions: one tick per call, time injected, no ports.
 
 use gecko_config::{RealtimeParams, Scenario};
-use gecko_control::{Command, ControllerParams, FilterStatus, WallState};
+use gecko_control::{Command, FilterStatus, WallState};
 use gecko_msgs::{command_flags, node_kind, run_state, CommandSample, HealthSample, StateSample};
 use gecko_planner::pilot::{Pilot, PlanWait};
 use gecko_runtime::executor::{Cadence, Clocking, Inbox, Node, Step, Tick};
@@ -86,9 +86,6 @@ struct Latest {
 #[derive(Debug)]
 pub struct ControllerNode {
     pilot: Pilot,
-    params: ControllerParams,
-    goal_time_s: f64,
-    wait: PlanWait,
     clocking: Clocking,
     rt: RealtimeParams,
     limits: StateLimits,
@@ -119,10 +116,7 @@ impl ControllerNode {
         let goal_time_s = scenario.goal_time_s();
         let period_ns = (params.dt_s * 1e9).round() as u64;
         Ok(ControllerNode {
-            pilot: Pilot::new(params.clone(), goal_time_s, wait)?,
-            params,
-            goal_time_s,
-            wait,
+            pilot: Pilot::new(params, goal_time_s, wait)?,
             clocking,
             rt: scenario.realtime,
             limits: StateLimits {
@@ -227,7 +221,8 @@ impl Node for ControllerNode {
         let now = tick.now_ns;
         if self.take_states(now, inputs) {
             // Time went back or another plant took over: the scenario starts again.
-            self.pilot = Pilot::new(self.params.clone(), self.goal_time_s, self.wait)?;
+            // In place: no thread joined, no solver rebuilt, nothing of ours allocated.
+            self.pilot.restart();
             self.c.resets += 1;
             self.last_answered = None;
             tracing::info!(

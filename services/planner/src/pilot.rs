@@ -1,7 +1,11 @@
 //! The controller with a planner beside it: the plan is made on a worker thread and handed
 //! in between ticks; stalls are detected on the tick (time injected) and ask for a new plan.
+//! A restart ([`Pilot::restart`]) starts the law again in place: the worker stays, and the
+//! plans asked for before it are discarded by their generation, so no tick waits for one.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use gecko_control::{
@@ -45,28 +49,43 @@ pub struct PilotReport {
 }
 
 enum Job {
-    Plan(Start),
+    /// A plan from this start, for the pilot's generation (restarts) it was asked in.
+    Plan(Start, u64),
     /// What a tick replaced, dropped on the worker (its deallocations off the tick).
     Drop(Option<Reference>, Vec<[f64; 2]>),
 }
 
+/// How the worker plans: [`plan`], or a stand-in in the tests.
+type Planner = fn(&ControllerParams, Start, f64) -> Plan;
+
 struct Worker {
     jobs: SyncSender<Job>,
-    plans: Receiver<Plan>,
+    /// Plans with the generation they were asked in.
+    plans: Receiver<(u64, Plan)>,
+    /// The pilot's generation: a job of an older one is skipped unplanned.
+    generation: Arc<AtomicU64>,
     handle: Option<JoinHandle<()>>,
 }
 
 impl Worker {
-    fn spawn(params: ControllerParams, goal_time_s: f64) -> std::io::Result<Worker> {
+    fn spawn(
+        params: ControllerParams,
+        goal_time_s: f64,
+        planner: Planner,
+    ) -> std::io::Result<Worker> {
         let (jobs, job_rx) = mpsc::sync_channel::<Job>(4);
-        let (plan_tx, plans) = mpsc::sync_channel::<Plan>(2);
+        let (plan_tx, plans) = mpsc::sync_channel::<(u64, Plan)>(2);
+        let generation = Arc::new(AtomicU64::new(0));
+        let current = Arc::clone(&generation);
         let handle = std::thread::Builder::new()
             .name("gecko-planner".into())
             .spawn(move || {
                 for job in job_rx {
                     match job {
-                        Job::Plan(start) => {
-                            if plan_tx.send(plan(&params, start, goal_time_s)).is_err() {
+                        Job::Plan(_, g) if g < current.load(Ordering::Acquire) => {}
+                        Job::Plan(start, g) => {
+                            let p = planner(&params, start, goal_time_s);
+                            if plan_tx.send((g, p)).is_err() {
                                 break;
                             }
                         }
@@ -77,14 +96,21 @@ impl Worker {
         Ok(Worker {
             jobs,
             plans,
+            generation,
             handle: Some(handle),
         })
+    }
+
+    /// Hands what a tick replaced to the worker, to be freed there (here if its queue is full).
+    fn discard(&self, reference: Option<Reference>, path: Vec<[f64; 2]>) {
+        let _ = self.jobs.try_send(Job::Drop(reference, path));
     }
 }
 
 impl Drop for Worker {
     fn drop(&mut self) {
-        // Closing the job channel ends the thread after the plan it may be making.
+        // Closing the job channel ends the thread after the plan it may be making. Only a
+        // pilot that is dropped waits for it, never a tick (a restart keeps the worker).
         let (closed, _) = mpsc::sync_channel(0);
         self.jobs = closed;
         if let Some(h) = self.handle.take() {
@@ -117,6 +143,8 @@ pub struct Pilot {
     goal_time_s: f64,
     goal: [f64; 2],
     tick: u64,
+    /// Restarts so far: the plans of older generations are discarded.
+    generation: u64,
     /// The tick at which the plan asked for is due.
     due: Option<u64>,
     rest_s: f64,
@@ -143,12 +171,21 @@ impl Pilot {
         goal_time_s: f64,
         wait: PlanWait,
     ) -> Result<Pilot, PilotError> {
+        Pilot::with_planner(params, goal_time_s, wait, plan)
+    }
+
+    fn with_planner(
+        params: ControllerParams,
+        goal_time_s: f64,
+        wait: PlanWait,
+        planner: Planner,
+    ) -> Result<Pilot, PilotError> {
         let on = params.planner.enabled;
         let goal_p = Reference::follow(params.trajectory, goal_time_s)
             .target(goal_time_s)
             .p;
         let worker = if on {
-            Some(Worker::spawn(params.clone(), goal_time_s)?)
+            Some(Worker::spawn(params.clone(), goal_time_s, planner)?)
         } else {
             None
         };
@@ -167,6 +204,7 @@ impl Pilot {
             goal_time_s,
             goal: [goal_p.x, goal_p.y],
             tick: 0,
+            generation: 0,
             due: None,
             rest_s: 0.0,
             off_s: 0.0,
@@ -177,6 +215,32 @@ impl Pilot {
                 ..PilotReport::default()
             },
         })
+    }
+
+    /// Starts again from the first tick, as a new pilot would (a plant that restarted, time
+    /// that went back), without waiting for anything and allocating nothing of ours: the
+    /// controller restarts in place, the plan being made is left to finish on the worker and
+    /// discarded with every older one, and the first tick asks for a new plan. The report
+    /// starts again; the controller's counters go on.
+    pub fn restart(&mut self) {
+        self.controller.restart();
+        self.tick = 0;
+        self.due = None;
+        self.rest_s = 0.0;
+        self.off_s = 0.0;
+        self.last_request_t = f64::NEG_INFINITY;
+        self.report = PilotReport {
+            planned: self.report.planned,
+            on_time: true,
+            ..PilotReport::default()
+        };
+        if let Some(w) = &self.worker {
+            self.generation += 1;
+            w.generation.store(self.generation, Ordering::Release);
+            // The raw target until the new plan is adopted, as at the start.
+            let old = self.controller.set_reference(None);
+            w.discard(old, Vec::new());
+        }
     }
 
     /// The controller.
@@ -257,7 +321,7 @@ impl Pilot {
             position: [x.y, x.z],
             t: (t - self.controller.params().startup_press_s).max(0.0),
         };
-        if w.jobs.try_send(Job::Plan(start)).is_ok() {
+        if w.jobs.try_send(Job::Plan(start, self.generation)).is_ok() {
             self.due =
                 Some(self.tick + u64::from(self.controller.params().planner.adopt_after_ticks));
             self.last_request_t = t;
@@ -271,21 +335,30 @@ impl Pilot {
         if self.tick < due {
             return;
         }
-        let got = match self.wait {
-            // Polled, not a blocking recv: a blocking receive registers this thread with the
-            // channel, which allocates; the tick allocates nothing of ours.
-            PlanWait::Deterministic => loop {
-                match w.plans.try_recv() {
-                    Ok(p) => break Some(p),
-                    Err(TryRecvError::Empty) => std::thread::yield_now(),
-                    Err(TryRecvError::Disconnected) => break None,
+        let got = loop {
+            let received = match self.wait {
+                // Polled, not a blocking recv: a blocking receive registers this thread with
+                // the channel, which allocates; the tick allocates nothing of ours.
+                PlanWait::Deterministic => match w.plans.try_recv() {
+                    Err(TryRecvError::Empty) => {
+                        std::thread::yield_now();
+                        continue;
+                    }
+                    other => other,
+                },
+                PlanWait::Never => match w.plans.try_recv() {
+                    Err(TryRecvError::Empty) => return,
+                    other => other,
+                },
+            };
+            match received {
+                // A plan asked for before a restart: freed on the worker, and on to the next.
+                Ok((g, stale)) if g != self.generation => {
+                    w.discard(Some(stale.reference), stale.path)
                 }
-            },
-            PlanWait::Never => match w.plans.try_recv() {
-                Ok(p) => Some(p),
-                Err(TryRecvError::Empty) => return,
-                Err(TryRecvError::Disconnected) => None,
-            },
+                Ok((_, p)) => break Some(p),
+                Err(_) => break None,
+            }
         };
         self.due = None;
         let Some(plan) = got else {
@@ -307,8 +380,7 @@ impl Pilot {
         let path = std::mem::take(&mut plan.path);
         let old = self.controller.set_reference(Some(plan.reference));
         if let Some(w) = &self.worker {
-            // If the worker's queue is full they are dropped here.
-            let _ = w.jobs.try_send(Job::Drop(old, path));
+            w.discard(old, path);
         }
     }
 }
@@ -419,5 +491,109 @@ mod tests {
         let b = pilot.step(1.0 + 9.0, &x).reference;
         assert_eq!(a, b);
         assert_eq!(pilot.report().adopted, 0);
+    }
+    /// Set while the gated planner is inside a plan; it plans only once `OPEN` is set.
+    static STARTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    static OPEN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+    /// [`plan`], held at its start until the test opens the gate: a plan as slow as the
+    /// test wants.
+    fn gated_plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
+        STARTED.store(true, Ordering::SeqCst);
+        while !OPEN.load(Ordering::SeqCst) {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        plan(params, start, goal_time_s)
+    }
+
+    #[test]
+    fn a_restart_waits_for_no_plan_and_the_plans_asked_before_it_are_discarded() {
+        let mut pilot = Pilot::with_planner(params(), 19.0, PlanWait::Never, gated_plan)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let start = WallState {
+            gamma: 0.3,
+            ..WallState::default()
+        };
+        pilot.step(0.0, &start);
+        let t0 = std::time::Instant::now();
+        while !STARTED.load(Ordering::SeqCst) {
+            assert!(t0.elapsed().as_secs() < 30, "the planner never started");
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        // The worker is inside the first plan and stays there until the gate opens: if a
+        // restart or a tick waited for it, the ticks below would never end.
+        let moved = WallState {
+            y: 0.6,
+            z: 0.6,
+            gamma: 0.3,
+            ..WallState::default()
+        };
+        let (done_tx, done_rx) = mpsc::channel();
+        let ticking = std::thread::spawn(move || {
+            pilot.restart();
+            for k in 0..500 {
+                pilot.step(f64::from(k) * 1e-3, &moved);
+            }
+            let _ = done_tx.send(());
+            pilot
+        });
+        let finished = done_rx.recv_timeout(std::time::Duration::from_secs(30));
+        OPEN.store(true, Ordering::SeqCst);
+        assert!(finished.is_ok(), "a tick waited for the plan in progress");
+        let mut pilot = ticking
+            .join()
+            .unwrap_or_else(|_| panic!("the ticking thread"));
+        assert_eq!(
+            pilot.report().adopted,
+            0,
+            "nothing adopted while the planner was busy"
+        );
+        // The plan asked for before the restart comes back first and is discarded; the one
+        // asked for after it, from where the drone is now, is adopted.
+        let mut k = 500;
+        while pilot.report().adopted == 0 {
+            assert!(k < 600_000, "the new plan never came");
+            pilot.step(f64::from(k) * 1e-3, &moved);
+            k += 1;
+            std::thread::yield_now();
+        }
+        assert_eq!(pilot.report().adopted, 1);
+        let r = pilot
+            .controller()
+            .reference()
+            .unwrap_or_else(|| panic!("no reference"));
+        let t_req = -pilot.controller().params().startup_press_s;
+        let first = r.sample(t_req.max(0.0)).target.p;
+        assert!(
+            (first.x - 0.6).abs() < 0.06 && (first.y - 0.6).abs() < 0.06,
+            "the adopted plan starts at {first:?}, not where the drone was after the restart"
+        );
+    }
+
+    #[test]
+    fn a_restart_in_lockstep_adopts_the_new_plan_after_the_fixed_delay() {
+        let mut pilot =
+            Pilot::new(params(), 19.0, PlanWait::Deterministic).unwrap_or_else(|e| panic!("{e}"));
+        let x = WallState {
+            gamma: 0.3,
+            ..WallState::default()
+        };
+        let delay = pilot.controller().params().planner.adopt_after_ticks;
+        // A plan asked for and not yet adopted when the restart comes.
+        for k in 0..delay / 2 {
+            pilot.step(f64::from(k) * 1e-3, &x);
+        }
+        pilot.restart();
+        assert!(
+            pilot.controller().reference().is_none(),
+            "the raw target until a plan"
+        );
+        for k in 0..delay {
+            pilot.step(f64::from(k) * 1e-3, &x);
+            assert_eq!(pilot.report().adopted, 0, "tick {k}");
+        }
+        pilot.step(f64::from(delay) * 1e-3, &x);
+        assert_eq!(pilot.report().adopted, 1);
+        assert_eq!(pilot.report().late, 0);
     }
 }
