@@ -1,6 +1,6 @@
 //! Frames: gecko's wall frame and body axes against MAVLink's local NED and body FRD.
 //!
-//! gecko (DESIGN.md): the wall is the plane x = 0 with normal e1, e2 runs along the wall,
+//! gecko (docs/model.md): the wall is the plane x = 0 with normal e1, e2 runs along the wall,
 //! e3 points up; R = Rx(beta) Ry(gamma) maps body to wall; body axis b3 is the thrust and
 //! driving direction, b1 the wall normal at zero angles, b2 the axle.
 //!
@@ -13,8 +13,8 @@
 //! * FRD to gecko body: forward = b3, right = b2, down = -b1 (right-handed: b3 x b2 = -b1);
 //!   so MAVLink's roll rate is the rate about b3, pitch about b2, yaw about -b1;
 //! * body rate omega = beta' (cos g, 0, sin g) + gamma' (0, 1, 0)
-//!   ([`gecko_control::model::body_rate`], derived from R; DESIGN.md prints -sin g, which
-//!   the finite-difference test below refutes), so beta' = omega1 cos g + omega3 sin g and
+//!   ([`gecko_control::model::body_rate`], derived from R; the paper's Psi in (2) gives -sin g,
+//!   which the finite-difference test below refutes), so beta' = omega1 cos g + omega3 sin g and
 //!   gamma' = omega2.
 
 use gecko_control::WallState;

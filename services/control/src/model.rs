@@ -1,4 +1,4 @@
-//! The wall-drone model as the controller sees it (DESIGN.md, "The model").
+//! The wall-drone model as the controller sees it (docs/model.md).
 //!
 //! Frames: the wall is the plane x = 0; on it, `y` points sideways and `z` up, gravity is
 //! `-g e3`. `beta` is the heading on the wall (the paper's roll), `gamma` the pitch away from
@@ -101,7 +101,7 @@ pub fn lateral(beta: f64) -> Vector2<f64> {
 /// Thrust f \[N\] that gives the acceleration `accel` [m/s^2] along the heading while gripping.
 ///
 /// From the heading balance m V' = f cos(gamma) - m g cos(beta): f = m (a + g cos b) / cos g.
-/// With v3 = V cos g this is the DESIGN.md form
+/// With v3 = V cos g this is the v3 form of docs/model.md
 /// f = m [a3 / cos^2 g + v3 sin g g' / cos^3 g + g cos b / cos g], a3 = dv3/dt.
 /// The paper's printed f1, f2, f3 are wrong in their gamma-dot terms.
 pub fn thrust_for_accel(model: &ModelParams, beta: f64, gamma: f64, accel: f64) -> f64 {

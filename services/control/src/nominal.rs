@@ -75,7 +75,7 @@ pub fn heading_of(w: Vector2<f64>, w_dot: Vector2<f64>, w_ddot: Vector2<f64>) ->
 }
 
 /// Hold: stay where you are with the heading `beta_hold`, pitch to gamma_d.
-/// Used for the start-up press (DESIGN.md: press to the wall before moving or turning).
+/// Used for the start-up press (docs/model.md: press to the wall before moving or turning).
 pub fn hold(gains: &TrackingGains, x: &WallState, beta_hold: f64) -> Nominal {
     let v = x.speed();
     let v3 = v * x.gamma.cos();
