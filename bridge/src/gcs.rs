@@ -188,21 +188,14 @@ impl Default for Window {
     }
 }
 
-/// Whether a filter status means the barrier conditions could not all be kept as asked.
+/// Whether a filter status byte means the barrier conditions could not all be kept as asked
+/// (a byte that is no status counts as trouble).
 fn filter_trouble(status: u8) -> bool {
-    status >= FilterStatus::SlackUsed as u8
+    FilterStatus::try_from(status).map_or(true, FilterStatus::is_trouble)
 }
 
 fn filter_name(status: u8) -> &'static str {
-    match status {
-        0 => "nominal",
-        1 => "active",
-        2 => "slack used",
-        3 => "degenerate",
-        4 => "infeasible",
-        5 => "solver fallback",
-        _ => "unknown",
-    }
+    FilterStatus::try_from(status).map_or("unknown", FilterStatus::name)
 }
 
 /// The bridge's own messages to the ground stations, from what the node sees.

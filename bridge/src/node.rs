@@ -376,12 +376,9 @@ impl BridgeNode {
             clock_offset_ms: 0,
             refused_log: RateLimit::per_second(),
             state_limits: StateLimits {
-                max_speed_m_s: scenario.divergence.max_speed_m_s,
-                max_rate_rad_s: scenario.divergence.max_rate_rad_s,
-                max_step_s: scenario.realtime.stale_state_ns as f64 * 1e-9,
                 // Our own receive time stamps the sample: it cannot be ahead of us.
                 max_future_ns: 0,
-                area_m: scenario.wall_area_m,
+                ..scenario.state_limits()
             },
             last_plausible: None,
             pairs: 0,
@@ -582,19 +579,8 @@ impl BridgeNode {
         }
         self.last_boot = Some((boot_ms, now));
         self.pairs += 1;
-        let candidate = StateSample {
-            seq: self.pairs,
-            stamp_ns: now,
-            sim_time_s: (boot_ms as i64 + self.clock_offset_ms) as f64 * 1e-3,
-            y: x.y,
-            z: x.z,
-            y_dot: x.y_dot,
-            z_dot: x.z_dot,
-            beta: x.beta,
-            gamma: x.gamma,
-            beta_dot: x.beta_dot,
-            gamma_dot: x.gamma_dot,
-        };
+        let sim_time_s = (boot_ms as i64 + self.clock_offset_ms) as f64 * 1e-3;
+        let candidate = StateSample::new(self.pairs, now, sim_time_s, &x);
         // The innovation gate: a state that could not follow the last believed one is not
         // published (the controller's state goes stale and its failsafe holds).
         if let Err(why) = plausible::check(

@@ -230,11 +230,11 @@ fn a_flickering_filter_is_said_once_a_second_with_what_was_held_back() {
     assert_eq!(
         said,
         vec![
-            (1, "filter slack used h_obst=0.004 h_slip=1.50".to_string()),
+            (1, "filter slack h_obst=0.004 h_slip=1.50".to_string()),
             (2, "filter conditions hold again".to_string()),
             (
                 1001,
-                "filter slack used h_obst=0.004 h_slip=1.50 (+499)".to_string()
+                "filter slack h_obst=0.004 h_slip=1.50 (+499)".to_string()
             ),
             (1002, "filter conditions hold again (+499)".to_string()),
         ]

@@ -217,8 +217,11 @@ pub fn record(args: &RunArgs, scenario: &Scenario) -> Result<Recording> {
     Ok(rec)
 }
 
-fn command_of(c: &CommandSample) -> Command {
-    Command {
+/// The controller's command as it published it; `None` for a filter status byte that is no
+/// [`FilterStatus`] (the row then has the plant's applied values only, and is counted).
+fn command_of(c: &CommandSample) -> Option<Command> {
+    let status = FilterStatus::try_from(c.filter_status).ok()?;
+    Some(Command {
         thrust_n: c.thrust_n,
         torque_nm: c.torque_nm,
         tau_beta: c.tau_beta,
@@ -227,20 +230,13 @@ fn command_of(c: &CommandSample) -> Command {
         nominal: (c.nominal[0], c.nominal[1], c.nominal[2]),
         h_obst: c.h_obst,
         h_slip: c.h_slip,
-        status: match c.filter_status {
-            1 => FilterStatus::Active,
-            2 => FilterStatus::SlackUsed,
-            3 => FilterStatus::Degenerate,
-            4 => FilterStatus::Infeasible,
-            5 => FilterStatus::SolverFallback,
-            _ => FilterStatus::Nominal,
-        },
+        status,
         slack: c.slack,
         qp_iterations: 0,
         saturated: c.flags & command_flags::SATURATED != 0,
         pressing: c.flags & command_flags::PRESSING != 0,
         reference: c.reference_m,
-    }
+    })
 }
 
 /// The trace of a recorded run: one row per plant step, joined by seq.
@@ -255,6 +251,7 @@ pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
     }
     let mut rows = Vec::with_capacity(rec.truths.len());
     let mut cmd_idx = 0usize;
+    let mut unknown_status = 0u64;
     let mut sorted: Vec<&CommandSample> = rec.commands.iter().collect();
     sorted.sort_by_key(|c| c.seq);
     for t in &rec.truths {
@@ -282,9 +279,21 @@ pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
             while cmd_idx < sorted.len() && sorted[cmd_idx].seq < t.command_seq {
                 cmd_idx += 1;
             }
-            match sorted.get(cmd_idx) {
-                Some(c) if c.seq == t.command_seq => command_of(c),
-                _ => Command {
+            let published = sorted
+                .get(cmd_idx)
+                .filter(|c| c.seq == t.command_seq)
+                .map(|c| command_of(c));
+            match published {
+                Some(Some(c)) => c,
+                Some(None) => {
+                    unknown_status += 1;
+                    Command {
+                        thrust_n: t.thrust_n,
+                        torque_nm: t.torque_nm,
+                        ..Command::default()
+                    }
+                }
+                None => Command {
                     thrust_n: t.thrust_n,
                     torque_nm: t.torque_nm,
                     ..Command::default()
@@ -312,6 +321,12 @@ pub fn trace(rec: &Recording, scenario: &Scenario) -> Vec<TraceRow> {
             gecko_sim::trace::target_at(scenario, time),
             p,
         ));
+    }
+    if unknown_status > 0 {
+        tracing::warn!(
+            commands = unknown_status,
+            "recorded commands with a filter status that is no FilterStatus: their trace rows have the applied values only"
+        );
     }
     // Where `gecko sim` ends the run: after the first step from the duration's last on
     // that starts at the goal.

@@ -185,6 +185,20 @@ impl Scenario {
     pub fn goal_time_s(&self) -> f64 {
         (self.duration_s - self.controller.startup_press_s).max(0.0)
     }
+
+    /// What a state sample of this scenario may do ([`gecko_msgs::plausible`]): move and turn
+    /// no faster than the divergence limits, advance by at most the stale-state time, stay in
+    /// the wall's working area, and be stamped at most 1 ms ahead of the receiver's clock (a
+    /// receiver that stamps the samples itself allows 0).
+    pub fn state_limits(&self) -> gecko_msgs::plausible::StateLimits {
+        gecko_msgs::plausible::StateLimits {
+            max_speed_m_s: self.divergence.max_speed_m_s,
+            max_rate_rad_s: self.divergence.max_rate_rad_s,
+            max_step_s: self.realtime.stale_state_ns as f64 * 1e-9,
+            max_future_ns: 1_000_000,
+            area_m: self.wall_area_m,
+        }
+    }
 }
 
 impl Scenario {

@@ -61,6 +61,51 @@ pub enum FilterStatus {
     SolverFallback = 5,
 }
 
+impl FilterStatus {
+    /// Every status, in the order of their wire values.
+    pub const ALL: [FilterStatus; 6] = [
+        FilterStatus::Nominal,
+        FilterStatus::Active,
+        FilterStatus::SlackUsed,
+        FilterStatus::Degenerate,
+        FilterStatus::Infeasible,
+        FilterStatus::SolverFallback,
+    ];
+
+    /// Its name in traces, logs and ground-station texts.
+    pub fn name(self) -> &'static str {
+        match self {
+            FilterStatus::Nominal => "nominal",
+            FilterStatus::Active => "active",
+            FilterStatus::SlackUsed => "slack",
+            FilterStatus::Degenerate => "degenerate",
+            FilterStatus::Infeasible => "infeasible",
+            FilterStatus::SolverFallback => "solver_fallback",
+        }
+    }
+
+    /// Whether the barrier conditions could not all be kept as asked: slack used, a
+    /// degenerate or infeasible cascade, or the solver's fallback.
+    pub fn is_trouble(self) -> bool {
+        self as u8 >= FilterStatus::SlackUsed as u8
+    }
+}
+
+/// A byte that is no [`FilterStatus`] (from the wire).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("filter status {0} is not one of 0..=5")]
+pub struct UnknownFilterStatus(pub u8);
+
+impl TryFrom<u8> for FilterStatus {
+    type Error = UnknownFilterStatus;
+    fn try_from(v: u8) -> Result<Self, Self::Error> {
+        FilterStatus::ALL
+            .get(usize::from(v))
+            .copied()
+            .ok_or(UnknownFilterStatus(v))
+    }
+}
+
 /// Safety-filter parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilterParams {

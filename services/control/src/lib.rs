@@ -26,7 +26,7 @@ pub mod reference;
 pub mod trajectory;
 
 pub use barrier::Obstacle;
-pub use filter::{ActuatorLimits, FilterMode, FilterParams, FilterStatus};
+pub use filter::{ActuatorLimits, FilterMode, FilterParams, FilterStatus, UnknownFilterStatus};
 pub use model::{ModelParams, WallState};
 pub use nominal::TrackingGains;
 pub use qp::JointWeights;

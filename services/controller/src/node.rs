@@ -49,16 +49,7 @@ pub fn validate_state(
     now_ns: u64,
 ) -> Result<WallState, StateRejection> {
     gecko_msgs::plausible::check(s, prev, limits, now_ns)?;
-    Ok(WallState {
-        y: s.y,
-        z: s.z,
-        y_dot: s.y_dot,
-        z_dot: s.z_dot,
-        beta: s.beta,
-        gamma: s.gamma,
-        beta_dot: s.beta_dot,
-        gamma_dot: s.gamma_dot,
-    })
+    Ok(s.wall_state())
 }
 
 /// The states that arrived since the last tick.
@@ -119,13 +110,7 @@ impl ControllerNode {
             pilot: Pilot::new(params, goal_time_s, wait)?,
             clocking,
             rt: scenario.realtime,
-            limits: StateLimits {
-                max_speed_m_s: scenario.divergence.max_speed_m_s,
-                max_rate_rad_s: scenario.divergence.max_rate_rad_s,
-                max_step_s: scenario.realtime.stale_state_ns as f64 * 1e-9,
-                max_future_ns: 1_000_000,
-                area_m: scenario.wall_area_m,
-            },
+            limits: scenario.state_limits(),
             c: Counters::default(),
             latest: None,
             cadence: Cadence::new(period_ns),

@@ -43,6 +43,39 @@ pub struct StateSample {
     pub gamma_dot: f64,
 }
 
+impl StateSample {
+    /// The sample `seq` of the state `x` at `sim_time_s`, stamped `stamp_ns`.
+    pub fn new(seq: u64, stamp_ns: u64, sim_time_s: f64, x: &gecko_control::WallState) -> Self {
+        StateSample {
+            seq,
+            stamp_ns,
+            sim_time_s,
+            y: x.y,
+            z: x.z,
+            y_dot: x.y_dot,
+            z_dot: x.z_dot,
+            beta: x.beta,
+            gamma: x.gamma,
+            beta_dot: x.beta_dot,
+            gamma_dot: x.gamma_dot,
+        }
+    }
+
+    /// The state it carries (as the controller measures it).
+    pub fn wall_state(&self) -> gecko_control::WallState {
+        gecko_control::WallState {
+            y: self.y,
+            z: self.z,
+            y_dot: self.y_dot,
+            z_dot: self.z_dot,
+            beta: self.beta,
+            gamma: self.gamma,
+            beta_dot: self.beta_dot,
+            gamma_dot: self.gamma_dot,
+        }
+    }
+}
+
 /// Command flags.
 pub mod command_flags {
     /// The controller's failsafe hold, not the controller's law.

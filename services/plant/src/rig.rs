@@ -175,20 +175,7 @@ impl Rig {
 
 /// The state sample of plant step `k` at `sim_time_s`, stamped `stamp_ns`.
 pub fn state_sample(k: u64, sim_time_s: f64, s: &PlantState, stamp_ns: u64) -> StateSample {
-    let x = s.measure();
-    StateSample {
-        seq: k,
-        stamp_ns,
-        sim_time_s,
-        y: x.y,
-        z: x.z,
-        y_dot: x.y_dot,
-        z_dot: x.z_dot,
-        beta: x.beta,
-        gamma: x.gamma,
-        beta_dot: x.beta_dot,
-        gamma_dot: x.gamma_dot,
-    }
+    StateSample::new(k, stamp_ns, sim_time_s, &s.measure())
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@ use gecko_planner::pilot::{PilotError, PlanWait};
 use gecko_planner::Pilot;
 use gecko_plant::Plant;
 
-pub use trace::{goal_of, Summary, TraceRow};
+pub use trace::{goal_of, Safety, Summary, TraceRow, H_OBST_TOLERANCE};
 
 /// Why a simulation could not run.
 #[derive(Debug, thiserror::Error)]
@@ -173,24 +173,28 @@ pub fn describe(s: &Summary) -> String {
     if !s.target_on_time {
         out.push_str("\nthe target cannot be tracked in time (it leaves the grip cone or the speed limit); the planner drives to its goal instead");
     }
+    let safety = s.safety();
     let mut broken = Vec::new();
-    if s.min_h_obst < -1e-6 {
+    if safety.obstacle_violation {
         broken.push(format!(
             "OBSTACLE BARRIER BROKEN (min h_obst = {:.4} m^2)",
             s.min_h_obst
         ));
     }
-    if s.slip_distance_m > 0.0 {
+    if safety.slide {
         broken.push(format!(
             "THE DRONE SLID {:.3e} m SIDEWAYS",
             s.slip_distance_m
         ));
     }
-    if s.detached {
+    if safety.detached {
         broken.push("THE DRONE LEFT THE WALL".to_string());
     }
-    if let Some(t) = s.diverged_at_s {
-        broken.push(format!("DIVERGED at t = {t:.3} s"));
+    if safety.diverged {
+        broken.push(match s.diverged_at_s {
+            Some(t) => format!("DIVERGED at t = {t:.3} s"),
+            None => "DIVERGED".to_string(),
+        });
     }
     if !broken.is_empty() {
         out.push_str("\n!!! ");
@@ -199,9 +203,9 @@ pub fn describe(s: &Summary) -> String {
     out
 }
 
-/// Whether a run kept every barrier in the plant's truth.
+/// Whether a run kept every barrier in the plant's truth ([`Summary::safety`]).
 pub fn is_safe(s: &Summary) -> bool {
-    s.min_h_obst >= -1e-6 && s.slip_distance_m == 0.0 && !s.detached && s.diverged_at_s.is_none()
+    s.safety().is_safe()
 }
 
 /// Counts a status as "filter active" for the trace.
@@ -219,4 +223,51 @@ pub fn with_planner(mut s: Scenario, on: bool) -> Scenario {
 pub fn with_filter(mut s: Scenario, mode: FilterMode) -> Scenario {
     s.controller.filter.mode = mode;
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_is_safe_only_when_nothing_broke_in_the_plant() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../configs/no-obstacle.toml"
+        );
+        let mut scenario = Scenario::from_file(path).unwrap_or_else(|e| panic!("{e}"));
+        scenario.duration_s = 2.0;
+        let safe = simulate(&scenario)
+            .unwrap_or_else(|e| panic!("{e}"))
+            .summary;
+        assert!(is_safe(&safe), "{}", describe(&safe));
+        let broken = [
+            Summary {
+                min_h_obst: -2.0 * H_OBST_TOLERANCE,
+                ..safe.clone()
+            },
+            Summary {
+                slip_distance_m: 1e-9,
+                ..safe.clone()
+            },
+            Summary {
+                detached: true,
+                ..safe.clone()
+            },
+            Summary {
+                diverged: true,
+                diverged_at_s: Some(1.0),
+                ..safe.clone()
+            },
+        ];
+        for (i, s) in broken.iter().enumerate() {
+            assert!(!is_safe(s), "case {i}");
+            assert!(describe(s).contains("!!!"), "case {i}: not said loudly");
+        }
+        let rounding = Summary {
+            min_h_obst: -0.5 * H_OBST_TOLERANCE,
+            ..safe
+        };
+        assert!(is_safe(&rounding), "within the tolerance");
+    }
 }

@@ -123,24 +123,12 @@ pub fn write_csv(path: &Path, rows: &[TraceRow]) -> std::io::Result<()> {
             u8::from(r.truth.slipping),
             r.truth.slide_distance_m,
             u8::from(c.status != FilterStatus::Nominal),
-            status_name(c.status),
+            c.status.name(),
             c.reference[0],
             c.reference[1],
         )?;
     }
     w.flush()
-}
-
-/// The config-style name of a filter status.
-pub fn status_name(s: FilterStatus) -> &'static str {
-    match s {
-        FilterStatus::Nominal => "nominal",
-        FilterStatus::Active => "active",
-        FilterStatus::SlackUsed => "slack",
-        FilterStatus::Degenerate => "degenerate",
-        FilterStatus::Infeasible => "infeasible",
-        FilterStatus::SolverFallback => "solver_fallback",
-    }
 }
 
 /// `summary.json`: exactly these keys. Barrier figures are the plant's truth.
@@ -209,7 +197,41 @@ pub struct Summary {
     pub replans: u64,
 }
 
+/// How far below 0 the plant's min h_obst may be and still count as kept \[m^2\] (rounding).
+pub const H_OBST_TOLERANCE: f64 = 1e-6;
+
+/// What broke in the plant's truth during a run: the one safety verdict of `gecko sim`,
+/// `gecko run`, `gecko hil` and the sweep.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Safety {
+    /// min h_obst < -[`H_OBST_TOLERANCE`].
+    pub obstacle_violation: bool,
+    /// The wheels slid (slide distance > 0).
+    pub slide: bool,
+    /// The drone left the wall.
+    pub detached: bool,
+    /// The run diverged.
+    pub diverged: bool,
+}
+
+impl Safety {
+    /// Every barrier kept, on the wall, not diverged.
+    pub fn is_safe(self) -> bool {
+        self == Safety::default()
+    }
+}
+
 impl Summary {
+    /// What broke in the plant's truth ([`Safety`]).
+    pub fn safety(&self) -> Safety {
+        Safety {
+            obstacle_violation: self.min_h_obst < -H_OBST_TOLERANCE,
+            slide: self.slip_distance_m > 0.0,
+            detached: self.detached,
+            diverged: self.diverged || self.diverged_at_s.is_some(),
+        }
+    }
+
     /// Computes the figures from the trace.
     pub fn from_trace(
         rows: &[TraceRow],

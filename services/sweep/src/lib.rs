@@ -152,10 +152,12 @@ pub struct Outcome {
 /// reachability from the planner (`summary.reachable`) and the goal from
 /// `summary.goal_reached` (within the scenario's `goal_tolerance_m` at the end).
 pub fn classify(summary: &Summary) -> Outcome {
-    let obstacle_violation = summary.min_h_obst < -1e-6;
-    let slide = summary.slip_distance_m > 0.0;
-    let detached = summary.detached;
-    let diverged = summary.diverged;
+    let gecko_sim::Safety {
+        obstacle_violation,
+        slide,
+        detached,
+        diverged,
+    } = summary.safety();
     let slack_used = summary.qp_slack_ticks > 0;
     let unreachable = !summary.reachable;
     let safety_failure = obstacle_violation || slide || detached || diverged;

@@ -407,3 +407,32 @@ fn the_nearest_h_through_the_grid_is_the_least_over_every_obstacle() {
     }
     assert_eq!(joint_filter(&[], true).nearest_h(0.0, 0.0), f64::INFINITY);
 }
+
+#[test]
+fn a_filter_status_byte_maps_back_to_its_status_and_no_other_byte_does() {
+    for s in FilterStatus::ALL {
+        assert_eq!(FilterStatus::try_from(s as u8), Ok(s));
+    }
+    for b in 6..=u8::MAX {
+        assert_eq!(FilterStatus::try_from(b), Err(UnknownFilterStatus(b)));
+    }
+    let trouble: Vec<_> = FilterStatus::ALL
+        .into_iter()
+        .filter(|s| s.is_trouble())
+        .collect();
+    assert_eq!(
+        trouble,
+        [
+            FilterStatus::SlackUsed,
+            FilterStatus::Degenerate,
+            FilterStatus::Infeasible,
+            FilterStatus::SolverFallback
+        ]
+    );
+    let names: std::collections::HashSet<_> = FilterStatus::ALL.map(FilterStatus::name).into();
+    assert_eq!(
+        names.len(),
+        FilterStatus::ALL.len(),
+        "two statuses share a name"
+    );
+}
