@@ -273,3 +273,21 @@ fn check_config_refuses_a_watchdog_shorter_than_two_state_periods() {
     );
     assert!(err.contains("100hz.toml"), "{err}");
 }
+
+/// The controller's deployed config is paper.toml with the deployment's scheduling: the same
+/// scenario in every table but its name and `[realtime]` (where the deployment's FIFO
+/// priority, CPU and mlockall are, checked against the units in tests/deploy.rs). Installed
+/// alone in /etc/gecko it cannot `extends` paper.toml, so this keeps the two equal.
+#[test]
+fn the_deployed_controller_config_is_paper_toml_with_the_deployments_scheduling() {
+    let paper = gecko_testkit::load("paper.toml");
+    let mut deployed = gecko_testkit::load("deploy/controller.toml");
+    assert_ne!(
+        deployed.realtime, paper.realtime,
+        "the deployment schedules nothing of its own"
+    );
+    deployed.name = paper.name.clone();
+    deployed.source = paper.source.clone();
+    deployed.realtime = paper.realtime;
+    assert_eq!(deployed, paper);
+}
