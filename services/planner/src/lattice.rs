@@ -202,6 +202,15 @@ impl Lattice {
         Some(r as usize * self.cols + c as usize)
     }
 
+    /// The cell nearest `p`, the grid's edge for a point beyond it.
+    pub fn nearest_cell(&self, p: [f64; 2]) -> usize {
+        let c = ((p[0] - self.origin[0]) / self.h).round();
+        let r = ((p[1] - self.origin[1]) / self.h).round();
+        let c = c.clamp(0.0, (self.cols.max(1) - 1) as f64) as usize;
+        let r = r.clamp(0.0, (self.rows.max(1) - 1) as f64) as usize;
+        r * self.cols + c
+    }
+
     /// The centre of a cell.
     pub fn centre(&self, cell: usize) -> [f64; 2] {
         let (c, r) = (cell % self.cols, cell / self.cols);

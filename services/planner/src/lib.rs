@@ -92,6 +92,20 @@ pub struct Plan {
     pub length_m: f64,
     /// The legs' corners [y, z], from the departure to the join (empty: the target alone).
     pub path: Vec<[f64; 2]>,
+    /// For an unreachable goal: where the reference takes the drone instead and holds it
+    /// (`None`: the goal is reachable, or the planner found no safe point to go to).
+    pub fallback: Option<Fallback>,
+}
+
+/// Where a plan for an unreachable goal takes the drone: the point nearest the goal that it
+/// can drive to from where it is and stay at, inside the working area and off every margin.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fallback {
+    /// The point [y, z] \[m\] (a lattice cell's centre, or the drone's own position when no
+    /// cell is nearer the goal).
+    pub point: [f64; 2],
+    /// Its distance from the goal \[m\].
+    pub distance_m: f64,
 }
 
 impl Plan {
@@ -190,21 +204,22 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
     let follow = Reference::follow(params.trajectory, goal_time_s);
     let goal_s = follow.target(goal_time_s);
     let goal = [goal_s.p.x, goal_s.p.y];
-    let target_only = |unreachable: Option<Unreachable>, on_time: bool| Plan {
+    let target_only = |on_time: bool| Plan {
         reference: follow.clone(),
-        unreachable,
+        unreachable: None,
         on_time,
         arrival_s: goal_time_s,
         legs: 0,
         cusps: 0,
         length_m: 0.0,
         path: Vec::new(),
+        fallback: None,
     };
     if !g.in_area(goal) {
-        return target_only(Some(Unreachable::OutsideArea), false);
+        return fallback(&g, start, goal, goal_time_s, Unreachable::OutsideArea);
     }
     if g.index.clearance(goal) < g.margin {
-        return target_only(Some(Unreachable::GoalInMargin), false);
+        return fallback(&g, start, goal, goal_time_s, Unreachable::GoalInMargin);
     }
 
     // The target, sampled from the start on.
@@ -223,7 +238,7 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
         (at_start.p.x - start.position[0]).hypot(at_start.p.y - start.position[1]) <= ON_TARGET_M;
     let first_bad = ok.iter().position(|&o| !o);
     if on_target && first_bad.is_none() {
-        return target_only(None, true);
+        return target_only(true);
     }
 
     // The final followable stretch: the earliest sample from which every later one is.
@@ -276,7 +291,8 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
         on_time: joined,
     }) = best
     else {
-        return target_only(Some(verdict.unwrap_or(Unreachable::NoGripPath)), false);
+        let why = verdict.unwrap_or(Unreachable::NoGripPath);
+        return fallback(&g, start, goal, goal_time_s, why);
     };
     let on_time = joined && drivable;
 
@@ -285,26 +301,12 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
     if t_dep > start.t {
         pieces.push(Piece::Follow { t0: start.t });
     }
-    let mut t = t_dep;
-    let mut path = vec![dep];
-    let mut cusps = 0;
-    let mut length_m = 0.0;
-    for (i, (leg, &profile)) in legs.iter().zip(&profiles(&g, &legs)).enumerate() {
-        if i > 0 && leg.sense != legs[i - 1].sense {
-            cusps += 1;
-        }
-        pieces.push(Piece::Leg {
-            t0: t,
-            from: leg.from,
-            to: leg.to,
-            profile,
-        });
-        t += profile.duration_s() + leg_dwell(&g, &legs, i);
-        length_m += leg.length();
-        path.push(leg.to);
-    }
-    let end = legs.last().map_or(dep, |l| l.to);
-    pieces.push(Piece::Hold { t0: t, at: end });
+    let driven = drive(&g, &legs, t_dep, dep, &mut pieces);
+    let (t, cusps, length_m, path) = (driven.t_end, driven.cusps, driven.length_m, driven.path);
+    pieces.push(Piece::Hold {
+        t0: t,
+        at: driven.end,
+    });
     pieces.push(Piece::Follow { t0: t_join.max(t) });
     let arrival_s = if joined {
         goal_time_s
@@ -320,6 +322,121 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
         cusps,
         length_m,
         path,
+        fallback: None,
+    }
+}
+
+/// Legs driven from `dep` at `t_dep`: when they end, where, and what they are.
+struct Driven {
+    t_end: f64,
+    end: [f64; 2],
+    cusps: usize,
+    length_m: f64,
+    path: Vec<[f64; 2]>,
+}
+
+/// Appends the legs' pieces (each with its speed profile and the dwell after it) to `pieces`.
+fn drive(
+    g: &Geometry<'_>,
+    legs: &[Leg],
+    t_dep: f64,
+    dep: [f64; 2],
+    pieces: &mut Vec<Piece>,
+) -> Driven {
+    let mut t = t_dep;
+    let mut path = vec![dep];
+    let mut cusps = 0;
+    let mut length_m = 0.0;
+    for (i, (leg, &profile)) in legs.iter().zip(&profiles(g, legs)).enumerate() {
+        if i > 0 && leg.sense != legs[i - 1].sense {
+            cusps += 1;
+        }
+        pieces.push(Piece::Leg {
+            t0: t,
+            from: leg.from,
+            to: leg.to,
+            profile,
+        });
+        t += profile.duration_s() + leg_dwell(g, legs, i);
+        length_m += leg.length();
+        path.push(leg.to);
+    }
+    Driven {
+        t_end: t,
+        end: legs.last().map_or(dep, |l| l.to),
+        cusps,
+        length_m,
+        path,
+    }
+}
+
+/// The plan for a goal that cannot be reached (`why`): to the point nearest the goal that the
+/// drone can drive to from `start` and stay at (inside the working area less the margin, off
+/// every obstacle's margin: a cell of the lattice that the search from the drone reaches),
+/// then held there. Without such a cell nearer the goal than the drone, it holds where it is.
+fn fallback(
+    g: &Geometry<'_>,
+    start: Start,
+    goal: [f64; 2],
+    goal_time_s: f64,
+    why: Unreachable,
+) -> Plan {
+    let (area_lo, area_hi) = g.area();
+    // The nearest point of the working area: the search is aimed there.
+    let aim = [
+        goal[0].clamp(area_lo[0], area_hi[0].max(area_lo[0])),
+        goal[1].clamp(area_lo[1], area_hi[1].max(area_lo[1])),
+    ];
+    let dist = |p: [f64; 2]| (p[0] - goal[0]).hypot(p[1] - goal[1]);
+    let safe = |p: [f64; 2]| g.in_area(p) && g.index.clearance(p) >= g.margin;
+    let follow = Reference::follow(g.params.trajectory, goal_time_s);
+    let ctx = Context {
+        g,
+        follow: &follow,
+        times: &[],
+        tail: 0,
+        goal: aim,
+        goal_time_s,
+    };
+    let lattice = lattice_for(&ctx, &[(start.t, start.position)]);
+    let mut legs = Vec::new();
+    if let Some(dep_cell) = lattice.cell_of(start.position) {
+        let aim_cell = lattice.nearest_cell(aim);
+        // A* towards the aim: where the aim's cell is reachable it is settled (and it is the
+        // nearest); where it is not, the search settles every cell the drone can reach.
+        let mut field = lattice.search(dep_cell, aim_cell);
+        let best = (0..lattice.cells())
+            .filter(|&c| field.cost_m(c).is_some() && safe(lattice.centre(c)))
+            .min_by(|&a, &b| dist(lattice.centre(a)).total_cmp(&dist(lattice.centre(b))));
+        if let Some(cell) = best.filter(|&c| dist(lattice.centre(c)) < dist(start.position)) {
+            // Into the point along a straight vertical leg where one fits, as into a goal:
+            // the drone's sideways error settles on it.
+            let point = lattice.centre(cell);
+            legs = approach(g, &lattice, &mut field, dep_cell, start.position, point)
+                .or_else(|| legs_to(g, &lattice, &field, cell))
+                .unwrap_or_default();
+        }
+    }
+    let mut pieces = Vec::new();
+    let driven = drive(g, &legs, start.t, start.position, &mut pieces);
+    pieces.push(Piece::Hold {
+        t0: driven.t_end,
+        at: driven.end,
+    });
+    let fallback = safe(driven.end).then(|| Fallback {
+        point: driven.end,
+        distance_m: dist(driven.end),
+    });
+    Plan {
+        reference: Reference::new(pieces, g.params.trajectory, goal_time_s),
+        unreachable: Some(why),
+        on_time: false,
+        arrival_s: driven.t_end,
+        legs: legs.len(),
+        cusps: driven.cusps,
+        length_m: driven.length_m,
+        path: driven.path,
+        fallback,
     }
 }
 

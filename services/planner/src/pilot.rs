@@ -12,7 +12,7 @@ use gecko_control::{
     Command, ControlError, Controller, ControllerCounters, ControllerParams, Reference, WallState,
 };
 
-use crate::{plan, Plan, Start, Unreachable};
+use crate::{plan, Fallback, Plan, Start, Unreachable};
 
 /// How a pilot waits for a plan it asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -34,6 +34,8 @@ pub struct PilotReport {
     pub planned: bool,
     /// The first plan's verdict: `None` reachable.
     pub unreachable: Option<Unreachable>,
+    /// For an unreachable goal, where the first plan takes the drone and holds it.
+    pub fallback: Option<Fallback>,
     /// The first plan follows the target at its own time after the join.
     pub on_time: bool,
     /// The first plan's legs and reversals.
@@ -371,6 +373,7 @@ impl Pilot {
         }
         if self.report.adopted == 0 {
             self.report.unreachable = plan.unreachable;
+            self.report.fallback = plan.fallback;
             self.report.on_time = plan.on_time;
             self.report.legs = plan.legs;
             self.report.cusps = plan.cusps;

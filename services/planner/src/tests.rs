@@ -30,8 +30,17 @@ fn to(points: &[[f64; 2]]) -> Trajectory {
 
 /// An independent check of a plan: its reference sampled every 10 ms (not the planner's
 /// lattice or legs) keeps every obstacle's margin, scanned over the whole list, and
-/// where it moves on a leg its direction is inside the grip cone, up or down.
+/// where it moves on a leg its direction is inside the grip cone, up or down; it ends at the
+/// goal.
 fn check(p: &ControllerParams, plan: &Plan, goal_time: f64) {
+    let end = check_path(p, plan, goal_time);
+    let g = plan.reference.target(goal_time).p;
+    let last = plan.reference.sample(end).target.p;
+    assert!((g - last).norm() < 1e-9, "ends at {last:?}, goal {g:?}");
+}
+
+/// [`check`] but for where the plan ends; returns the time it was checked to.
+fn check_path(p: &ControllerParams, plan: &Plan, goal_time: f64) -> f64 {
     let cone = max_heading(&p.filter) * p.planner.cone_fraction;
     let margin = p.filter.joint_margin_m;
     let end = plan.arrival_s.max(goal_time) + 2.0;
@@ -65,10 +74,7 @@ fn check(p: &ControllerParams, plan: &Plan, goal_time: f64) {
         }
         t += 0.01;
     }
-    // It ends at the goal.
-    let g = plan.reference.target(goal_time).p;
-    let last = plan.reference.sample(end).target.p;
-    assert!((g - last).norm() < 1e-9, "ends at {last:?}, goal {g:?}");
+    end
 }
 
 #[test]
@@ -229,4 +235,52 @@ fn a_plan_stays_inside_the_walls_working_area() {
         narrow.cusps,
         wide.cusps
     );
+}
+
+/// For each goal the planner cannot reach, its plan drives to a fallback point that is safe
+/// (inside the area less the margin, off every margin), nearer the goal than the start, with
+/// its distance to the goal right, and holds there; the reference keeps every margin, the
+/// area and the cone all the way ([`check`]).
+#[test]
+fn an_unreachable_goal_gets_a_plan_to_the_nearest_safe_point_and_a_hold_there() {
+    let line = to(&[[0.0, 0.0], [0.3, 3.0]]);
+    let ring: Vec<Obstacle> = (0..16)
+        .map(|i| {
+            let a = f64::from(i) * std::f64::consts::PI / 8.0;
+            ob(0.3 + 0.8 * a.cos(), 3.0 + 0.8 * a.sin(), 0.25)
+        })
+        .collect();
+    let mut outside = params(vec![], line);
+    outside.planner.area_m = [-2.0, 2.0, -1.0, 2.0];
+    let cases = [
+        ("outside the area", outside, Unreachable::OutsideArea),
+        (
+            "in a margin",
+            params(vec![ob(0.3, 3.1, 0.3)], line),
+            Unreachable::GoalInMargin,
+        ),
+        ("enclosed", params(ring, line), Unreachable::Enclosed),
+    ];
+    for (name, p, why) in cases {
+        // Long enough for the line to end at its last point (the goal).
+        let goal_time = 60.0;
+        let plan = plan(&p, ORIGIN, goal_time);
+        assert_eq!(plan.unreachable, Some(why), "{name}");
+        let f = plan
+            .fallback
+            .unwrap_or_else(|| panic!("{name}: no fallback point"));
+        let goal = [0.3, 3.0];
+        let d = (f.point[0] - goal[0]).hypot(f.point[1] - goal[1]);
+        assert!((d - f.distance_m).abs() < 1e-12, "{name}: {f:?}, {d}");
+        assert!(
+            d < goal[1] - 0.5,
+            "{name}: {f:?} is not nearer the goal than the start"
+        );
+        let held = plan.reference.sample(plan.arrival_s + 100.0).target.p;
+        assert!(
+            (held.x - f.point[0]).abs() < 1e-9 && (held.y - f.point[1]).abs() < 1e-9,
+            "{name}: holds at {held:?}, not at {f:?}"
+        );
+        check_path(&p, &plan, goal_time);
+    }
 }

@@ -54,9 +54,15 @@ pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
         let state = *plant.state();
         let x = state.measure();
         // From the duration's last tick on, the run ends after the first tick that starts at
-        // the goal (that tick is the trace's last row, from which the summary judges it).
+        // the goal (that tick is the trace's last row, from which the summary judges it), or,
+        // for a goal the planner cannot reach, at the safe point it drives to instead (one
+        // within the tolerance of the goal makes the goal reachable: the run ends there).
+        let end = match controller.report().fallback {
+            Some(f) if f.distance_m > scenario.goal_tolerance_m => f.point,
+            _ => goal,
+        };
         let at_goal =
-            k + 1 >= ticks && (x.y - goal[0]).hypot(x.z - goal[1]) <= scenario.goal_tolerance_m;
+            k + 1 >= ticks && (x.y - end[0]).hypot(x.z - end[1]) <= scenario.goal_tolerance_m;
         let cmd = controller.step(t, &x);
         let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
         let target = trace::target_at(scenario, t);
@@ -162,7 +168,13 @@ pub fn describe(s: &Summary) -> String {
             if s.planner { "on" } else { "off" },
             s.longest_stall_s
         ),
-        (false, Some(why)) => format!("\ngoal not reached: unreachable ({why})"),
+        (false, Some(why)) => match (s.nearest_safe_point, s.nearest_safe_distance_m) {
+            (Some(p), Some(d)) => format!(
+                "\ngoal not reached: unreachable ({why}); the drone went to the nearest safe point ({:.3}, {:.3}) m, {d:.3} m from the goal",
+                p[0], p[1]
+            ),
+            _ => format!("\ngoal not reached: unreachable ({why}); no safe point nearer the goal than the start"),
+        },
         (false, None) => format!(
             "\nGOAL NOT REACHED although reachable: {:.3} m away at the end (planner {}, longest stall {:.2} s)",
             s.final_goal_distance_m,
@@ -170,7 +182,7 @@ pub fn describe(s: &Summary) -> String {
             s.longest_stall_s
         ),
     });
-    if !s.target_on_time {
+    if !s.target_on_time && s.reachable {
         out.push_str("\nthe target cannot be tracked in time (it leaves the grip cone or the speed limit); the planner drives to its goal instead");
     }
     let safety = s.safety();

@@ -175,10 +175,23 @@ pub struct Summary {
     pub time_to_goal_s: Option<f64>,
     /// Distance to the goal at the end \[m\].
     pub final_goal_distance_m: f64,
-    /// The planner found a collision-free, grip-feasible path from the start to the goal.
+    /// The planner found a collision-free, grip-feasible path from the start to the goal, or
+    /// to a safe point within `sim.goal_tolerance_m` of it.
     pub reachable: bool,
     /// Why not (null when reachable).
     pub unreachable_reason: Option<String>,
+    /// Where the first plan takes the drone instead of a goal it cannot drive to: the point
+    /// nearest the goal that it can reach and stay at, inside the working area and off every
+    /// margin [y, z] \[m\] (null: the goal itself is reachable, or no such point was found).
+    pub nearest_safe_point: Option<[f64; 2]>,
+    /// That point's distance from the goal \[m\].
+    pub nearest_safe_distance_m: Option<f64>,
+    /// The drone's distance from that point at the end \[m\].
+    pub final_safe_point_distance_m: Option<f64>,
+    /// The drone ended as near the goal as that point is, within `sim.goal_tolerance_m` (at
+    /// the point, or at another as near: a re-plan from elsewhere may choose one of equal
+    /// distance).
+    pub at_nearest_safe_point: bool,
     /// The planner's first plan follows the target at the target's own time after its
     /// detours (false: the target leaves the grip cone or the speed limit, or a detour cannot
     /// catch it up; the reference then drives to the goal as fast as it can).
@@ -253,8 +266,15 @@ impl Summary {
         );
         let to_goal = |r: &TraceRow| (r.state.y - goal[0]).hypot(r.state.z - goal[1]);
         let tol = scenario.goal_tolerance_m;
+        // One notion of reachable: the goal, or a safe point within the tolerance of it.
+        let reachable = first.reachable() || first.fallback.is_some_and(|f| f.distance_m <= tol);
         let final_goal_distance_m = rows.last().map_or(f64::INFINITY, to_goal);
-        let goal_reached = final_goal_distance_m <= tol && !detached && diverged_at_s.is_none();
+        let final_safe_point_distance_m = first.fallback.and_then(|f| {
+            let r = rows.last()?;
+            Some((r.state.y - f.point[0]).hypot(r.state.z - f.point[1]))
+        });
+        let goal_reached =
+            reachable && final_goal_distance_m <= tol && !detached && diverged_at_s.is_none();
         let time_to_goal_s = goal_reached.then(|| {
             rows.iter()
                 .rposition(|r| to_goal(r) > tol)
@@ -299,11 +319,20 @@ impl Summary {
             goal_reached,
             time_to_goal_s,
             final_goal_distance_m,
-            reachable: first.reachable(),
-            unreachable_reason: first.unreachable.map(|u| u.reason().to_string()),
+            reachable,
+            unreachable_reason: first
+                .unreachable
+                .filter(|_| !reachable)
+                .map(|u| u.reason().to_string()),
+            nearest_safe_point: first.fallback.map(|f| f.point),
+            nearest_safe_distance_m: first.fallback.map(|f| f.distance_m),
+            final_safe_point_distance_m,
+            at_nearest_safe_point: first
+                .fallback
+                .is_some_and(|f| final_goal_distance_m <= f.distance_m + tol),
             target_on_time: first.on_time,
             planned_arrival_s: first.arrival_s + scenario.controller.startup_press_s,
-            reachable_in_time: first.reachable()
+            reachable_in_time: reachable
                 && first.arrival_s + scenario.controller.startup_press_s
                     <= scenario.duration_s * scenario.goal_time_factor,
             longest_stall_s,

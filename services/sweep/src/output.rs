@@ -13,12 +13,16 @@ use crate::{Class, Record, SweepError};
 /// `unreachable_reason` from the planner; `reached`: at the goal at the end with no safety
 /// failure; `stalled`: reachable and not reached), the barrier and tracking figures, the goal
 /// figures (`final_goal_distance_m`, `time_to_goal_s`, empty when not reached,
-/// `longest_stall_s`, `replans`) and whether the planner made the reference (`planner`).
+/// `longest_stall_s`, `replans`), where the planner took the drone instead of a goal it
+/// cannot reach (`nearest_safe_distance_m` from the goal, `final_safe_point_distance_m` of the
+/// drone from that point at the end; empty when the goal itself is reachable) and whether the
+/// planner made the reference (`planner`).
 pub const CSV_HEADER: &str = "seed,filter,class,shape,target,speed_m_s,n_obstacles,obstacles,mu,\
 mu_kinetic,gamma_d_deg,heading_deg,pitch_deg,path_clearance_m,goal_clearance_m,obstacle_violation,\
 slide,detached,diverged,slack_used,unreachable,reachable,reached,stalled,unreachable_reason,\
 min_h_obst_m2,min_h_slip_n,slide_m,final_error_m,rms_error_m,final_goal_distance_m,time_to_goal_s,\
-longest_stall_s,replans,planner,slack_ticks,filter_active_ticks,duration_s,diverged_at_s";
+longest_stall_s,replans,nearest_safe_distance_m,final_safe_point_distance_m,planner,slack_ticks,\
+filter_active_ticks,duration_s,diverged_at_s";
 
 /// A free text as one CSV field: commas become semicolons, quotes and line breaks spaces.
 pub fn csv_text(s: &str) -> String {
@@ -38,7 +42,7 @@ pub fn csv_row(r: &Record) -> String {
     let o = &r.outcome;
     let s = &o.summary;
     let b = |v: bool| u8::from(v);
-    let fields: [String; 39] = [
+    let fields: [String; 41] = [
         d.seed.to_string(),
         s.filter.clone(),
         o.class.name().to_string(),
@@ -76,6 +80,12 @@ pub fn csv_row(r: &Record) -> String {
         s.time_to_goal_s.map(|t| t.to_string()).unwrap_or_default(),
         s.longest_stall_s.to_string(),
         s.replans.to_string(),
+        s.nearest_safe_distance_m
+            .map(|d| d.to_string())
+            .unwrap_or_default(),
+        s.final_safe_point_distance_m
+            .map(|d| d.to_string())
+            .unwrap_or_default(),
         b(s.planner).to_string(),
         s.qp_slack_ticks.to_string(),
         s.filter_active_ticks.to_string(),
@@ -243,6 +253,9 @@ pub struct Report {
     pub classes: std::collections::BTreeMap<&'static str, Count>,
     /// Unreachable scenarios that still broke no barrier: the filter must keep them safe.
     pub unreachable_kept_safe: usize,
+    /// Unreachable scenarios that ended as near the goal as the nearest safe point the planner
+    /// took them to, within `sim.goal_tolerance_m` (`summary.at_nearest_safe_point`).
+    pub unreachable_at_safe_point: usize,
     /// The planner's reasons for the unreachable scenarios, with their counts.
     pub unreachable_reasons: std::collections::BTreeMap<String, usize>,
     /// The longest stall of any run (at rest away from the goal and the reference) \[s\].
@@ -394,6 +407,10 @@ impl Report {
                 .iter()
                 .filter(|r| r.outcome.unreachable && !r.outcome.class.is_safety_failure())
                 .count(),
+            unreachable_at_safe_point: records
+                .iter()
+                .filter(|r| r.outcome.unreachable && r.outcome.summary.at_nearest_safe_point)
+                .count(),
             unreachable_reasons,
             max_stall_s: records
                 .iter()
@@ -450,8 +467,12 @@ impl Report {
         }
         out.push_str(&format!(
             "\n  min h_obst {:.4} m^2, max slide {:.3e} m, longest stall {:.1} s; unreachable and \
-             kept safe: {}",
-            self.min_h_obst_m2, self.max_slide_m, self.max_stall_s, self.unreachable_kept_safe
+             kept safe: {}, at their nearest safe point: {}",
+            self.min_h_obst_m2,
+            self.max_slide_m,
+            self.max_stall_s,
+            self.unreachable_kept_safe,
+            self.unreachable_at_safe_point
         ));
         for (why, n) in &self.unreachable_reasons {
             out.push_str(&format!("\n  unreachable: {why}: {n}"));

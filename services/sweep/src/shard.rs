@@ -29,7 +29,7 @@ use crate::{classify, Drawn, Record};
 pub const SHARD_FILE: &str = "shard.json";
 
 /// The `format` of [`ShardFile`].
-pub const SHARD_FORMAT: &str = "gecko-sweep-shard/1";
+pub const SHARD_FORMAT: &str = "gecko-sweep-shard/2";
 
 /// Shard `index` of `count`: the campaign's scenarios `index`, `index + count`, ...
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -374,6 +374,10 @@ struct StoredSummary {
     final_goal_distance_m: Exact,
     reachable: bool,
     unreachable_reason: Option<String>,
+    nearest_safe_point: Option<[Exact; 2]>,
+    nearest_safe_distance_m: Option<Exact>,
+    final_safe_point_distance_m: Option<Exact>,
+    at_nearest_safe_point: bool,
     target_on_time: bool,
     planned_arrival_s: Exact,
     reachable_in_time: bool,
@@ -406,6 +410,10 @@ impl From<&Summary> for StoredSummary {
             final_goal_distance_m,
             reachable,
             unreachable_reason,
+            nearest_safe_point,
+            nearest_safe_distance_m,
+            final_safe_point_distance_m,
+            at_nearest_safe_point,
             target_on_time,
             planned_arrival_s,
             reachable_in_time,
@@ -435,6 +443,10 @@ impl From<&Summary> for StoredSummary {
             final_goal_distance_m: Exact(*final_goal_distance_m),
             reachable: *reachable,
             unreachable_reason: unreachable_reason.clone(),
+            nearest_safe_point: nearest_safe_point.map(|p| [Exact(p[0]), Exact(p[1])]),
+            nearest_safe_distance_m: nearest_safe_distance_m.map(Exact),
+            final_safe_point_distance_m: final_safe_point_distance_m.map(Exact),
+            at_nearest_safe_point: *at_nearest_safe_point,
             target_on_time: *target_on_time,
             planned_arrival_s: Exact(*planned_arrival_s),
             reachable_in_time: *reachable_in_time,
@@ -469,6 +481,10 @@ impl From<StoredSummary> for Summary {
             final_goal_distance_m: s.final_goal_distance_m.0,
             reachable: s.reachable,
             unreachable_reason: s.unreachable_reason,
+            nearest_safe_point: s.nearest_safe_point.map(|p| [p[0].0, p[1].0]),
+            nearest_safe_distance_m: s.nearest_safe_distance_m.map(|v| v.0),
+            final_safe_point_distance_m: s.final_safe_point_distance_m.map(|v| v.0),
+            at_nearest_safe_point: s.at_nearest_safe_point,
             target_on_time: s.target_on_time,
             planned_arrival_s: s.planned_arrival_s.0,
             reachable_in_time: s.reachable_in_time,
