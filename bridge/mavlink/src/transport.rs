@@ -155,12 +155,18 @@ impl Link {
                     .map_err(|e| open_err(addr, e))?
                     .next()
                     .ok_or_else(|| open_err(addr, "resolves to no address"))?;
-                let local = if peer.is_ipv4() {
-                    "0.0.0.0:0"
-                } else {
-                    "[::]:0"
+                // A link to this machine listens on loopback only, and every udpout socket is
+                // connected to its peer: the kernel drops datagrams from any other address
+                // and port, so nothing but the peer reaches the link (a spoofed source
+                // address still can: the peer gate and signing are for that).
+                let local = match (peer.is_ipv4(), peer.ip().is_loopback()) {
+                    (true, true) => "127.0.0.1:0",
+                    (true, false) => "0.0.0.0:0",
+                    (false, true) => "[::1]:0",
+                    (false, false) => "[::]:0",
                 };
                 let socket = UdpSocket::bind(local).map_err(|e| open_err(addr, e))?;
+                socket.connect(peer).map_err(|e| open_err(addr, e))?;
                 enlarge_buffers(&socket);
                 socket
                     .set_nonblocking(true)
@@ -457,6 +463,45 @@ mod tests {
             Ok(_) => panic!("opened"),
             Err(e) => e.to_string(),
         }
+    }
+
+    #[test]
+    fn a_udpout_link_to_loopback_listens_on_loopback_and_hears_only_its_peer() {
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let peer_addr = peer.local_addr().unwrap();
+        let mut link = Link::open(&LinkAddress::UdpOut(peer_addr.to_string())).unwrap();
+        let Link::Udp { socket, .. } = &link else {
+            panic!("not a UDP link")
+        };
+        let local = socket.local_addr().unwrap();
+        assert!(local.ip().is_loopback(), "bound to {local}");
+        // Another sender on this machine, to the link's port: dropped by the kernel.
+        let other = UdpSocket::bind("127.0.0.1:0").unwrap();
+        other.send_to(b"forged", local).unwrap();
+        peer.send_to(b"peer", local).unwrap();
+        let mut buf = [0u8; 64];
+        let t0 = std::time::Instant::now();
+        let got = loop {
+            if let Some(n) = link.recv(&mut buf).unwrap() {
+                break buf[..n].to_vec();
+            }
+            assert!(t0.elapsed().as_secs() < 10, "nothing arrived");
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        };
+        assert_eq!(got, b"peer");
+        assert_eq!(link.last_sender(), Some(peer_addr));
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        assert_eq!(
+            link.recv(&mut buf).unwrap(),
+            None,
+            "the other sender's datagram arrived"
+        );
+        // And what the link sends reaches the peer.
+        assert_eq!(link.send(b"to peer").unwrap(), Sent::Ok);
+        peer.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+            .unwrap();
+        let (n, from) = peer.recv_from(&mut buf).unwrap();
+        assert_eq!((&buf[..n], from), (&b"to peer"[..], local));
     }
 
     #[test]
