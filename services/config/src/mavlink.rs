@@ -65,6 +65,23 @@ impl LinkAddress {
         }
     }
 
+    /// Whether only this machine can reach the link: UDP on a loopback address (`127.x`,
+    /// `::1`, `localhost`), a serial port (a wire to the autopilot) or a pty. A UDP link on any
+    /// other address, or on a host name, is reachable from the network.
+    pub fn is_local(&self) -> bool {
+        match self {
+            LinkAddress::UdpIn(a) | LinkAddress::UdpOut(a) => {
+                let host = a.rsplit_once(':').map_or(a.as_str(), |(h, _)| h);
+                let host = host.trim_start_matches('[').trim_end_matches(']');
+                host == "localhost"
+                    || host
+                        .parse::<std::net::IpAddr>()
+                        .is_ok_and(|ip| ip.is_loopback())
+            }
+            LinkAddress::Serial { .. } | LinkAddress::Pty(_) => true,
+        }
+    }
+
     /// The baud rate of a serial link (`None` for UDP and pty links, which have no budget).
     pub fn baud(&self) -> Option<u32> {
         match self {
@@ -266,7 +283,9 @@ pub const MAVLINK: SectionSpec = SectionSpec {
         k("insecure_unsigned", Kind::Bool, "", D::Bool(false), R::Any,
           "Run the link unsigned: anyone who can reach it can command the drone. Required (true) \
            when there is no signing_key_file, refused beside one in the same file (a file's own \
-           choice overrides its base's); the bridge warns every minute."),
+           choice overrides its base's); only where every link that commands the drone is one \
+           this machine alone reaches (UDP on loopback, a serial port, a pty); the bridge warns \
+           every minute."),
         k("gcs_links", Kind::Texts, "", D::Empty, R::Syntax("udpin:HOST:PORT, udpout:HOST:PORT or serial:PATH:BAUD, each"),
           "Ground-station links (QGroundControl, MAVProxy), any number: the bridge forwards the \
            autopilot's telemetry to each (rate-limited, gcs_rate_hz) and sends its own HEARTBEAT, \
@@ -478,6 +497,33 @@ pub(crate) fn read(c: &Checker<'_>, m: &Section<'_>) -> Result<MavlinkParams, Co
             "must differ from autopilot_link: the ground-station stream is a link of its own",
         ));
     }
+    if insecure_unsigned {
+        // Unsigned, whoever reaches a link that commands the drone commands it: only links
+        // that this machine alone reaches (a ground-station link commands it only when it is
+        // forwarded to the autopilot).
+        let commanding = [
+            ("mavlink.bridge_link", Some(&bridge_link)),
+            ("mavlink.autopilot_link", autopilot_link.as_ref()),
+            ("mavlink.autopilot_gcs_link", autopilot_gcs_link.as_ref()),
+        ]
+        .into_iter()
+        .filter_map(|(k, l)| Some((k, l?)))
+        .chain(
+            gcs_links
+                .iter()
+                .filter(|_| gcs_forward_to_autopilot)
+                .map(|l| ("mavlink.gcs_links", l)),
+        );
+        for (key, l) in commanding {
+            if !l.is_local() {
+                return Err(c.fail(
+                    key,
+                    format!("{:?}", l.to_string()),
+                    "is reachable from the network, and insecure_unsigned lets anyone who reaches                      it command the drone: sign the link (signing_key_file), or keep it on                      loopback, a serial port or a pty",
+                ));
+            }
+        }
+    }
     Ok(MavlinkParams {
         bridge_link,
         autopilot_link,
@@ -580,6 +626,24 @@ mod tests {
         let t = matched_horizon_s(&r, [0.00933, 0.00285, 0.01130], [0.5; 3], 0.001);
         for (got, want) in t.iter().zip([0.1717, 0.0590, 0.0943]) {
             assert!((got - want).abs() < 1e-4, "{t:?}");
+        }
+    }
+
+    #[test]
+    fn only_loopback_udp_serial_and_pty_links_are_local() {
+        for (s, local) in [
+            ("udpin:127.0.0.1:14550", true),
+            ("udpout:127.0.0.2:14550", true),
+            ("udpin:[::1]:14550", true),
+            ("udpout:localhost:14550", true),
+            ("udpin:0.0.0.0:14550", false),
+            ("udpout:192.0.2.7:14550", false),
+            ("udpout:[::]:14550", false),
+            ("udpout:drone.example:14550", false),
+            ("serial:/dev/ttyAMA0:921600", true),
+            ("pty:/tmp/gecko/tty", true),
+        ] {
+            assert_eq!(LinkAddress::parse(s).unwrap().is_local(), local, "{s}");
         }
     }
 

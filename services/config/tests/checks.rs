@@ -387,3 +387,37 @@ fn a_ground_station_stream_on_the_offboard_links_address_is_refused() {
         "udpin:HOST:PORT",
     );
 }
+
+#[test]
+fn an_unsigned_link_that_commands_the_drone_must_be_one_only_this_machine_reaches() {
+    let key = "signing_key_file = \"hil.key\"";
+    let unsigned = "insecure_unsigned = true";
+    let bridge = "bridge_link = \"udpin:127.0.0.1:14540\"";
+    // Loopback unsigned: accepted (the tests' own HIL configs).
+    accepted(true, &[(key, unsigned)]);
+    // On the network: refused, naming the link.
+    refused(
+        true,
+        &[
+            (key, unsigned),
+            (bridge, "bridge_link = \"udpin:192.0.2.7:14540\""),
+        ],
+        "mavlink.bridge_link",
+        "reachable from the network",
+    );
+    // Signed, the same address is accepted.
+    accepted(
+        true,
+        &[(bridge, "bridge_link = \"udpin:192.0.2.7:14540\"")],
+    );
+    // A ground-station link on the network is fine unsigned while it does not reach the
+    // autopilot, and refused once it does.
+    let gcs = format!("{unsigned}\ngcs_links = [\"udpin:0.0.0.0:14550\"]");
+    accepted(true, &[(key, &gcs)]);
+    refused(
+        true,
+        &[(key, &format!("{gcs}\ngcs_forward_to_autopilot = true"))],
+        "mavlink.gcs_links",
+        "reachable from the network",
+    );
+}
