@@ -37,15 +37,26 @@ fn peer(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// configs/hil-udp.toml on free ports, signed with `dir/hil.key` (made here: the
-/// sim-autopilot may run without `gecko hil`) on the offboard link, with its ground-station
-/// stream sent to `gcs_port`; `extra` TOML in [mavlink].
+/// configs/hil-udp.toml on free ports of 127.0.0.1, with the sim-autopilot's ground-station
+/// stream sent to `gcs_port`; `extra` TOML in [mavlink]. The ground stations here sign
+/// nothing, so it runs unsigned (on loopback, which is all that `insecure_unsigned` allows):
+/// a signing autopilot refuses them, as a PX4 with signing on does
+/// (`a_signing_autopilot_refuses_an_unsigned_ground_stations_commands`).
 fn config(dir: &Path, gcs_port: u16, duration_s: f64, extra: &str) -> PathBuf {
+    let gcs = format!(
+        "insecure_unsigned = true\nautopilot_gcs_link = \"udpout:127.0.0.1:{gcs_port}\"\n{extra}"
+    );
+    gecko_testkit::hil_udp_config(dir, "hil-udp.toml", duration_s, &gcs).0
+}
+
+/// [`config`], signed with `dir/hil.key` (made here: the sim-autopilot may run without
+/// `gecko hil`).
+fn signed_config(dir: &Path, gcs_port: u16, duration_s: f64) -> PathBuf {
     let key = dir.join("hil.key");
     if !key.exists() {
         gecko_mavlink::keygen(&key).unwrap();
     }
-    let gcs = format!("autopilot_gcs_link = \"udpout:127.0.0.1:{gcs_port}\"\n{extra}");
+    let gcs = format!("autopilot_gcs_link = \"udpout:127.0.0.1:{gcs_port}\"\n");
     gecko_testkit::hil_udp_config(dir, "hil-udp.toml", duration_s, &gcs).0
 }
 
@@ -305,6 +316,58 @@ print(json.dumps(got))
     assert_eq!(v["PARAM_VALUE"][0], "COM_OF_LOSS_T", "{v}");
     let r = ap.stop();
     assert!(r["v1_frames"].as_u64().unwrap() >= 2, "{r}");
+}
+
+#[test]
+fn a_signing_autopilot_refuses_an_unsigned_ground_stations_commands() {
+    if !have_python("pymavlink", "pymavlink", "pymavlink") {
+        return;
+    }
+    let dir = scratch("gcs-signed");
+    let gcs = free_udp_port();
+    let ap = Autopilot::start("gcs-signed", &dir, &signed_config(&dir, gcs, 5.0));
+    // An unsigned MAVLink 2 ground station: arm, and a parameter. Its telemetry still comes
+    // (the stream is heard), but no command is answered.
+    let script = format!(
+        r#"
+import json, socket, time
+from pymavlink.dialects.v20 import common as v2
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", {gcs}))
+s.settimeout(10)
+_, ap = s.recvfrom(4096)
+mav = v2.MAVLink(None, srcSystem=255, srcComponent=190)
+mav.robust_parsing = True
+got = {{"heard": 0, "acks": 0, "params": 0}}
+until = time.monotonic() + 3
+while time.monotonic() < until:
+    s.sendto(mav.command_long_encode(1, 1, v2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0).pack(mav), ap)
+    s.sendto(mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 60.0, 9).pack(mav), ap)
+    try:
+        data, _ = s.recvfrom(4096)
+    except socket.timeout:
+        continue
+    for m in mav.parse_buffer(data) or []:
+        got["heard"] += 1
+        if m.get_type() == "COMMAND_ACK":
+            got["acks"] += 1
+        elif m.get_type() == "PARAM_VALUE":
+            got["params"] += 1
+print(json.dumps(got))
+"#
+    );
+    let mut cmd = Command::new("python3");
+    cmd.args(["-c", &script]);
+    let out = output_within(cmd, Duration::from_secs(30));
+    let v: serde_json::Value =
+        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert!(v["heard"].as_u64().unwrap() > 0, "no telemetry: {v}");
+    assert_eq!(v["acks"], 0, "an unsigned command was answered: {v}");
+    assert_eq!(v["params"], 0, "an unsigned PARAM_SET was answered: {v}");
+    let r = ap.stop();
+    assert_eq!(r["armed"], false, "{r}");
+    assert_eq!(r["gcs_frames"], 0, "{r}");
+    assert!(r["gcs_refused"].as_u64().unwrap() >= 2, "{r}");
 }
 
 #[test]

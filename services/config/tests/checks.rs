@@ -406,10 +406,7 @@ fn an_unsigned_link_that_commands_the_drone_must_be_one_only_this_machine_reache
         "reachable from the network",
     );
     // Signed, the same address is accepted.
-    accepted(
-        true,
-        &[(bridge, "bridge_link = \"udpin:192.0.2.7:14540\"")],
-    );
+    accepted(true, &[(bridge, "bridge_link = \"udpin:192.0.2.7:14540\"")]);
     // A ground-station link on the network is fine unsigned while it does not reach the
     // autopilot, and refused once it does.
     let gcs = format!("{unsigned}\ngcs_links = [\"udpin:0.0.0.0:14550\"]");

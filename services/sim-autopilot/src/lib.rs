@@ -226,6 +226,7 @@ pub fn run(scenario: &Scenario, prefix: &str) -> Result<AutopilotReport, Autopil
     report.take_counters(ports.rx_counters());
     if let Some(g) = ports.gcs_counters() {
         report.gcs_frames = g.frames_ok;
+        report.gcs_refused = g.signature_failures + g.replays + g.v1_refused;
         report.v1_frames += g.v1_frames;
     }
     let peer = ports.peer_counters();

@@ -104,7 +104,14 @@ impl AutopilotPorts {
         let gcs = match &m.autopilot_gcs_link {
             Some(a) => Some(GcsLink {
                 link: Link::open(a)?,
-                decoder: Decoder::new(None),
+                // As a PX4 with signing on: every link takes only frames signed with the key
+                // (a ground station without it is refused, counted as signature failures).
+                // Its telemetry goes out unsigned: signed with the offboard link's key and
+                // link id it would be a stream that could be replayed into that link.
+                decoder: settings
+                    .signing
+                    .as_ref()
+                    .map_or_else(|| Decoder::new(None), |s| s.decoder(start)),
                 encoder: Encoder::new(m.system_id, m.autopilot_component_id, None, 0),
                 own: (m.system_id, m.autopilot_component_id),
                 next_read_ns: 0,

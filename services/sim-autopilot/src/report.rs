@@ -86,6 +86,9 @@ pub struct AutopilotReport {
     pub v1_refused: u64,
     /// Frames taken from the ground-station stream.
     pub gcs_frames: u64,
+    /// Ground-station frames refused because the autopilot signs and they were not signed
+    /// with its key (unsigned, MAVLink 1, another key, replays).
+    pub gcs_refused: u64,
     /// State updates sent (pairs of #31 and #32).
     pub states_sent: u64,
     /// Frames that could not be sent (the link's buffer was full).
