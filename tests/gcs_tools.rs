@@ -267,6 +267,24 @@ fn mavproxy_shows_the_mode_and_the_parameters_refuses_a_bad_value_and_arms() {
     assert_eq!(r["armed"], true, "{r}");
 }
 
+/// Runs `script`, a pymavlink ground station, after a preamble that binds its socket `s` to
+/// 127.0.0.1:`gcs`, waits for the autopilot's first datagram (its address is `ap`) and
+/// imports `json`, `socket`, `time` and MAVLink 2 as `v2`; returns the JSON it prints.
+fn ground_station(gcs: u16, script: &str) -> serde_json::Value {
+    let preamble = format!(
+        "import json, socket, time\n\
+         from pymavlink.dialects.v20 import common as v2\n\
+         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n\
+         s.bind((\"127.0.0.1\", {gcs}))\n\
+         s.settimeout(10)\n\
+         _, ap = s.recvfrom(4096)\n"
+    );
+    let mut cmd = Command::new("python3");
+    cmd.args(["-c", &format!("{preamble}{script}")]);
+    let out = output_within(cmd, Duration::from_secs(30));
+    serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"))
+}
+
 #[test]
 fn pymavlink_speaking_mavlink_1_is_answered_on_the_ground_station_stream() {
     if !have_python("pymavlink", "pymavlink", "pymavlink") {
@@ -277,23 +295,16 @@ fn pymavlink_speaking_mavlink_1_is_answered_on_the_ground_station_stream() {
     let ap = Autopilot::start("gcs-v1", &dir, &config(&dir, gcs, 5.0, ""));
     // A MAVLink 1 REQUEST_MESSAGE (AUTOPILOT_VERSION) and PARAM_REQUEST_READ from a
     // ground station; the answers (MAVLink 2) are parsed with pymavlink.
-    let script = format!(
-        r#"
-import json, socket, time
+    let script = r#"
 from pymavlink.dialects.v10 import common as v1
-from pymavlink.dialects.v20 import common as v2
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-s.bind(("127.0.0.1", {gcs}))
-s.settimeout(10)
-_, ap = s.recvfrom(4096)
 tx = v1.MAVLink(None, srcSystem=255, srcComponent=190)
 rx = v2.MAVLink(None)
 rx.robust_parsing = True
 s.sendto(tx.command_long_encode(1, 1, v1.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0).pack(tx), ap)
 s.sendto(tx.param_request_read_encode(1, 1, b"COM_OF_LOSS_T", -1).pack(tx), ap)
-got = {{}}
+got = {}
 until = time.monotonic() + 10
-while time.monotonic() < until and not {{"COMMAND_ACK", "AUTOPILOT_VERSION", "PARAM_VALUE"}} <= set(got):
+while time.monotonic() < until and not {"COMMAND_ACK", "AUTOPILOT_VERSION", "PARAM_VALUE"} <= set(got):
     data, _ = s.recvfrom(4096)
     for m in rx.parse_buffer(data) or []:
         if m.get_type() == "COMMAND_ACK":
@@ -303,13 +314,8 @@ while time.monotonic() < until and not {{"COMMAND_ACK", "AUTOPILOT_VERSION", "PA
         elif m.get_type() == "AUTOPILOT_VERSION":
             got["AUTOPILOT_VERSION"] = m.flight_sw_version
 print(json.dumps(got))
-"#
-    );
-    let mut cmd = Command::new("python3");
-    cmd.args(["-c", &script]);
-    let out = output_within(cmd, Duration::from_secs(30));
-    let v: serde_json::Value =
-        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+"#;
+    let v = ground_station(gcs, script);
     // MAV_CMD_REQUEST_MESSAGE (512) accepted (0), and what it asked for.
     assert_eq!(v["COMMAND_ACK"], serde_json::json!([512, 0]), "{v}");
     assert!(v["AUTOPILOT_VERSION"].as_u64().is_some(), "{v}");
@@ -328,17 +334,10 @@ fn a_signing_autopilot_refuses_an_unsigned_ground_stations_commands() {
     let ap = Autopilot::start("gcs-signed", &dir, &signed_config(&dir, gcs, 5.0));
     // An unsigned MAVLink 2 ground station: arm, and a parameter. Its telemetry still comes
     // (the stream is heard), but no command is answered.
-    let script = format!(
-        r#"
-import json, socket, time
-from pymavlink.dialects.v20 import common as v2
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-s.bind(("127.0.0.1", {gcs}))
-s.settimeout(10)
-_, ap = s.recvfrom(4096)
+    let script = r#"
 mav = v2.MAVLink(None, srcSystem=255, srcComponent=190)
 mav.robust_parsing = True
-got = {{"heard": 0, "acks": 0, "params": 0}}
+got = {"heard": 0, "acks": 0, "params": 0}
 until = time.monotonic() + 3
 while time.monotonic() < until:
     s.sendto(mav.command_long_encode(1, 1, v2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0).pack(mav), ap)
@@ -354,13 +353,8 @@ while time.monotonic() < until:
         elif m.get_type() == "PARAM_VALUE":
             got["params"] += 1
 print(json.dumps(got))
-"#
-    );
-    let mut cmd = Command::new("python3");
-    cmd.args(["-c", &script]);
-    let out = output_within(cmd, Duration::from_secs(30));
-    let v: serde_json::Value =
-        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+"#;
+    let v = ground_station(gcs, script);
     assert!(v["heard"].as_u64().unwrap() > 0, "no telemetry: {v}");
     assert_eq!(v["acks"], 0, "an unsigned command was answered: {v}");
     assert_eq!(v["params"], 0, "an unsigned PARAM_SET was answered: {v}");
