@@ -216,10 +216,10 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
         fallback: None,
     };
     if !g.in_area(goal) {
-        return fallback(&g, start, goal, goal_time_s, Unreachable::OutsideArea);
+        return fallback(&g, &follow, start, goal, Unreachable::OutsideArea);
     }
     if g.index.clearance(goal) < g.margin {
-        return fallback(&g, start, goal, goal_time_s, Unreachable::GoalInMargin);
+        return fallback(&g, &follow, start, goal, Unreachable::GoalInMargin);
     }
 
     // The target, sampled from the start on.
@@ -292,7 +292,7 @@ pub fn plan(params: &ControllerParams, start: Start, goal_time_s: f64) -> Plan {
     }) = best
     else {
         let why = verdict.unwrap_or(Unreachable::NoGripPath);
-        return fallback(&g, start, goal, goal_time_s, why);
+        return fallback(&g, &follow, start, goal, why);
     };
     let on_time = joined && drivable;
 
@@ -376,11 +376,12 @@ fn drive(
 /// then held there. Without such a cell nearer the goal than the drone, it holds where it is.
 fn fallback(
     g: &Geometry<'_>,
+    follow: &Reference,
     start: Start,
     goal: [f64; 2],
-    goal_time_s: f64,
     why: Unreachable,
 ) -> Plan {
+    let goal_time_s = follow.goal_time_s();
     let (area_lo, area_hi) = g.area();
     // The nearest point of the working area: the search is aimed there.
     let aim = [
@@ -389,10 +390,9 @@ fn fallback(
     ];
     let dist = |p: [f64; 2]| (p[0] - goal[0]).hypot(p[1] - goal[1]);
     let safe = |p: [f64; 2]| g.in_area(p) && g.index.clearance(p) >= g.margin;
-    let follow = Reference::follow(g.params.trajectory, goal_time_s);
     let ctx = Context {
         g,
-        follow: &follow,
+        follow,
         times: &[],
         tail: 0,
         goal: aim,

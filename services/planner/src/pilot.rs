@@ -64,7 +64,8 @@ struct Worker {
     jobs: SyncSender<Job>,
     /// Plans with the generation they were asked in.
     plans: Receiver<(u64, Plan)>,
-    /// The pilot's generation: a job of an older one is skipped unplanned.
+    /// The pilot's generation, one more at each restart (the pilot is its only writer): a
+    /// job of an older one is skipped unplanned, a plan of an older one discarded.
     generation: Arc<AtomicU64>,
     handle: Option<JoinHandle<()>>,
 }
@@ -145,8 +146,6 @@ pub struct Pilot {
     goal_time_s: f64,
     goal: [f64; 2],
     tick: u64,
-    /// Restarts so far: the plans of older generations are discarded.
-    generation: u64,
     /// The tick at which the plan asked for is due.
     due: Option<u64>,
     rest_s: f64,
@@ -206,7 +205,6 @@ impl Pilot {
             goal_time_s,
             goal: [goal_p.x, goal_p.y],
             tick: 0,
-            generation: 0,
             due: None,
             rest_s: 0.0,
             off_s: 0.0,
@@ -237,8 +235,7 @@ impl Pilot {
             ..PilotReport::default()
         };
         if let Some(w) = &self.worker {
-            self.generation += 1;
-            w.generation.store(self.generation, Ordering::Release);
+            w.generation.fetch_add(1, Ordering::Release);
             // The raw target until the new plan is adopted, as at the start.
             let old = self.controller.set_reference(None);
             w.discard(old, Vec::new());
@@ -323,7 +320,8 @@ impl Pilot {
             position: [x.y, x.z],
             t: (t - self.controller.params().startup_press_s).max(0.0),
         };
-        if w.jobs.try_send(Job::Plan(start, self.generation)).is_ok() {
+        let generation = w.generation.load(Ordering::Acquire);
+        if w.jobs.try_send(Job::Plan(start, generation)).is_ok() {
             self.due =
                 Some(self.tick + u64::from(self.controller.params().planner.adopt_after_ticks));
             self.last_request_t = t;
@@ -355,7 +353,7 @@ impl Pilot {
             };
             match received {
                 // A plan asked for before a restart: freed on the worker, and on to the next.
-                Ok((g, stale)) if g != self.generation => {
+                Ok((g, stale)) if g != w.generation.load(Ordering::Acquire) => {
                     w.discard(Some(stale.reference), stale.path)
                 }
                 Ok((_, p)) => break Some(p),
@@ -495,6 +493,7 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(pilot.report().adopted, 0);
     }
+
     /// Set while the gated planner is inside a plan; it plans only once `OPEN` is set.
     static STARTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
     static OPEN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);

@@ -57,12 +57,13 @@ pub fn simulate(scenario: &Scenario) -> Result<SimRun, SimError> {
         // the goal (that tick is the trace's last row, from which the summary judges it), or,
         // for a goal the planner cannot reach, at the safe point it drives to instead (one
         // within the tolerance of the goal makes the goal reachable: the run ends there).
-        let end = match controller.report().fallback {
-            Some(f) if f.distance_m > scenario.goal_tolerance_m => f.point,
-            _ => goal,
+        let at_goal = k + 1 >= ticks && {
+            let end = match controller.report().fallback {
+                Some(f) if f.distance_m > scenario.goal_tolerance_m => f.point,
+                _ => goal,
+            };
+            (x.y - end[0]).hypot(x.z - end[1]) <= scenario.goal_tolerance_m
         };
-        let at_goal =
-            k + 1 >= ticks && (x.y - end[0]).hypot(x.z - end[1]) <= scenario.goal_tolerance_m;
         let cmd = controller.step(t, &x);
         let truth = plant.step(cmd.thrust_n, cmd.torque_nm);
         let target = trace::target_at(scenario, t);
